@@ -1,0 +1,1 @@
+"""The ``ghp-pyro`` command line (click). Commands parse, call the library and print."""

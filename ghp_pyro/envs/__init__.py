@@ -1,0 +1,1 @@
+"""The GHP-MDP task families as Gymnasium environments."""

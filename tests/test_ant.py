@@ -1,0 +1,329 @@
+"""Tests for the multi-task MuJoCo Ant environments (real MuJoCo, small budgets)."""
+
+from __future__ import annotations
+
+import math
+import pickle
+
+import gymnasium
+import mujoco
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+
+from ghp_pyro.envs.ant import (
+    DIRECTIONS,
+    LEG_ACTUATORS,
+    LEG_NAMES,
+    CrippledLegDirectionAntEnv,
+    DirectionAntEnv,
+    ant_termination,
+)
+
+DIRECTION_ID = "ghp_pyro/DirectionAnt-v0"
+CRIPPLED_ID = "ghp_pyro/CrippledLegDirectionAnt-v0"
+
+
+def _register_if_missing() -> None:
+    # The package registers these ids itself; register here only if that hasn't happened (yet).
+    for env_id, entry in (
+        (DIRECTION_ID, "ghp_pyro.envs.ant:DirectionAntEnv"),
+        (CRIPPLED_ID, "ghp_pyro.envs.ant:CrippledLegDirectionAntEnv"),
+    ):
+        if env_id not in gymnasium.registry:
+            gymnasium.register(id=env_id, entry_point=entry, max_episode_steps=1000)
+
+
+def _actions(n: int, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).uniform(-1.0, 1.0, size=(n, 8)).astype(np.float32)
+
+
+# --------------------------------------------------------------------------- constants / XML
+
+
+def test_directions_order_and_angles() -> None:
+    assert list(DIRECTIONS) == ["E", "NE", "N", "NW", "W", "SW", "S", "SE"]
+    for i, angle in enumerate(DIRECTIONS.values()):
+        assert angle == pytest.approx(i * math.pi / 4)
+    assert DIRECTIONS["N"] == pytest.approx(math.pi / 2)
+
+
+def test_legs_tied_to_xml() -> None:
+    env = CrippledLegDirectionAntEnv()
+    model = env.model
+    assert len(LEG_NAMES) == len(LEG_ACTUATORS) == 4
+    assert sorted(i for pair in LEG_ACTUATORS for i in pair) == list(range(model.nu))
+    for leg, (name, (hip, ankle)) in enumerate(zip(LEG_NAMES, LEG_ACTUATORS, strict=True)):
+        k = leg + 1
+        assert LEG_ACTUATORS[leg] == (hip, ankle)
+        # ant.xml's motors are unnamed: the leg is identified through the driven joints.
+        joint_names = []
+        for act in (hip, ankle):
+            assert model.actuator_trntype[act] == mujoco.mjtTrn.mjTRN_JOINT
+            jid = int(model.actuator_trnid[act, 0])
+            joint_names.append(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, jid))
+        assert joint_names == [f"hip_{k}", f"ankle_{k}"]
+        # The hip joint sits on body aux_k, a child of the leg's named body.
+        hip_body = int(model.jnt_bodyid[model.actuator_trnid[hip, 0]])
+        assert mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, hip_body) == f"aux_{k}"
+        leg_body = int(model.body_parentid[hip_body])
+        assert mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, leg_body) == name
+        # The ankle joint's body hangs below the same hip body.
+        ankle_body = int(model.jnt_bodyid[model.actuator_trnid[ankle, 0]])
+        assert int(model.body_parentid[ankle_body]) == hip_body
+    env.close()
+
+
+# --------------------------------------------------------------------------- env checker
+
+
+@pytest.mark.parametrize("direction", ["E", "NW", 1.0])
+def test_check_env_direction(direction: str | float) -> None:
+    env = DirectionAntEnv(direction=direction)
+    assert env.observation_space.shape == (27,)
+    check_env(env.unwrapped, skip_render_check=True)
+    env.close()
+
+
+@pytest.mark.parametrize("leg", [0, 3])
+@pytest.mark.parametrize("direction", ["N", "SE"])
+def test_check_env_crippled(leg: int, direction: str) -> None:
+    env = CrippledLegDirectionAntEnv(direction=direction, leg=leg)
+    assert env.observation_space.shape == (27,)
+    check_env(env.unwrapped, skip_render_check=True)
+    env.close()
+
+
+def test_gymnasium_make() -> None:
+    _register_if_missing()
+    env = gymnasium.make(DIRECTION_ID, direction="NE")
+    check_env(env.unwrapped, skip_render_check=True)
+    assert env.unwrapped.task == {"direction": "NE"}
+    env.close()
+    env = gymnasium.make(CRIPPLED_ID, leg=2, direction="S")
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (27,)
+    assert env.unwrapped.task == {"leg": 2, "direction": "S"}
+    env.close()
+
+
+def test_pickle_keeps_task() -> None:
+    env = CrippledLegDirectionAntEnv(direction="W", leg=1)
+    clone = pickle.loads(pickle.dumps(env))
+    assert clone.task == {"leg": 1, "direction": "W"}
+    env.close()
+    clone.close()
+
+
+# --------------------------------------------------------------------------- task switching
+
+
+def test_task_switching_and_canonical_form() -> None:
+    env = DirectionAntEnv()
+    assert env.task == {"direction": "E"}
+    _, info = env.reset(seed=0, options={"direction": "NE"})
+    assert env.task == {"direction": "NE"}
+    assert info["direction"] == pytest.approx(math.pi / 4)
+    env.reset(seed=0, options=None)
+    assert env.task == {"direction": "NE"}
+    env.reset(options={"direction": 0.3})
+    assert env.task == {"direction": 0.3}
+    env.set_task(direction=math.pi / 2)  # a named angle is canonicalised to its name
+    assert env.task == {"direction": "N"}
+    _, _, _, _, info = env.step(np.zeros(8, dtype=np.float32))
+    assert info["direction"] == pytest.approx(math.pi / 2)
+    env.close()
+
+    env = CrippledLegDirectionAntEnv(direction="NE", leg=1)
+    assert env.task == {"leg": 1, "direction": "NE"}
+    env.reset(seed=1, options={"leg": 2, "direction": "W"})
+    assert env.task == {"leg": 2, "direction": "W"}
+    env.reset(options={"leg": 3})
+    assert env.task == {"leg": 3, "direction": "W"}
+    _, _, _, _, info = env.step(np.zeros(8, dtype=np.float32))
+    assert info["leg"] == 3
+    env.close()
+
+
+def test_invalid_direction_and_leg() -> None:
+    with pytest.raises(ValueError, match="E, NE, N, NW, W, SW, S, SE"):
+        DirectionAntEnv(direction="NNE")
+    env = CrippledLegDirectionAntEnv(direction="S", leg=0)
+    with pytest.raises(ValueError, match="E, NE, N, NW, W, SW, S, SE"):
+        env.reset(options={"direction": "up"})
+    for bad_leg in (4, -1, 1.5, None):
+        with pytest.raises(ValueError) as excinfo:
+            env.reset(options={"leg": bad_leg})
+        message = str(excinfo.value)
+        assert "\n" not in message
+        for i, name in enumerate(LEG_NAMES):
+            assert f"{i} ({name})" in message
+    with pytest.raises(ValueError, match="valid factors"):
+        env.set_task(speed=1.0)
+    # A failed switch leaves the task untouched, even when only one factor was bad.
+    with pytest.raises(ValueError):
+        env.set_task(leg=1, direction="bogus")
+    assert env.task == {"leg": 0, "direction": "S"}
+    env.close()
+    with pytest.raises(ValueError, match="0 \\(front_left_leg\\)"):
+        CrippledLegDirectionAntEnv(leg=7)
+
+
+# --------------------------------------------------------------------------- crippled dynamics
+
+
+@pytest.mark.parametrize("leg", range(4))
+def test_crippled_leg_delivers_no_force(leg: int) -> None:
+    env = CrippledLegDirectionAntEnv(leg=leg)
+    env.reset(seed=leg)
+    crippled = set(LEG_ACTUATORS[leg])
+    for action in _actions(3, seed=leg):
+        action = np.where(np.abs(action) < 0.1, 0.5, action).astype(np.float32)  # nonzero
+        env.step(action)
+        for i in range(8):
+            if i in crippled:
+                assert env.data.ctrl[i] == 0.0
+                assert env.data.actuator_force[i] == 0.0
+            else:
+                assert env.data.ctrl[i] == pytest.approx(action[i])
+                assert abs(env.data.actuator_force[i]) > 0.0
+    env.close()
+
+
+def test_crippled_leg_changes_dynamics() -> None:
+    actions = _actions(10, seed=3)
+    final = []
+    for leg in range(4):
+        env = CrippledLegDirectionAntEnv(leg=leg)
+        obs, _ = env.reset(seed=0)
+        for a in actions:
+            obs, *_ = env.step(a)
+        final.append(obs)
+        env.close()
+    for i in range(4):
+        for j in range(i + 1, 4):
+            assert not np.allclose(final[i], final[j])
+
+
+# --------------------------------------------------------------------------- reward
+
+
+@pytest.mark.parametrize("direction", ["E", "NE", "N", 2.0])
+def test_opposite_direction_reward_difference(direction: str | float) -> None:
+    g = DIRECTIONS[direction] if isinstance(direction, str) else float(direction)
+    env = DirectionAntEnv(direction=g)
+    opposite = DirectionAntEnv(direction=g + math.pi)
+    env.reset(seed=5)
+    opposite.reset(seed=5)
+    unit = np.array([math.cos(g), math.sin(g)])
+    for a in _actions(50, seed=7):
+        xy_before = env.data.body("torso").xpos[:2].copy()
+        obs, r, term, _, info = env.step(a)
+        obs_opp, r_opp, term_opp, _, _ = opposite.step(a)
+        xy_after = env.data.body("torso").xpos[:2].copy()
+        np.testing.assert_array_equal(obs, obs_opp)  # identical physics
+        assert term == term_opp
+        v = (xy_after - xy_before) / env.dt
+        assert r - r_opp == pytest.approx(2.0 * float(v @ unit), abs=1e-6)
+        assert info["x_velocity"] == pytest.approx(v[0], abs=1e-9)
+        assert info["y_velocity"] == pytest.approx(v[1], abs=1e-9)
+        if term:
+            break
+    env.close()
+    opposite.close()
+
+
+@pytest.mark.parametrize("make_env", [
+    lambda: DirectionAntEnv(direction="SW"),
+    lambda: CrippledLegDirectionAntEnv(direction="NW", leg=1),
+])
+def test_reward_decomposition(make_env) -> None:
+    env = make_env()
+    env.reset(seed=2)
+    g = env.goal_angle
+    actions = _actions(30, seed=11)
+    actions[0] *= 2.0  # out of bounds: cost is charged on the action clipped to [-1, 1]
+    for a in actions:
+        obs, r, term, trunc, info = env.step(a)
+        assert not trunc
+        commanded = np.clip(a.astype(np.float64), -1.0, 1.0)
+        ctrl_cost = 0.5 * float(np.sum(commanded**2))
+        v_goal = info["x_velocity"] * math.cos(g) + info["y_velocity"] * math.sin(g)
+        assert info["goal_velocity"] == pytest.approx(v_goal, abs=1e-9)
+        assert info["reward_ctrl"] == pytest.approx(-ctrl_cost, abs=1e-9)
+        assert info["direction"] == pytest.approx(g)
+        healthy = 0.0 if term else 1.0
+        assert r == pytest.approx(info["goal_velocity"] + healthy - ctrl_cost, abs=1e-9)
+        if term:
+            break
+    env.close()
+
+
+def test_crippled_reward_matches_intact_reward_formula() -> None:
+    # The same commanded action costs the same in both envs, although the crippled leg's
+    # motors are silent.
+    intact = DirectionAntEnv(direction="N")
+    crippled = CrippledLegDirectionAntEnv(direction="N", leg=0)
+    intact.reset(seed=0)
+    crippled.reset(seed=0)
+    a = _actions(1, seed=0)[0]
+    *_, info_i = intact.step(a)
+    *_, info_c = crippled.step(a)
+    assert info_c["reward_ctrl"] == pytest.approx(info_i["reward_ctrl"], abs=1e-12)
+    intact.close()
+    crippled.close()
+
+
+# --------------------------------------------------------------------------- termination
+
+
+def test_ant_termination_hand_built_batch() -> None:
+    obs = torch.zeros(2, 4, 27)
+    obs[0, :, 0] = torch.tensor([0.1, 0.5, 1.2, float("nan")])
+    obs[1, :, 0] = torch.tensor([0.2, 1.0, 0.5, 0.5])
+    obs[1, 3, 20] = float("inf")
+    with torch.inference_mode():
+        done = ant_termination(obs)
+    assert done.shape == (2, 4)
+    assert done.dtype == torch.bool
+    assert done.tolist() == [[True, False, True, True], [False, False, False, True]]
+    assert ant_termination(obs[0, 1]).shape == ()
+    with pytest.raises(ValueError):
+        ant_termination(torch.zeros(3, 29))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_ant_termination_cuda() -> None:
+    obs = torch.full((5, 27), 0.5, device="cuda")
+    obs[0, 0] = 1.5
+    with torch.inference_mode():
+        done = ant_termination(obs)
+    assert done.device.type == "cuda"
+    assert done.cpu().tolist() == [True, False, False, False, False]
+
+
+def test_ant_termination_agrees_with_env() -> None:
+    env = DirectionAntEnv()
+    next_obs, terminated = [], []
+    # Ordinary rollout (mostly healthy) ...
+    env.reset(seed=0)
+    for a in _actions(20, seed=1):
+        obs, _, term, _, _ = env.step(a)
+        next_obs.append(obs)
+        terminated.append(term)
+        if term:
+            break
+    # ... plus states started too high / too low, so both outcomes appear.
+    for z in (1.5, 1.01, 0.9, 0.5, 0.15, 0.05):
+        env.reset(seed=0)
+        qpos = env.data.qpos.copy()
+        qpos[2] = z
+        env.set_state(qpos, np.zeros_like(env.data.qvel))
+        obs, _, term, _, _ = env.step(np.zeros(8, dtype=np.float32))
+        next_obs.append(obs)
+        terminated.append(term)
+    env.close()
+    assert any(terminated) and not all(terminated)
+    predicted = ant_termination(torch.as_tensor(np.stack(next_obs)))
+    assert predicted.tolist() == terminated
