@@ -1,0 +1,183 @@
+"""Training and test-time adaptation of a structure with Pyro SVI (Trace_ELBO).
+
+Perez, Such, Karaletsos, AAAI 2020, Section 3.3, Eqs. (loss-joint) and (loss-plated): the
+negative ELBO with ``M = 2`` latent samples, minimized over the nets and the guide together
+during training; at test time the guide of a fresh test-task latent starts at the prior and
+alone is optimized, with the nets frozen.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+
+import pyro
+import pyro.optim
+import torch
+from pyro import poutine
+from pyro.infer import SVI, Trace_ELBO
+
+from ghp_pyro.buffer import Context, ReplayBuffer
+from ghp_pyro.structure import Structure
+
+
+class NonFiniteLossError(RuntimeError):
+    """The ELBO became NaN or infinite."""
+
+
+def make_elbo(structure: Structure, num_particles: int = 2) -> Trace_ELBO:
+    """The paper's loss: ``num_particles`` latent samples, vectorized."""
+    return Trace_ELBO(
+        num_particles=num_particles,
+        vectorize_particles=True,
+        max_plate_nesting=structure.max_plate_nesting,
+    )
+
+
+def fit_normalizers(structure: Structure, buffer: ReplayBuffer) -> None:
+    """Standardize the nets' inputs and targets with the statistics of all data so far."""
+    structure.dynamics.fit_normalizer(
+        torch.cat([buffer.obs, buffer.act], -1), buffer.next_obs - buffer.obs
+    )
+    structure.reward.fit_normalizer(
+        torch.cat([buffer.obs, buffer.act, buffer.next_obs], -1), buffer.reward[:, None]
+    )
+
+
+class Trainer:
+    """Trains nets and guide together on all data so far.
+
+    :param structure: the structure to train.
+    :param lr: Adam learning rate.
+    :param weight_decay: L2 decay on the nets' weights (not on the guide).
+    :param num_particles: latent samples per step (the paper's M = 2).
+    """
+
+    def __init__(
+        self,
+        structure: Structure,
+        lr: float = 1e-3,
+        weight_decay: float = 1e-5,
+        num_particles: int = 2,
+    ) -> None:
+        self.structure = structure
+        guide_prefix = structure.guide._pyro_name + "."
+
+        def optim_args(param_name: str) -> dict:
+            decay = 0.0 if param_name.startswith(guide_prefix) else weight_decay
+            return {"lr": lr, "weight_decay": decay}
+
+        self.optim = pyro.optim.Adam(optim_args)
+        self.svi = SVI(structure.model, structure.guide, self.optim,
+                       loss=make_elbo(structure, num_particles))
+
+    def fit(
+        self,
+        buffer: ReplayBuffer,
+        steps: int,
+        batch_size: int = 256,
+        generator: torch.Generator | None = None,
+        callback: Callable[[int, float], None] | None = None,
+    ) -> list[float]:
+        """Run ``steps`` SVI steps on minibatches of fresh per-member bootstraps of ``buffer``.
+
+        :returns: the loss (negative ELBO, per transition) of every step.
+        :raises NonFiniteLossError: naming the step, when the loss is NaN or infinite.
+        """
+        device = self.structure.dynamics.input_loc.device
+        fit_normalizers(self.structure, buffer.to(device))
+        boot = buffer.bootstrap(self.structure.config.ensemble_size, generator)
+        losses = []
+        for step, positions in enumerate(_minibatches(len(buffer), batch_size, steps, generator)):
+            loss = self.svi.step(buffer.batch(boot, positions).to(device)) / len(buffer)
+            if not math.isfinite(loss):
+                raise NonFiniteLossError(f"training loss is {loss} at SVI step {step}")
+            losses.append(loss)
+            if callback is not None:
+                callback(step, loss)
+        return losses
+
+
+def _minibatches(
+    n: int, batch_size: int, steps: int, generator: torch.Generator | None
+) -> Iterator[torch.Tensor]:
+    """Positions of ``steps`` minibatches, shuffled epoch by epoch (or the whole data if small)."""
+    if n <= batch_size:
+        for _ in range(steps):
+            yield torch.arange(n)
+        return
+    order = torch.randperm(n, generator=generator)
+    at = 0
+    for _ in range(steps):
+        if at + batch_size > n:
+            order, at = torch.randperm(n, generator=generator), 0
+        yield order[at : at + batch_size]
+        at += batch_size
+
+
+@contextmanager
+def frozen_nets(structure: Structure) -> Iterator[None]:
+    """The nets take no gradient: weights unchanged, nothing accumulated into ``.grad``."""
+    nets = (structure.dynamics, structure.reward)
+    before = [[p.requires_grad for p in net.parameters()] for net in nets]
+    for net in nets:
+        net.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for net, flags in zip(nets, before):
+            for p, flag in zip(net.parameters(), flags):
+                p.requires_grad_(flag)
+
+
+class Adapter:
+    """Test-time inference of a fresh test-task latent, with the nets frozen.
+
+    Construction resets the test latents to the prior; each :meth:`step` is one adaptation
+    round (``iterations`` SVI steps on the task's transitions so far), and the posterior
+    carries over between rounds.
+
+    :param structure: a trained structure.
+    :param lr: learning rate (the paper uses 5x the training rate).
+    :param num_particles: latent samples per step.
+    """
+
+    def __init__(self, structure: Structure, lr: float = 5e-3, num_particles: int = 2) -> None:
+        self.structure = structure
+        structure.reset_test_latents()
+        self.context = Context.test(structure.family)
+        # Blocking the nets' param sites keeps them out of the optimizer.
+        model = poutine.block(structure.model, hide_types=["param"])
+        self.svi = SVI(model, structure.test_guide, pyro.optim.Adam({"lr": lr}),
+                       loss=make_elbo(structure, num_particles))
+
+    def step(
+        self,
+        buffer: ReplayBuffer,
+        iterations: int = 100,
+        batch_size: int = 256,
+        generator: torch.Generator | None = None,
+    ) -> list[float]:
+        """One adaptation round on the test task's transitions ``buffer``."""
+        if not self.structure.has_latents or len(buffer) == 0:
+            return []
+        device = self.structure.dynamics.input_loc.device
+        members = self.structure.config.ensemble_size
+        # Every member sees all of the test task's data: it is the evidence about z.
+        everything = torch.arange(len(buffer)).expand(members, -1)
+        losses = []
+        with frozen_nets(self.structure):
+            for step, positions in enumerate(
+                _minibatches(len(buffer), batch_size, iterations, generator)
+            ):
+                batch = buffer.batch(everything, positions, context=self.context).to(device)
+                loss = self.svi.step(batch) / len(buffer)
+                if not math.isfinite(loss):
+                    raise NonFiniteLossError(f"adaptation loss is {loss} at SVI step {step}")
+                losses.append(loss)
+        return losses
+
+    def latents(self, num_particles: int) -> dict[str, torch.Tensor]:
+        """Samples of the adapted test-task latents for the planner."""
+        return self.structure.latents(self.context, num_particles)

@@ -1,0 +1,247 @@
+"""What a GHP-MDP structure is: the contract between the Pyro models, inference and planner.
+
+Perez, Such, Karaletsos, "Generalized Hidden Parameter MDPs", AAAI 2020, Section 3. A
+*structure* is a Pyro model of transitions ``p(s' | s, a, z_dyn) p(r | s, a, s', z_rew) p(z)``
+whose dynamics and reward are Gaussian ensembles (:mod:`ghp_pyro.nets`) and whose latents
+``z`` stand for the hidden parameters of each task, plated over task contexts (one latent per
+task for the joint model, one per factor value for the structured model).
+
+To write one, subclass :class:`Structure` and implement
+
+- :meth:`Structure.latent_dims`: the sizes of the latent inputs of the dynamics and reward
+  nets, and
+- :meth:`Structure.model`: sample latents with ``pyro.plate`` over ``batch.num_contexts[name]``
+  and ``pyro.sample``, pick each row's latent with ``batch.select``, and hand the per-row
+  latents to :meth:`Structure.likelihood`.
+
+Everything else is derived: the guides (a diagonal Gaussian per latent site, shared by all
+ensemble members, via :class:`~pyro.infer.autoguide.AutoNormal`), the test-task latents for
+adaptation (the same model on the single context of a test task, with a fresh guide at the
+prior), and :meth:`Structure.latents`, the per-particle samples the planner consumes.
+"""
+
+from __future__ import annotations
+
+from abc import abstractmethod
+from dataclasses import dataclass
+
+import pyro
+import pyro.distributions as dist
+import torch
+from pyro import poutine
+from pyro.infer.autoguide import AutoNormal
+from pyro.infer.autoguide.initialization import init_to_mean
+from pyro.nn import PyroModule
+
+from ghp_pyro.buffer import Context, TransitionBatch, context_sizes
+from ghp_pyro.envs.families import Task, TaskFamily
+from ghp_pyro.nets import GaussianEnsemble
+
+
+@dataclass
+class ModelConfig:
+    """Sizes of a structure's nets and latents.
+
+    :param ensemble_size: members per ensemble (the paper's M = 5).
+    :param dynamics_hidden: hidden layer sizes of the dynamics net (paper: 3 x 256).
+    :param reward_hidden: hidden layer sizes of the reward net (paper: 1 x 32).
+    :param latent_dim: latent dimensions per factor of variation (paper: 4).
+    :param guide_init_scale: initial posterior std of the training latents.
+    """
+
+    ensemble_size: int = 5
+    dynamics_hidden: tuple[int, ...] = (64, 64)
+    reward_hidden: tuple[int, ...] = (32,)
+    latent_dim: int = 4
+    guide_init_scale: float = 0.1
+
+
+class StructureError(TypeError):
+    """A structure (or a user's structure file) that does not follow the interface."""
+
+
+class Structure(PyroModule):
+    """Base class of every GHP-MDP structure; see the module docstring for the contract.
+
+    :param family: the task family.
+    :param tasks: the training tasks (the ``"task"`` plate, in order).
+    :param obs_dim: observation size.
+    :param act_dim: action size.
+    :param config: net and latent sizes.
+    """
+
+    #: plates of the model: ``members`` at dim -2 and ``transitions`` (or a context) at -1
+    max_plate_nesting = 2
+
+    def __init__(
+        self,
+        family: TaskFamily,
+        tasks: list[Task],
+        obs_dim: int,
+        act_dim: int,
+        config: ModelConfig | None = None,
+    ) -> None:
+        check_structure_class(type(self), type(self).__module__)
+        super().__init__(name=type(self).__name__.lower())
+        self.family = family
+        self.tasks = list(tasks)
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.config = config or ModelConfig()
+        d_dyn, d_rew = self.latent_dims()
+        c = self.config
+        self.dynamics = GaussianEnsemble(
+            (obs_dim, act_dim), d_dyn, obs_dim, c.dynamics_hidden, c.ensemble_size
+        )
+        self.reward = GaussianEnsemble(
+            (obs_dim, act_dim, obs_dim), d_rew, 1, c.reward_hidden, c.ensemble_size
+        )
+        self.guide = AutoNormal(self.model, init_scale=c.guide_init_scale)
+        self._captured: dict[str, torch.Tensor | None] | None = None
+        self._build_test_guide()
+        self._setup_guides()
+
+    # What a subclass writes ------------------------------------------------------------
+    @abstractmethod
+    def latent_dims(self) -> tuple[int, int]:
+        """Sizes ``(d_dynamics, d_reward)`` of the latent inputs of the two nets (0: none)."""
+
+    @abstractmethod
+    def model(self, batch: TransitionBatch) -> None:
+        """The Pyro model of a minibatch: sample the latents, then call :meth:`likelihood`."""
+
+    # The shared likelihood ------------------------------------------------------------
+    def likelihood(
+        self,
+        batch: TransitionBatch,
+        z_dynamics: torch.Tensor | None = None,
+        z_reward: torch.Tensor | None = None,
+    ) -> None:
+        """Observe the minibatch's state deltas and rewards given each row's latents.
+
+        Each member sees its own bootstrap rows; the ``members`` plate is scaled by ``1/E`` so
+        the data count once against the KL, and the subsampled ``transitions`` plate scales a
+        minibatch up to the full data.
+
+        :param z_dynamics: ``[..., E, B, d_dyn]`` latents of the dynamics net, or ``None``.
+        :param z_reward: ``[..., E, B, d_rew]`` latents of the reward net, or ``None``.
+        """
+        if batch.probe:  # latents(): read the latents, observe nothing
+            self._captured = {"dynamics": z_dynamics, "reward": z_reward}
+            return
+        pyro.factor(
+            "logvar_bounds",
+            -batch.num_data * (self.dynamics.logvar_bound_penalty()
+                               + self.reward.logvar_bound_penalty()),
+        )
+        members = batch.ensemble_size
+        with (
+            pyro.plate("members", members, dim=-2),
+            poutine.scale(scale=1.0 / members),
+            pyro.plate("transitions", batch.num_data, subsample=batch.positions, dim=-1),
+        ):
+            mean, logvar = self.dynamics((batch.obs, batch.act), z_dynamics)
+            pyro.sample(
+                "delta",
+                dist.Normal(mean, torch.exp(0.5 * logvar)).to_event(1),
+                obs=batch.next_obs - batch.obs,
+            )
+            r_mean, r_logvar = self.reward((batch.obs, batch.act, batch.next_obs), z_reward)
+            pyro.sample(
+                "reward",
+                dist.Normal(r_mean.squeeze(-1), torch.exp(0.5 * r_logvar.squeeze(-1))),
+                obs=batch.reward,
+            )
+
+    def standard_normal(self, dim: int) -> dist.Distribution:
+        """The prior ``N(0, I)`` of a ``dim``-dimensional latent, on the nets' device."""
+        loc = self.dynamics.input_loc.new_zeros(dim)
+        return dist.Normal(loc, 1.0).to_event(1)
+
+    # Guides, contexts and the planner's latents -----------------------------------------
+    @property
+    def has_latents(self) -> bool:
+        return any(self.latent_dims())
+
+    def context_sizes(self) -> dict[str, int]:
+        return context_sizes(self.family, self.tasks)
+
+    def _build_test_guide(self) -> None:
+        # Fresh test-task latents start at the prior N(0, I): loc 0, scale 1.
+        frozen_model = poutine.block(self.model, hide_types=["param"])
+        self.test_guide = AutoNormal(frozen_model, init_loc_fn=init_to_mean, init_scale=1.0)
+
+    def _probe(self, context: Context) -> TransitionBatch:
+        return TransitionBatch.probe_for(context, self.obs_dim, self.act_dim).to(
+            self.dynamics.input_loc.device
+        )
+
+    @torch.no_grad()
+    def _setup_guides(self) -> None:
+        """Create the guides' parameters now, so a state_dict can be loaded into them."""
+        train_ctx = Context({k: 0 for k in self.context_sizes()}, self.context_sizes())
+        self.guide(self._probe(train_ctx))
+        self.test_guide(self._probe(Context.test(self.family)))
+
+    def reset_test_latents(self) -> None:
+        """Put the test task's latents back at the prior (the start of test-time inference)."""
+        store = pyro.get_param_store()
+        prefix = self.test_guide._pyro_name + "."
+        for name in [n for n in store.keys() if n.startswith(prefix)]:
+            del store[name]
+        self._build_test_guide()
+        self._setup_guides()
+
+    @torch.no_grad()
+    def latents(self, context: Context, num_particles: int) -> dict[str, torch.Tensor]:
+        """Independent guide samples for one task, one per particle, keyed by the net.
+
+        :param context: a training task's context, or ``Context.test(family)`` for the
+            adapted test task.
+        :returns: ``{"dynamics": [P, d_dyn], "reward": [P, d_rew]}`` plain tensors.
+        """
+        probe = self._probe(context)
+        guide = self.test_guide if context.is_test else self.guide
+        with pyro.plate("particles", num_particles, dim=-(self.max_plate_nesting + 1)):
+            guide_trace = poutine.trace(guide).get_trace(probe)
+            poutine.replay(poutine.block(self.model), trace=guide_trace)(probe)
+        captured, self._captured = self._captured, None
+        out = {}
+        for part, d in zip(("dynamics", "reward"), self.latent_dims()):
+            z = captured[part]
+            if z is None or d == 0:
+                out[part] = probe.obs.new_zeros(num_particles, 0)
+            else:
+                out[part] = z.expand(num_particles, *z.shape[1:]).reshape(num_particles, d)
+        return out
+
+    def posterior(self, test: bool = False) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+        """Per latent site, the guide's ``(loc, scale)``, each ``[contexts, d]``."""
+        guide = self.test_guide if test else self.guide
+        out = {}
+        for site in guide.prototype_trace.nodes.values():
+            if site["type"] == "sample" and not site["is_observed"]:
+                loc, scale = guide._get_loc_and_scale(site["name"])
+                out[site["name"]] = (loc.detach().clone(), scale.detach().clone())
+        return out
+
+
+def cat_or_none(parts: list[torch.Tensor]) -> torch.Tensor | None:
+    """Concatenate per-row latents along the feature dim; ``None`` when there are none."""
+    return torch.cat(parts, dim=-1) if parts else None
+
+
+REQUIRED = ("latent_dims", "model")
+
+
+def check_structure_class(obj: object, origin: str) -> type[Structure]:
+    """Check that ``obj`` is a usable :class:`Structure` subclass; raise a clear error if not."""
+    if not (isinstance(obj, type) and issubclass(obj, Structure)):
+        raise StructureError(
+            f"{origin}: STRUCTURE must be a subclass of ghp_pyro.structure.Structure, "
+            f"got {obj!r}"
+        )
+    missing = [m for m in REQUIRED if getattr(obj, m, None) in (None,)
+               or getattr(getattr(obj, m), "__isabstractmethod__", False)]
+    if missing:
+        raise StructureError(f"{origin}: structure {obj.__name__} lacks {', '.join(missing)}")
+    return obj

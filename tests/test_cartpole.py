@@ -1,0 +1,107 @@
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+
+from ghp_pyro.envs.cartpole import (
+    CartPoleSwingUpEnv,
+    cartpole_dynamics,
+    cartpole_reward,
+    cartpole_termination,
+    energy,
+)
+
+
+@pytest.mark.parametrize(
+    "task",
+    [
+        dict(pole_length=0.5, action_scale=1.0, goal_x=0.0),
+        dict(pole_length=0.9, action_scale=0.8, goal_x=1.0),
+        dict(pole_length=0.7, action_scale=1.2, goal_x=-1.0),
+    ],
+)
+def test_check_env(task):
+    env = gym.make("ghp_pyro/CartPoleSwingUp-v0", **task)
+    check_env(env.unwrapped, skip_render_check=True)
+    assert env.unwrapped.task == task
+
+
+@pytest.mark.parametrize("theta0", [0.3, 1.5, 2.5, math.pi - 0.05])
+def test_energy_conserved_without_friction_or_force(theta0):
+    env = CartPoleSwingUpEnv(friction=0.0, track_limit=False)
+    env.reset(seed=0)
+    env._state = np.array([0.0, 0.2, theta0, -0.5])
+    e0 = energy(0.2, theta0, -0.5, env.pole_length)
+    drift = 0.0
+    for _ in range(200):
+        env.step(np.zeros(1, dtype=np.float32))
+        _, x_dot, theta, theta_dot = env._state
+        drift = max(drift, abs(energy(x_dot, theta, theta_dot, env.pole_length) - e0))
+    assert drift < 1e-3
+
+
+def test_friction_dissipates_energy():
+    env = CartPoleSwingUpEnv(track_limit=False)
+    env.reset(seed=0)
+    env._state = np.array([0.0, 1.0, 2.0, 0.0])
+    e0 = energy(1.0, 2.0, 0.0, env.pole_length)
+    for _ in range(200):
+        env.step(np.zeros(1, dtype=np.float32))
+    assert energy(env._state[1], env._state[2], env._state[3], env.pole_length) < e0
+
+
+@pytest.mark.parametrize("mode", ["exp", "squared"])
+def test_torch_functions_match_env_step(mode):
+    env = CartPoleSwingUpEnv(pole_length=0.7, action_scale=1.2, goal_x=1.0, reward_mode=mode,
+                             track_limit=False)
+    obs, _ = env.reset(seed=3)
+    eta = torch.tensor(env.eta, dtype=torch.float32)
+    rng = np.random.default_rng(0)
+    worst_obs, worst_rew = 0.0, 0.0
+    for _ in range(100):
+        action = rng.uniform(-1, 1, size=1).astype(np.float32)
+        next_obs, reward, *_ = env.step(action)
+        o, a = torch.from_numpy(obs)[None], torch.from_numpy(action)[None]
+        pred = cartpole_dynamics(o, a, eta)
+        pred_r = cartpole_reward(o, a, torch.from_numpy(next_obs)[None], eta, mode=mode)
+        worst_obs = max(worst_obs, (pred[0] - torch.from_numpy(next_obs)).abs().max().item())
+        worst_rew = max(worst_rew, abs(pred_r.item() - reward))
+        obs = next_obs
+    assert worst_obs < 1e-5
+    assert worst_rew < 1e-5
+
+
+def test_torch_functions_are_batched_and_differentiable():
+    obs = torch.randn(7, 3, 5)
+    act = torch.rand(7, 3, 1) * 2 - 1
+    eta = torch.tensor([1.0, 0.6, 0.5], requires_grad=True)
+    nxt = cartpole_dynamics(obs, act, eta)
+    r = cartpole_reward(obs, act, nxt, eta)
+    assert nxt.shape == (7, 3, 5) and r.shape == (7, 3)
+    r.sum().backward()
+    assert torch.isfinite(eta.grad).all() and eta.grad.abs().sum() > 0
+
+
+def test_track_limit_terminates_and_can_be_switched_off():
+    for limit in (True, False):
+        env = CartPoleSwingUpEnv(track_limit=limit)
+        env.reset(seed=0)
+        terminated = False
+        for _ in range(200):
+            _, _, terminated, _, _ = env.step(np.ones(1, dtype=np.float32))
+            if terminated:
+                break
+        assert terminated == limit
+    obs = torch.tensor([[2.5, 0, 1, 0, 0], [0.0, 0, 1, 0, 0], [-3.0, 0, 1, 0, 0]])
+    assert cartpole_termination(obs).tolist() == [True, False, True]
+
+
+def test_reset_options_switch_task():
+    env = gym.make("ghp_pyro/CartPoleSwingUp-v0")
+    env.reset(seed=0, options={"pole_length": 0.9, "goal_x": 1.0})
+    assert env.unwrapped.task["pole_length"] == 0.9 and env.unwrapped.task["goal_x"] == 1.0
+    with pytest.raises(ValueError, match="valid"):
+        env.reset(options={"mass": 2.0})

@@ -1,0 +1,83 @@
+import gymnasium as gym
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from ghp_pyro.envs.families import FAMILIES, TaskError, get_family
+
+
+@pytest.mark.parametrize("name", list(FAMILIES))
+def test_splits_cover_are_disjoint_and_reproducible(name):
+    family = get_family(name)
+    splits = family.splits(0)
+    train, weak, holdout, wide = (set(splits[k]) for k in ("train", "weak", "holdout", "wide"))
+    assert len(train) == family.num_train
+    for f in family.factors:
+        assert {t[f.name] for t in train} == set(f.seen_values), f.name
+        assert not any(t[f.name] in f.holdout for t in train | weak | wide)
+    assert not (train & weak) and not (train & holdout) and not (weak & holdout)
+    assert not (wide & weak) and not (wide & holdout)
+    assert len(weak) == family.num_weak
+    assert holdout and all(any(t[f.name] in f.holdout for f in family.factors) for t in holdout)
+    # weak tasks combine seen values only
+    for t in weak:
+        assert all(t[f.name] in f.seen_values for f in family.factors)
+    assert family.splits(0) == splits
+    assert len(wide) > len(train)
+
+
+def test_split_seed_changes_splits_but_not_holdout_value():
+    family = get_family("crippled-leg-direction-ant")
+    a, b = family.splits(0), family.splits(1)
+    assert a["train"] != b["train"]
+    assert {t["direction"] for t in a["holdout"]} == {t["direction"] for t in b["holdout"]}
+
+
+def test_crippled_leg_holdout_has_every_leg():
+    family = get_family("crippled-leg-direction-ant")
+    holdout = family.splits()["holdout"]
+    assert sorted(t["leg"] for t in holdout) == [0, 1, 2, 3]
+    assert len(family.splits()["train"]) == 12
+
+
+@pytest.mark.parametrize("name", list(FAMILIES))
+def test_task_strings_round_trip(name):
+    family = get_family(name)
+    for tasks in family.splits().values():
+        for t in tasks:
+            assert family.parse_task(str(t)) == t
+
+
+def test_bad_task_strings_name_valid_choices():
+    family = get_family("crippled-leg-direction-ant")
+    with pytest.raises(TaskError, match="valid: 0, 1, 2, 3"):
+        family.parse_task("leg=7,direction=N")
+    with pytest.raises(TaskError, match="valid: leg, direction"):
+        family.parse_task("arm=1,direction=N")
+    with pytest.raises(TaskError, match="misses"):
+        family.parse_task("leg=1")
+    with pytest.raises(TaskError, match="cartpole-swingup"):
+        get_family("hopper")
+
+
+@pytest.mark.parametrize("name", list(FAMILIES))
+def test_env_checker_on_several_tasks(name):
+    family = get_family(name)
+    for task in family.splits()["train"][:2] + family.splits()["holdout"][:1]:
+        env = family.make_env(task)
+        check_env(env.unwrapped, skip_render_check=True)
+        env.close()
+
+
+def test_wide_direction_tasks_make_envs_with_angles():
+    family = get_family("direction-ant")
+    wide_only = [t for t in family.splits()["wide"] if t not in family.splits()["train"]]
+    env = family.make_env(wide_only[0])
+    env.reset(seed=0)
+    assert isinstance(env.unwrapped.task["direction"], float)
+    env.close()
+
+
+def test_make_env_through_gym_registry():
+    env = gym.make("ghp_pyro/CrippledLegDirectionAnt-v0", leg=1, direction="NE")
+    assert env.unwrapped.task == {"leg": 1, "direction": "NE"}
+    env.close()

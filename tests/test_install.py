@@ -1,0 +1,26 @@
+"""A regular (non-editable) install works from outside the repository."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_regular_install_imports_from_outside_repo(tmp_path):
+    target = tmp_path / "site"
+    subprocess.run(
+        [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation",
+         "--target", str(target), str(ROOT)],
+        check=True, capture_output=True, cwd=tmp_path,
+    )
+    assert not (target / "models").exists() and not (target / "cli").exists()
+    code = (
+        "import ghp_pyro, ghp_pyro.models, ghp_pyro.cli.main, ghp_pyro.envs.families;"
+        "print(ghp_pyro.__file__)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], check=True, capture_output=True, text=True,
+        cwd=tmp_path, env={"PYTHONPATH": str(target), "PATH": ""},
+    )
+    assert str(target) in out.stdout
