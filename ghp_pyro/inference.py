@@ -9,6 +9,7 @@ alone is optimized, with the nets frozen.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
@@ -124,7 +125,10 @@ def frozen_nets(structure: Structure) -> Iterator[None]:
     for net in nets:
         net.requires_grad_(False)
     try:
-        yield
+        with warnings.catch_warnings():
+            # Pyro notes that frozen params are not registered: that is the point.
+            warnings.filterwarnings("ignore", message=".*requires_grad=False")
+            yield
     finally:
         for net, flags in zip(nets, before):
             for p, flag in zip(net.parameters(), flags):
@@ -181,3 +185,36 @@ class Adapter:
     def latents(self, num_particles: int) -> dict[str, torch.Tensor]:
         """Samples of the adapted test-task latents for the planner."""
         return self.structure.latents(self.context, num_particles)
+
+
+@torch.no_grad()
+def member_nll(
+    structure: Structure,
+    buffer: ReplayBuffer,
+    context: Context | None = None,
+    latents: dict[str, torch.Tensor] | str = "posterior",
+) -> torch.Tensor:
+    """Negative log-likelihood per transition of ``buffer`` under each member: ``[E]``.
+
+    :param context: put every row in this context (e.g. a test task's, or the training
+        contexts of an unseen combination); default: each row's own training contexts.
+    :param latents: ``"posterior"`` (the guide's means; the test guide's when
+        ``context.is_test``), ``"prior"`` (the prior mean, zeros), or explicit site values.
+    """
+    n = len(buffer)
+    members = structure.config.ensemble_size
+    device = structure.dynamics.input_loc.device
+    batch = buffer.batch(torch.arange(n).expand(members, -1), torch.arange(n), context)
+    batch = batch.to(device)
+    if latents == "posterior":
+        guide = structure.test_guide if context is not None and context.is_test else structure.guide
+        values = guide.median(batch)
+    elif latents == "prior":
+        values = {name: torch.zeros_like(loc) for name, (loc, _) in structure.posterior(
+            test=context is not None and context.is_test).items()}
+    else:
+        values = dict(latents)
+    trace = poutine.trace(poutine.condition(structure.model, data=values)).get_trace(batch)
+    log_p = sum(trace.nodes[site]["fn"].log_prob(trace.nodes[site]["value"])
+                for site in ("delta", "reward"))
+    return -log_p.mean(-1)

@@ -66,8 +66,9 @@ class GaussianEnsemble(PyroModule):
         if not self.hidden:
             raise ValueError("an ensemble needs at least one hidden layer")
         sizes = (self.input_dim + self.latent_dim, *self.hidden)
-        self.layers = nn.ModuleList(
-            EnsembleLinear(ensemble_size, i, o) for i, o in zip(sizes[:-1], sizes[1:])
+        # A PyroModule container, indexed (never sliced), so every layer keeps its Pyro name.
+        self.layers = PyroModule[nn.ModuleList](
+            [EnsembleLinear(ensemble_size, i, o) for i, o in zip(sizes[:-1], sizes[1:])]
         )
         self.head = EnsembleLinear(ensemble_size, self.hidden[-1], 2 * output_dim)
         self.max_logvar = nn.Parameter(torch.full((ensemble_size, 1, output_dim), 0.5))
@@ -107,8 +108,8 @@ class GaussianEnsemble(PyroModule):
         if self.latent_dim:
             h = h + torch.matmul(latent, w_z)
         h = F.silu(h)
-        for layer in self.layers[1:]:
-            h = F.silu(layer(h))
+        for i in range(1, len(self.layers)):
+            h = F.silu(self.layers[i](h))
         return self.head_to_gaussian(self.head(h))
 
     def head_to_gaussian(self, out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

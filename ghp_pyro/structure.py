@@ -201,9 +201,13 @@ class Structure(PyroModule):
         """
         probe = self._probe(context)
         guide = self.test_guide if context.is_test else self.guide
-        with pyro.plate("particles", num_particles, dim=-(self.max_plate_nesting + 1)):
-            guide_trace = poutine.trace(guide).get_trace(probe)
-            poutine.replay(poutine.block(self.model), trace=guide_trace)(probe)
+
+        def sample() -> None:
+            with pyro.plate("particles", num_particles, dim=-(self.max_plate_nesting + 1)):
+                guide_trace = poutine.trace(guide).get_trace(probe)
+                poutine.replay(self.model, trace=guide_trace)(probe)
+
+        poutine.block(sample)()  # invisible to any enclosing trace
         captured, self._captured = self._captured, None
         out = {}
         for part, d in zip(("dynamics", "reward"), self.latent_dims()):

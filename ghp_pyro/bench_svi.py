@@ -1,0 +1,122 @@
+"""Benchmark: one SVI step of the structured model against a hand-written torch step.
+
+Both compute the same 2-sample ELBO (Perez et al. 2020, Eq. loss-plated) on the same data with
+the same batched nets (the torch side uses a copy of them and a single ``torch.optim.Adam``),
+timed in one process, interleaved step by step, so machine noise hits both alike.
+"""
+
+from __future__ import annotations
+
+import copy
+import statistics
+import time
+
+import pyro
+import torch
+from torch.distributions import Normal
+
+from ghp_pyro.buffer import ReplayBuffer, TransitionBatch
+from ghp_pyro.envs.families import get_family
+from ghp_pyro.inference import Trainer
+from ghp_pyro.models import Structured
+from ghp_pyro.structure import ModelConfig
+
+
+class HandWrittenELBO:
+    """The structured model's negative ELBO in plain torch, with its own copy of the nets."""
+
+    def __init__(self, structure: Structured, lr: float = 1e-3, num_particles: int = 2) -> None:
+        self.family = structure.family
+        self.num_particles = num_particles
+        self.dynamics = copy.deepcopy(structure.dynamics)
+        self.reward = copy.deepcopy(structure.reward)
+        self.locs, self.log_scales = {}, {}
+        for site, (loc, scale) in structure.posterior().items():
+            self.locs[site] = loc.clone().requires_grad_()
+            self.log_scales[site] = scale.log().requires_grad_()
+        params = [*self.dynamics.parameters(), *self.reward.parameters(),
+                  *self.locs.values(), *self.log_scales.values()]
+        self.optim = torch.optim.Adam(params, lr=lr)
+
+    def loss(self, batch: TransitionBatch) -> torch.Tensor:
+        p = self.num_particles
+        log_p_minus_q = 0.0
+        rows = {}
+        for factor in self.family.factors:
+            site = f"z_{factor.name}"
+            loc, scale = self.locs[site], self.log_scales[site].exp()
+            z = loc + scale * torch.randn(p, *loc.shape)
+            log_p_minus_q = log_p_minus_q + (
+                Normal(0.0, 1.0).log_prob(z) - Normal(loc, scale).log_prob(z)
+            ).sum((-2, -1))
+            rows[factor.name] = z[:, batch.contexts[factor.name]]  # [P, E, B, d]
+        z_dyn = torch.cat([rows[f.name] for f in self.family.factors_affecting("dynamics")], -1)
+        z_rew = torch.cat([rows[f.name] for f in self.family.factors_affecting("reward")], -1)
+        scale = batch.num_data / (batch.positions.numel() * batch.ensemble_size)
+        mean, logvar = self.dynamics((batch.obs, batch.act), z_dyn)
+        log_lik = Normal(mean, (0.5 * logvar).exp()).log_prob(batch.next_obs - batch.obs).sum(-1)
+        r_mean, r_logvar = self.reward((batch.obs, batch.act, batch.next_obs), z_rew)
+        log_lik = log_lik + Normal(r_mean.squeeze(-1), (0.5 * r_logvar.squeeze(-1)).exp()
+                                   ).log_prob(batch.reward)
+        elbo = scale * log_lik.sum((-2, -1)) + log_p_minus_q
+        penalty = batch.num_data * (self.dynamics.logvar_bound_penalty()
+                                    + self.reward.logvar_bound_penalty())
+        return -elbo.mean() + penalty
+
+    def step(self, batch: TransitionBatch) -> float:
+        self.optim.zero_grad(set_to_none=True)
+        loss = self.loss(batch)
+        loss.backward()
+        self.optim.step()
+        return loss.item()
+
+
+def bench_svi(
+    env: str = "crippled-leg-direction-ant",
+    hidden: tuple[int, ...] = (256, 256, 256),
+    ensemble: int = 5,
+    batch_size: int = 256,
+    num_data: int = 20_000,
+    repeats: int = 30,
+    warmup: int = 5,
+    seed: int = 0,
+) -> dict:
+    """Time ``repeats`` interleaved steps of both; medians in milliseconds."""
+    torch.manual_seed(seed)
+    pyro.clear_param_store()
+    family = get_family(env)
+    tasks = family.splits()["train"]
+    probe = family.make_env(tasks[0])
+    obs_dim, act_dim = probe.observation_space.shape[0], probe.action_space.shape[0]
+    probe.close()
+    buffer = ReplayBuffer(family, tasks)
+    per_task = num_data // len(tasks)
+    for t in tasks:
+        buffer.add(t, torch.randn(per_task, obs_dim), torch.rand(per_task, act_dim) * 2 - 1,
+                   torch.randn(per_task, obs_dim), torch.randn(per_task))
+    structure = Structured(family, tasks, obs_dim, act_dim,
+                           ModelConfig(ensemble_size=ensemble, dynamics_hidden=tuple(hidden)))
+    trainer = Trainer(structure, weight_decay=0.0)
+    hand = HandWrittenELBO(structure)
+    boot = buffer.bootstrap(ensemble)
+    batches = [buffer.batch(boot, torch.randint(0, len(buffer), (batch_size,)))
+               for _ in range(8)]
+    pyro_ms, torch_ms = [], []
+    for i in range(warmup + repeats):
+        batch = batches[i % len(batches)]
+        t0 = time.perf_counter()
+        trainer.svi.step(batch)
+        t1 = time.perf_counter()
+        hand.step(batch)
+        t2 = time.perf_counter()
+        if i >= warmup:
+            pyro_ms.append(1e3 * (t1 - t0))
+            torch_ms.append(1e3 * (t2 - t1))
+    pyro_med, torch_med = statistics.median(pyro_ms), statistics.median(torch_ms)
+    return {
+        "env": env, "hidden": list(hidden), "ensemble": ensemble, "batch_size": batch_size,
+        "num_particles": 2, "repeats": repeats, "threads": torch.get_num_threads(),
+        "torch_version": torch.__version__, "pyro_version": pyro.__version__,
+        "pyro_ms": round(pyro_med, 3), "torch_ms": round(torch_med, 3),
+        "ratio": round(pyro_med / torch_med, 3),
+    }

@@ -1,0 +1,113 @@
+"""The GHP-MDP structures on a synthetic family with known hidden parameters."""
+
+import pyro
+import pytest
+import torch
+
+from ghp_pyro.buffer import Context, ReplayBuffer
+from ghp_pyro.envs.families import Factor, TaskFamily
+from ghp_pyro.inference import Adapter, Trainer, member_nll
+from ghp_pyro.models import STRUCTURES
+from ghp_pyro.structure import ModelConfig
+
+# gain scales the action's effect on s[0] (dynamics); goal sets the reward's optimum (reward)
+SYNTHETIC = TaskFamily(
+    name="synthetic",
+    gym_id="none",
+    factors=(
+        Factor("gain", (-1.0, 0.0, 1.0), ("dynamics",)),
+        Factor("goal", (-0.6, 0.0, 0.6), ("reward",)),
+    ),
+    termination=None,
+    num_train=5,
+    num_weak=2,
+)
+CONFIG = ModelConfig(ensemble_size=3, dynamics_hidden=(32, 32), reward_hidden=(32,),
+                     latent_dim=2)
+
+
+def transitions(task, n, seed):
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.rand(n, 2, generator=g) * 2 - 1
+    act = torch.rand(n, 1, generator=g) * 2 - 1
+    noise = 0.02 * torch.randn(n, 2, generator=g)
+    next_obs = obs + torch.cat([task["gain"] * act, 0.3 * obs[:, :1]], -1) + noise
+    reward = -((next_obs[:, 0] - task["goal"]) ** 2) + 0.02 * torch.randn(n, generator=g)
+    return obs, act, next_obs, reward
+
+
+def buffer_of(tasks, n, seed):
+    buf = ReplayBuffer(SYNTHETIC, list(tasks))
+    for i, t in enumerate(tasks):
+        buf.add(t, *transitions(t, n, seed + i))
+    return buf
+
+
+@pytest.fixture(scope="module")
+def trained():
+    """Each structure trained once on the synthetic train split (a few seconds each)."""
+    train = SYNTHETIC.splits()["train"]
+    data = buffer_of(train, 150, seed=0)
+    out = {}
+    for name, cls in STRUCTURES.items():
+        pyro.clear_param_store()
+        pyro.set_rng_seed(0)
+        structure = cls(SYNTHETIC, train, 2, 1, CONFIG)
+        Trainer(structure, lr=3e-3).fit(data, steps=1500, batch_size=128,
+                                        generator=torch.Generator().manual_seed(0))
+        out[name] = (structure, {k: v.detach().clone() for k, v in
+                                 pyro.get_param_store().items()})
+    return out
+
+
+def use(trained, name):
+    """Bring one structure's parameters back into the (cleared) global store."""
+    structure, params = trained[name]
+    store = pyro.get_param_store()
+    store.clear()
+    for k, v in params.items():
+        store[k] = v.clone()
+    # The module holds the store's tensors again from its next use.
+    for _, module in structure.named_modules():
+        pass
+    return structure
+
+
+def test_structured_posterior_separates_factor_values(trained):
+    structure = use(trained, "structured")
+    for site, (loc, scale) in structure.posterior().items():
+        factor = SYNTHETIC.factor(site.removeprefix("z_"))
+        for i in range(len(factor.values)):
+            for j in range(i + 1, len(factor.values)):
+                gap = (loc[i] - loc[j]).norm()
+                spread = 2 * torch.maximum(scale[i].norm(), scale[j].norm())
+                assert gap > spread, (site, i, j, gap.item(), spread.item())
+
+
+def test_heldout_nll_orders_latent_models_below_generalist(trained):
+    train = SYNTHETIC.splits()["train"]
+    heldout = buffer_of(train, 100, seed=100)
+    nll = {name: member_nll(use(trained, name), heldout).mean().item() for name in trained}
+    assert nll["joint"] < nll["generalist"] - 0.1, nll
+    assert nll["structured"] < nll["generalist"] - 0.1, nll
+
+
+def test_adaptation_closes_most_of_the_gap_on_an_unseen_combination(trained):
+    structure = use(trained, "structured")
+    task = SYNTHETIC.splits()["weak"][0]
+    seen = buffer_of([task], 60, seed=200)
+    heldout = buffer_of([task], 200, seed=300)
+    combo = Context(
+        {"task": 0, **dict(zip(("gain", "goal"), SYNTHETIC.indices(task)))},
+        structure.context_sizes(),
+    )
+    trained_nll = member_nll(structure, heldout, combo).mean().item()
+    adapter = Adapter(structure, lr=2e-2)
+    test = Context.test(SYNTHETIC)
+    prior_nll = member_nll(structure, heldout, test, latents="prior").mean().item()
+    for _ in range(3):
+        adapter.step(seen, iterations=100)
+    adapted_nll = member_nll(structure, heldout, test).mean().item()
+    closed = (prior_nll - adapted_nll) / (prior_nll - trained_nll)
+    assert prior_nll > trained_nll
+    assert closed >= 0.7, (prior_nll, trained_nll, adapted_nll)

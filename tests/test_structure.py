@@ -1,0 +1,184 @@
+"""The structure interface: trace shapes, checkpoints, frozen adaptation, user files."""
+
+import textwrap
+
+import pyro
+import pytest
+import torch
+from pyro import poutine
+
+from ghp_pyro.buffer import Context, ReplayBuffer, task_context
+from ghp_pyro.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from ghp_pyro.envs.families import get_family
+from ghp_pyro.inference import Adapter, Trainer
+from ghp_pyro.models import STRUCTURES, load_structure
+from ghp_pyro.structure import ModelConfig, StructureError
+
+FAMILY = get_family("crippled-leg-direction-ant")
+TASKS = FAMILY.splits()["train"]
+CONFIG = ModelConfig(ensemble_size=3, dynamics_hidden=(16, 16), reward_hidden=(8,))
+
+
+def random_buffer(n=40, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    buf = ReplayBuffer(FAMILY, TASKS)
+    for t in TASKS:
+        buf.add(t, torch.randn(n, 27, generator=g), torch.rand(n, 8, generator=g),
+                torch.randn(n, 27, generator=g), torch.randn(n, generator=g))
+    return buf
+
+
+@pytest.mark.parametrize("name", ["joint", "structured"])
+def test_trace_shapes_with_vectorized_particles(name):
+    structure = STRUCTURES[name](FAMILY, TASKS, 27, 8, CONFIG)
+    buf = random_buffer()
+    boot = buf.bootstrap(3)
+    batch = buf.batch(boot, torch.arange(16))
+    particles = 2
+    with pyro.plate("particles", particles, dim=-3):
+        guide_tr = poutine.trace(structure.guide).get_trace(batch)
+        model_tr = poutine.trace(poutine.replay(structure.model, guide_tr)).get_trace(batch)
+    sizes = structure.context_sizes()
+    expected = (
+        {"z_task": (particles, 1, sizes["task"], 8)} if name == "joint"
+        else {"z_leg": (particles, 1, 4, 4), "z_direction": (particles, 1, sizes["direction"], 4)}
+    )
+    for site, shape in expected.items():
+        assert guide_tr.nodes[site]["value"].shape == shape
+        assert model_tr.nodes[site]["value"].shape == shape
+    model_tr.compute_log_prob()
+    assert model_tr.nodes["delta"]["log_prob"].shape == (particles, 3, 16)
+    assert model_tr.nodes["reward"]["log_prob"].shape == (particles, 3, 16)
+    # the members plate counts the data once: 1/E, times num_data/B for the subsample
+    assert model_tr.nodes["delta"]["scale"] == pytest.approx(len(buf) / 16 / 3)
+
+
+def test_latents_are_independent_per_particle_and_follow_the_guide():
+    structure = STRUCTURES["structured"](FAMILY, TASKS, 27, 8, CONFIG)
+    task = TASKS[2]
+    z = structure.latents(task_context(FAMILY, TASKS, task), 4000)
+    assert z["dynamics"].shape == (4000, 4) and z["reward"].shape == (4000, 4)
+    loc, scale = structure.posterior()["z_leg"]
+    leg = FAMILY.indices(task)[0]
+    assert torch.allclose(z["dynamics"].mean(0), loc[leg], atol=0.02)
+    assert torch.allclose(z["dynamics"].std(0), scale[leg], rtol=0.1)
+    test = structure.latents(Context.test(FAMILY), 4000)
+    assert torch.allclose(test["reward"].std(0), torch.ones(4), rtol=0.1)  # the prior
+
+
+def test_checkpoint_round_trip_reproduces_predictions(tmp_path):
+    structure = STRUCTURES["structured"](FAMILY, TASKS, 27, 8, CONFIG)
+    buf = random_buffer()
+    Trainer(structure).fit(buf, steps=5, batch_size=32)
+    save_checkpoint(tmp_path / "ckpt.pt", {"structure": structure.state_dict()})
+    batch = buf.batch(buf.bootstrap(3), torch.arange(10))
+    ctx = task_context(FAMILY, TASKS, TASKS[0])
+    expected = structure.dynamics((batch.obs, batch.act), torch.ones(3, 10, 4))
+    expected_post = structure.posterior()
+
+    pyro.clear_param_store()
+    loaded = STRUCTURES["structured"](FAMILY, TASKS, 27, 8, CONFIG)
+    loaded.load_state_dict(load_checkpoint(tmp_path / "ckpt.pt")["structure"])
+    got = loaded.dynamics((batch.obs, batch.act), torch.ones(3, 10, 4))
+    for a, b in zip(expected, got):
+        assert torch.equal(a, b)
+    for site, (loc, scale) in loaded.posterior().items():
+        assert torch.equal(loc, expected_post[site][0])
+        assert torch.equal(scale, expected_post[site][1])
+    assert loaded.latents(ctx, 3)["dynamics"].shape == (3, 4)
+    raw = torch.load(tmp_path / "ckpt.pt", weights_only=True)
+    assert "structure" in raw
+
+
+def test_corrupt_checkpoint_raises_clear_error(tmp_path):
+    bad = tmp_path / "ckpt.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="not a readable ghp-pyro checkpoint"):
+        load_checkpoint(bad)
+    torch.save({"weights": torch.ones(1)}, bad)
+    with pytest.raises(CheckpointError, match="not a ghp-pyro checkpoint"):
+        load_checkpoint(bad)
+
+
+def test_adaptation_leaves_nets_bit_identical_and_gradients_untouched():
+    structure = STRUCTURES["structured"](FAMILY, TASKS, 27, 8, CONFIG)
+    buf = random_buffer()
+    Trainer(structure).fit(buf, steps=3, batch_size=32)
+    for p in structure.parameters():
+        p.grad = None
+    nets = {k: v.clone() for k, v in structure.state_dict().items()
+            if k.startswith(("dynamics.", "reward."))}
+    trained_latents = {k: v.clone() for k, v in structure.state_dict().items()
+                       if k.startswith("guide.")}
+    adapter = Adapter(structure)
+    before = structure.posterior(test=True)
+    losses = adapter.step(buf.of_task(TASKS[0]), iterations=20)
+    assert len(losses) == 20
+    after = structure.posterior(test=True)
+    assert not torch.equal(before["z_leg"][0], after["z_leg"][0])  # the test latent moved
+    state = structure.state_dict()
+    for k, v in nets.items():
+        assert torch.equal(state[k], v), k
+    for k, v in trained_latents.items():
+        assert torch.equal(state[k], v), k
+    for net in (structure.dynamics, structure.reward):
+        assert all(p.grad is None for p in net.parameters())
+        assert all(p.requires_grad for p in net.parameters())  # unfrozen afterwards
+
+
+def test_reset_test_latents_returns_to_prior():
+    structure = STRUCTURES["joint"](FAMILY, TASKS, 27, 8, CONFIG)
+    adapter = Adapter(structure)
+    adapter.step(random_buffer(10).of_task(TASKS[1]), iterations=10)
+    structure.reset_test_latents()
+    loc, scale = structure.posterior(test=True)["z_task"]
+    assert torch.equal(loc, torch.zeros_like(loc))
+    assert torch.allclose(scale, torch.ones_like(scale))
+
+
+def test_user_structure_file_plugs_in(tmp_path):
+    path = tmp_path / "leg_only.py"
+    path.write_text(textwrap.dedent('''
+        import pyro
+        from ghp_pyro.structure import Structure
+
+        class LegOnly(Structure):
+            """A latent per leg for the dynamics; the reward is shared."""
+
+            def latent_dims(self):
+                return 3, 0
+
+            def model(self, batch):
+                with pyro.plate("legs", batch.num_contexts["leg"], dim=-1):
+                    z = pyro.sample("z_leg", self.standard_normal(3))
+                self.likelihood(batch, z_dynamics=batch.select(z, "leg"))
+
+        STRUCTURE = LegOnly
+    '''))
+    cls = load_structure(str(path))
+    structure = cls(FAMILY, TASKS, 27, 8, CONFIG)
+    losses = Trainer(structure).fit(random_buffer(), steps=3, batch_size=32)
+    assert len(losses) == 3
+    z = structure.latents(task_context(FAMILY, TASKS, TASKS[0]), 5)
+    assert z["dynamics"].shape == (5, 3) and z["reward"].shape == (5, 0)
+
+
+def test_bad_structure_files_say_what_is_wrong(tmp_path):
+    with pytest.raises(StructureError, match="valid: joint, structured, generalist"):
+        load_structure("hierarchical")
+    missing = tmp_path / "nothing.py"
+    missing.write_text("x = 1\n")
+    with pytest.raises(StructureError, match="defines no STRUCTURE"):
+        load_structure(str(missing))
+    broken = tmp_path / "broken.py"
+    broken.write_text("import nonexistent_module_xyz\n")
+    with pytest.raises(StructureError, match="ModuleNotFoundError"):
+        load_structure(str(broken))
+    incomplete = tmp_path / "incomplete.py"
+    incomplete.write_text(
+        "from ghp_pyro.structure import Structure\n"
+        "class Half(Structure):\n    def latent_dims(self):\n        return 0, 0\n"
+        "STRUCTURE = Half\n"
+    )
+    with pytest.raises(StructureError, match="lacks model"):
+        load_structure(str(incomplete))
