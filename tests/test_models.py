@@ -3,11 +3,11 @@
 import pyro
 import pytest
 import torch
+from ghp_pyro.models import STRUCTURES
 
 from ghp_pyro.buffer import Context, ReplayBuffer
 from ghp_pyro.envs.families import Factor, TaskFamily
 from ghp_pyro.inference import Adapter, Trainer, member_nll
-from ghp_pyro.models import STRUCTURES
 from ghp_pyro.structure import ModelConfig
 
 # gain scales the action's effect on s[0] (dynamics); goal sets the reward's optimum (reward)
@@ -53,24 +53,15 @@ def trained():
         pyro.clear_param_store()
         pyro.set_rng_seed(0)
         structure = cls(SYNTHETIC, train, 2, 1, CONFIG)
-        Trainer(structure, lr=3e-3).fit(data, steps=1500, batch_size=128,
+        Trainer(structure, lr=3e-3).fit(data, steps=1000, batch_size=128,
                                         generator=torch.Generator().manual_seed(0))
-        out[name] = (structure, {k: v.detach().clone() for k, v in
-                                 pyro.get_param_store().items()})
+        out[name] = structure
     return out
 
 
 def use(trained, name):
-    """Bring one structure's parameters back into the (cleared) global store."""
-    structure, params = trained[name]
-    store = pyro.get_param_store()
-    store.clear()
-    for k, v in params.items():
-        store[k] = v.clone()
-    # The module holds the store's tensors again from its next use.
-    for _, module in structure.named_modules():
-        pass
-    return structure
+    """A trained structure; the cleared store is refilled from its own modules on use."""
+    return trained[name]
 
 
 def test_structured_posterior_separates_factor_values(trained):
