@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import sys
+from contextlib import contextmanager
+from pathlib import Path
 
 import click
 
@@ -16,6 +18,23 @@ class UsageFailure(click.UsageError):
 
 def fail(message: str) -> None:
     raise UsageFailure(message)
+
+
+@contextmanager
+def user_errors():
+    """Bad input of any layer -> one line, exit code 2; a diverged loss -> exit code 1."""
+    from ghp_pyro.checkpoint import CheckpointError
+    from ghp_pyro.config import ConfigError
+    from ghp_pyro.inference import NonFiniteLossError
+    from ghp_pyro.loop import RunError
+    from ghp_pyro.structure import StructureError
+
+    try:
+        yield
+    except (TaskError, ConfigError, CheckpointError, RunError, StructureError) as e:
+        fail(str(e).splitlines()[0] if str(e) else type(e).__name__)
+    except NonFiniteLossError as e:
+        raise click.ClickException(f"{e}; the last good checkpoint is kept") from e
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -56,6 +75,197 @@ def tasks(env_name: str | None, split_seed: int, as_json: bool) -> None:
         for split, ts in d["splits"].items():
             click.echo(f"  {split} ({len(ts)}): {'; '.join(ts)}")
         click.echo()
+
+
+
+def _progress(quiet: bool):
+    from tqdm.auto import tqdm
+
+    from ghp_pyro.loop import Progress
+
+    if quiet:
+        return Progress()
+    state = {}
+
+    def start(total: int, done: int, desc: str) -> None:
+        state["bar"] = tqdm(total=total, initial=done, desc=desc, unit="episode",
+                            dynamic_ncols=True, file=sys.stderr)
+
+    def advance(line: dict) -> None:
+        bar = state["bar"]
+        bar.set_postfix_str(f"{line['phase']} return {line['return']:.2f}")
+        bar.update(1)
+
+    def close() -> None:
+        if "bar" in state:
+            state.pop("bar").close()
+
+    return Progress(start, advance, close)
+
+
+def _latest_run(run_dir: str | None) -> Path:
+    if run_dir:
+        return Path(run_dir)
+    latest = Path("runs") / "latest"
+    if not latest.exists():
+        fail("no run given and no runs/latest; pass --run-dir or run `ghp-pyro fit` first")
+    return latest.resolve()
+
+
+STRUCTURE_HELP = ("joint, structured, generalist, specialist, or PATH.py defining "
+                  "STRUCTURE = YourStructure (a ghp_pyro.structure.Structure subclass).")
+
+
+@main.command()
+@click.option("--env", "env_name", default=None, help=ENV_HELP + " Default: cartpole-swingup.")
+@click.option("--structure", default=None, help=STRUCTURE_HELP + " Default: structured.")
+@click.option("--preset", "preset_name", default="cpu", show_default=True,
+              type=click.Choice(["smoke", "cpu", "paper"]),
+              help="smoke: seconds (tests); cpu: laptop scale; paper: the paper's sizes (GPU).")
+@click.option("--seed", type=int, default=None, help="Run seed (default 0).")
+@click.option("--run-dir", default=None,
+              help="Run directory (default: runs/<env>_<structure>_seed<seed>).")
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default=None,
+              help="Where nets train and plan (default cpu).")
+@click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
+              help="YAML file overriding any value of the preset (see `ghp-pyro config`).")
+@click.option("--resume", is_flag=True,
+              help="Continue the run in --run-dir from its last completed episode.")
+@click.option("--tensorboard", is_flag=True, help="Also write TensorBoard scalars.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, resume,
+        tensorboard, quiet):
+    """Train a GHP-MDP on the training tasks of a family (the paper's Algorithm 1).
+
+    Random-policy data on every training task first, then rounds of: train nets and guide on
+    all data so far, one MPC episode per training task. The run directory gets config.yaml,
+    metrics.jsonl, a checkpoint after every episode and summary.json.
+    """
+    import torch
+
+    from ghp_pyro import loop
+    from ghp_pyro.config import Config, resolve
+
+    with user_errors():
+        if device == "cuda" and not torch.cuda.is_available():
+            fail("--device cuda: CUDA is not available here; valid: cpu")
+        if structure and structure.endswith(".py"):
+            from ghp_pyro.models import load_structure
+
+            load_structure(structure)  # a broken file fails now, before anything is written
+        elif structure and structure not in loop.STRUCTURE_CHOICES:
+            fail(f"unknown structure {structure!r}; valid: "
+                 f"{', '.join(loop.STRUCTURE_CHOICES)} or a .py file")
+        if resume:
+            if not run_dir:
+                fail("--resume needs --run-dir (or use the default run directory)")
+            cfg = Config.load(Path(run_dir) / "config.yaml")
+            if env_name and get_family(env_name).name != cfg.env:
+                fail(f"{run_dir} holds a run of {cfg.env}, not {env_name}")
+        else:
+            cfg = resolve(env_name or "cartpole-swingup", preset_name, config_file,
+                          structure=structure, seed=seed, device=device)
+            run_dir = run_dir or str(loop.default_run_dir(cfg))
+            if (Path(run_dir) / "checkpoint.pt").exists():
+                fail(f"{run_dir} already holds a run; pass --resume to continue it, "
+                     "or --run-dir for a new one")
+        click.echo(f"fit {cfg.structure} on {cfg.env} ({cfg.preset} preset, seed {cfg.seed}) "
+                   f"-> {run_dir}", err=True)
+        try:
+            summary = loop.fit(cfg, run_dir, resume=resume, progress=_progress(quiet),
+                               tensorboard=tensorboard)
+        except KeyboardInterrupt:
+            click.echo(f"interrupted; the last completed episode is saved. Continue with: "
+                       f"ghp-pyro fit --resume --run-dir {run_dir}", err=True)
+            sys.exit(130)
+    train = summary["train"]
+    click.echo(f"done in {summary['wall_s']:.0f} s, {summary['total_steps']} steps; "
+               f"last round: return {train['return']}, oracle fraction "
+               f"{train['oracle_fraction']}")
+
+
+@main.command()
+@click.option("--run-dir", default=None, help="A fit's run directory (default: runs/latest).")
+@click.option("--task", "split", default="holdout", show_default=True,
+              help="A split (holdout, weak, train) or one task as factor=value,...")
+@click.option("--episodes", type=int, default=None,
+              help="Episodes per task (default: the config's adapt.episodes).")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def adapt(run_dir, split, episodes, quiet):
+    """Test-time inference on unseen tasks, with the nets frozen (the paper's protocol).
+
+    Fresh test-task latents start at the prior; every 10 steps, 100 SVI iterations at 5x the
+    training learning rate on the task's data so far; done penalty -100. Writes
+    adapt/<split>/metrics.jsonl and summary.json in the run directory.
+    """
+    from ghp_pyro import loop
+
+    with user_errors():
+        run = loop.Run.load(_latest_run(run_dir))
+        run.family.resolve_tasks(split, run.cfg.split_seed)
+        summary = loop.adapt(run, split, episodes, _progress(quiet))
+    click.echo(f"{split}: return {summary['return']}, first episode "
+               f"{summary['first_episode_return']}, oracle fraction {summary['oracle_fraction']}")
+
+
+@main.command()
+@click.option("--run-dir", default=None, help="A fit's run directory (default: runs/latest).")
+@click.option("--episodes", type=int, default=None,
+              help="Episodes per task (default: the config's adapt.eval_episodes, 5).")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def evaluate(run_dir, episodes, quiet):
+    """Weak and strong generalization: adaptation on the weak and holdout splits.
+
+    Prints a table and writes evaluation.json in the run directory.
+    """
+    from ghp_pyro import loop
+
+    with user_errors():
+        run = loop.Run.load(_latest_run(run_dir))
+        result = loop.evaluate(run, episodes, _progress(quiet))
+    click.echo(f"{'split':<9}{'return':>10}{'first ep.':>11}{'oracle frac.':>14}")
+    for split, s in result["splits"].items():
+        frac = "-" if s["oracle_fraction"] is None else f"{s['oracle_fraction']:.3f}"
+        click.echo(f"{split:<9}{s['return']:>10.2f}{s['first_episode_return']:>11.2f}"
+                   f"{frac:>14}")
+
+
+@main.command(name="config")
+@click.option("--env", "env_name", default="cartpole-swingup", show_default=True, help=ENV_HELP)
+@click.option("--preset", "preset_name", default="cpu", show_default=True,
+              type=click.Choice(["smoke", "cpu", "paper"]))
+@click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
+              help="A YAML file of overrides to apply.")
+def config_cmd(env_name, preset_name, config_file):
+    """Print the resolved configuration as YAML (a starting point for --config)."""
+    from ghp_pyro.config import resolve
+
+    with user_errors():
+        click.echo(resolve(env_name, preset_name, config_file).to_yaml(), nl=False)
+
+
+@main.command()
+@click.argument("run_dirs", nargs=-1, required=True, type=click.Path(file_okay=False))
+@click.option("--out", default=None, help="Where to write the PNGs (default: the first run).")
+def plot(run_dirs, out):
+    """Learning curves, adaptation curves and latent posteriors of runs, as PNG files.
+
+    Curves are means with 95% bootstrap intervals over seeds and tasks, one line per structure.
+    """
+    from ghp_pyro.plots import plot_runs
+
+    with user_errors():
+        written = plot_runs([Path(d) for d in run_dirs], Path(out) if out else None)
+    for path in written:
+        click.echo(str(path))
+
+
+try:
+    from ghp_pyro.cli.bench import bench
+
+    main.add_command(bench)
+except ImportError:  # pragma: no cover - the bench module is optional at import time
+    pass
 
 
 if __name__ == "__main__":

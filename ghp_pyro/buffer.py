@@ -191,6 +191,11 @@ class ReplayBuffer:
             num_data=boot.shape[1], positions=positions,
         )
 
+    def copy(self) -> ReplayBuffer:
+        """A buffer with the same transitions, to extend without touching this one."""
+        return ReplayBuffer(self.family, self.tasks, self.obs, self.act, self.next_obs,
+                            self.reward, self.task_index)
+
     def to(self, device: torch.device | str) -> ReplayBuffer:
         """The buffer's tensors on ``device``."""
         return ReplayBuffer(self.family, self.tasks, self.obs.to(device), self.act.to(device),

@@ -68,6 +68,7 @@ class Structure(PyroModule):
     :param obs_dim: observation size.
     :param act_dim: action size.
     :param config: net and latent sizes.
+    :param name: the Pyro name of the module (default: the class name, lower case).
     """
 
     #: plates of the model: ``members`` at dim -2 and ``transitions`` (or a context) at -1
@@ -80,9 +81,12 @@ class Structure(PyroModule):
         obs_dim: int,
         act_dim: int,
         config: ModelConfig | None = None,
+        name: str | None = None,
     ) -> None:
         check_structure_class(type(self), type(self).__module__)
-        super().__init__(name=type(self).__name__.lower())
+        # The Pyro name prefixes every parameter in the global store; models that live side by
+        # side (the Specialist's per-task models) need distinct ones.
+        super().__init__(name=name or type(self).__name__.lower())
         self.family = family
         self.tasks = list(tasks)
         self.obs_dim, self.act_dim = obs_dim, act_dim

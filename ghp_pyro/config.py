@@ -1,0 +1,228 @@
+"""One typed configuration for a run: presets ``smoke``, ``cpu`` and ``paper``, YAML overrides.
+
+Every run directory keeps its fully resolved ``config.yaml``, from which the run can be rerun.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from ghp_pyro.envs.families import get_family
+from ghp_pyro.planner import CEMConfig
+from ghp_pyro.structure import ModelConfig
+
+PRESETS = ("smoke", "cpu", "paper")
+
+
+class ConfigError(ValueError):
+    """A bad configuration value or file; one line naming the problem."""
+
+
+@dataclass
+class TrainConfig:
+    """SVI training of nets and guide, once per round on all data so far.
+
+    :param steps: SVI steps per round.
+    :param batch_size: transitions per member per step.
+    :param lr: Adam learning rate.
+    :param weight_decay: L2 decay on net weights.
+    :param num_particles: latent samples per step (the paper's M = 2).
+    """
+
+    steps: int = 1500
+    batch_size: int = 256
+    lr: float = 1e-3
+    weight_decay: float = 1e-5
+    num_particles: int = 2
+
+
+@dataclass
+class LoopConfig:
+    """Algorithm 1's outer loop.
+
+    :param random_episodes: random-policy episodes per training task before any training.
+    :param rounds: rounds of (train, one planned episode per training task).
+    :param episode_steps: steps per episode (fewer if the env terminates).
+    """
+
+    random_episodes: int = 1
+    rounds: int = 8
+    episode_steps: int = 100
+
+
+@dataclass
+class AdaptConfig:
+    """Test-time inference (the paper's protocol by default).
+
+    :param every: environment steps between adaptation rounds.
+    :param iterations: SVI iterations per round.
+    :param lr_multiplier: adaptation learning rate over the training one (paper: 5).
+    :param episodes: episodes per task for ``adapt``.
+    :param eval_episodes: episodes per task for ``evaluate``.
+    :param done_penalty: the planner's done penalty at test time (paper: -100).
+    """
+
+    every: int = 10
+    iterations: int = 100
+    lr_multiplier: float = 5.0
+    episodes: int = 1
+    eval_episodes: int = 5
+    done_penalty: float = -100.0
+
+
+@dataclass
+class Config:
+    """Everything a fit, adaptation and evaluation need."""
+
+    env: str = "cartpole-swingup"
+    structure: str = "structured"
+    preset: str = "cpu"
+    seed: int = 0
+    split_seed: int = 0
+    device: str = "cpu"
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    planner: CEMConfig = field(default_factory=CEMConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    adapt: AdaptConfig = field(default_factory=AdaptConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(_plain(self.to_dict()), sort_keys=False)
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(self.to_yaml())
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Config:
+        return _build(cls, data, "config")
+
+    @classmethod
+    def load(cls, path: str | Path) -> Config:
+        return cls.from_dict(read_yaml(path))
+
+
+def read_yaml(path: str | Path) -> dict[str, Any]:
+    """A YAML mapping from ``path``, or a :class:`ConfigError` in one line."""
+    try:
+        data = yaml.safe_load(Path(path).read_text()) or {}
+    except (OSError, yaml.YAMLError) as e:
+        raise ConfigError(f"cannot read config {path}: {e}".splitlines()[0]) from e
+    if not isinstance(data, dict):
+        raise ConfigError(f"config {path} must be a mapping")
+    return data
+
+
+def _plain(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    return x
+
+
+def _build(cls: type, data: dict[str, Any], where: str) -> Any:
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ConfigError(
+            f"unknown key(s) {', '.join(unknown)} in {where}; valid: {', '.join(fields)}"
+        )
+    kwargs = {}
+    for name, value in data.items():
+        ftype = fields[name].type
+        sub = _DATACLASSES.get(ftype if isinstance(ftype, str) else getattr(ftype, "__name__", ""))
+        if sub is not None:
+            if not isinstance(value, dict):
+                raise ConfigError(f"{where}.{name} must be a mapping")
+            kwargs[name] = _build(sub, value, f"{where}.{name}")
+        elif isinstance(value, list):
+            kwargs[name] = tuple(value)
+        else:
+            kwargs[name] = value
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{where}: {e}") from e
+
+
+_DATACLASSES = {c.__name__: c for c in (ModelConfig, TrainConfig, CEMConfig, LoopConfig,
+                                        AdaptConfig)}
+
+
+def merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+    """Deep-merge ``override`` into ``base``."""
+    out = dict(base)
+    for k, v in override.items():
+        out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def preset(env: str = "cartpole-swingup", name: str = "cpu", **top: Any) -> Config:
+    """The preset ``name`` for family ``env``.
+
+    - ``smoke``: seconds on any family (tests).
+    - ``cpu``: the default. Cartpole: about 15 minutes on 2 cores (REFERENCE.md's sizing).
+      Ant families: a reduced budget of about 30 minutes, a smoke test of the method rather
+      than a reproduction.
+    - ``paper``: the paper's sizes (GPU scale).
+    """
+    family = get_family(env)
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; valid: {', '.join(PRESETS)}")
+    ant = family.name != "cartpole-swingup"
+    if name == "smoke":
+        cfg = Config(
+            model=ModelConfig(ensemble_size=2, dynamics_hidden=(16, 16), reward_hidden=(8,)),
+            train=TrainConfig(steps=20, batch_size=64),
+            planner=CEMConfig(horizon=5, population=16, iterations=2, particles=2),
+            loop=LoopConfig(random_episodes=1, rounds=1, episode_steps=12),
+            adapt=AdaptConfig(every=5, iterations=5, episodes=1, eval_episodes=1),
+        )
+    elif name == "cpu" and not ant:
+        cfg = Config()
+    elif name == "cpu":
+        cfg = Config(
+            model=ModelConfig(dynamics_hidden=(128, 128)),
+            train=TrainConfig(steps=1000),
+            planner=CEMConfig(horizon=10, population=100, iterations=3, particles=10),
+            loop=LoopConfig(random_episodes=1, rounds=3, episode_steps=100),
+            adapt=AdaptConfig(eval_episodes=2),
+        )
+    else:
+        cfg = Config(
+            model=ModelConfig(ensemble_size=5, dynamics_hidden=(256, 256, 256),
+                              reward_hidden=(32,), latent_dim=4),
+            train=TrainConfig(steps=2000),
+            planner=CEMConfig.paper(),
+            loop=LoopConfig(random_episodes=1, rounds=30 if ant else 15,
+                            episode_steps=1000 if ant else 200),
+        )
+    cfg.env, cfg.preset = family.name, name
+    for k, v in top.items():
+        setattr(cfg, k, v)
+    return cfg
+
+
+def resolve(
+    env: str = "cartpole-swingup",
+    preset_name: str = "cpu",
+    config_file: str | Path | None = None,
+    **top: Any,
+) -> Config:
+    """Preset, then the YAML file's values, then the given top-level options."""
+    cfg = preset(env, preset_name)
+    if config_file is not None:
+        cfg = Config.from_dict(merge(cfg.to_dict(), read_yaml(config_file)))
+    for k, v in top.items():
+        if v is not None:
+            setattr(cfg, k, v)
+    get_family(cfg.env)
+    return cfg

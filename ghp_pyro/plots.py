@@ -1,0 +1,201 @@
+"""Plots of runs: learning curves, adaptation curves and latent posteriors (PNG).
+
+Curves follow the paper's figures: return against total environment steps on a log axis,
+the mean over seeds and tasks with a 95% bootstrap interval, one line per structure.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from ghp_pyro.loop import RunDir, RunError  # noqa: E402
+
+
+def bootstrap_interval(values, n_boot: int = 1000, level: float = 0.95, seed: int = 0):
+    """Mean and the ``level`` bootstrap interval of the mean."""
+    x = np.asarray(values, dtype=float)
+    if len(x) == 0:
+        return np.nan, np.nan, np.nan
+    rng = np.random.default_rng(seed)
+    means = rng.choice(x, size=(n_boot, len(x)), replace=True).mean(1)
+    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return float(x.mean()), float(lo), float(hi)
+
+
+def _structure_of(rd: RunDir) -> str:
+    import yaml
+
+    name = yaml.safe_load(rd.config.read_text())["structure"]
+    return Path(name).stem if str(name).endswith(".py") else name
+
+
+def learning_curves(runs: list[RunDir]) -> dict[str, list[tuple[float, float, float, float]]]:
+    """Per structure: ``(total_steps, mean, lo, hi)`` per round, over seeds and tasks."""
+    grouped: dict[str, list[list[dict]]] = defaultdict(list)
+    for rd in runs:
+        grouped[_structure_of(rd)].append(rd.read_metrics())
+    curves = {}
+    for structure, per_run in grouped.items():
+        rounds: dict[int, list] = defaultdict(list)
+        steps: dict[int, list] = defaultdict(list)
+        for metrics in per_run:
+            tasks = len({m["task"] for m in metrics}) or 1
+            for i in range(0, len(metrics), tasks):
+                chunk = metrics[i: i + tasks]
+                rounds[i // tasks] += [m["return"] for m in chunk]
+                steps[i // tasks].append(chunk[-1]["total_steps"])
+        curves[structure] = [(float(np.mean(steps[r])), *bootstrap_interval(rounds[r]))
+                             for r in sorted(rounds)]
+    return curves
+
+
+def plot_runs(run_dirs: list[Path], out: Path | None = None) -> list[Path]:
+    """Write ``learning_curves.png``, ``adaptation.png`` and ``posteriors.png``."""
+    runs = [RunDir(d) for d in run_dirs]
+    for rd in runs:
+        if not rd.config.exists():
+            raise RunError(f"{rd.path} is not a run directory (no config.yaml)")
+    out = out or runs[0].path
+    out.mkdir(parents=True, exist_ok=True)
+    written = [_plot_learning(runs, out / "learning_curves.png")]
+    adapt_png = _plot_adaptation(runs, out / "adaptation.png")
+    if adapt_png:
+        written.append(adapt_png)
+    post_png = _plot_posteriors(runs, out / "posteriors.png")
+    if post_png:
+        written.append(post_png)
+    return written
+
+
+def _plot_learning(runs: list[RunDir], path: Path) -> Path:
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for structure, points in sorted(learning_curves(runs).items()):
+        x, m, lo, hi = map(np.array, zip(*points))
+        ax.plot(x, m, marker="o", ms=3, label=structure)
+        ax.fill_between(x, lo, hi, alpha=0.25)
+    ax.set_xscale("log")
+    ax.set_xlabel("total environment steps")
+    ax.set_ylabel("episode return (training tasks)")
+    ax.set_title("Learning curves (mean, 95% bootstrap CI)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def _adapt_metrics(rd: RunDir) -> dict[str, list[dict]]:
+    out = {}
+    root = rd.path / "adapt"
+    if root.is_dir():
+        for sub in sorted(root.iterdir()):
+            metrics = rd.read_metrics(sub / "metrics.jsonl")
+            if metrics:
+                out[sub.name] = metrics
+    return out
+
+
+def _plot_adaptation(runs: list[RunDir], path: Path) -> Path | None:
+    by_split: dict[str, dict[str, dict[int, list]]] = defaultdict(
+        lambda: defaultdict(lambda: defaultdict(list)))
+    for rd in runs:
+        structure = _structure_of(rd)
+        for split, metrics in _adapt_metrics(rd).items():
+            for m in metrics:
+                by_split[split][structure][m["episode"]].append(m["return"])
+    if not by_split:
+        return None
+    fig, axes = plt.subplots(1, len(by_split), figsize=(5 * len(by_split), 3.6), squeeze=False)
+    for ax, (split, per_structure) in zip(axes[0], sorted(by_split.items())):
+        for structure, episodes in sorted(per_structure.items()):
+            xs = sorted(episodes)
+            stats = np.array([bootstrap_interval(episodes[e]) for e in xs])
+            x = np.array(xs) + 1
+            ax.plot(x, stats[:, 0], marker="o", label=structure)
+            ax.fill_between(x, stats[:, 1], stats[:, 2], alpha=0.25)
+        ax.set_title(f"adaptation: {split}")
+        ax.set_xlabel("test episode")
+        ax.set_ylabel("return")
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def _plot_posteriors(runs: list[RunDir], path: Path) -> Path | None:
+    """The first run's trained per-value latents, and its test latents over adaptation."""
+    from ghp_pyro.loop import Run
+
+    rd = runs[0]
+    if not rd.checkpoint.exists():
+        return None
+    run = Run.load(rd.path)
+    structure = run.learner.structures[0]
+    if not structure.has_latents:
+        return None
+    posterior = structure.posterior()
+    traces = [m for metrics in _adapt_metrics(rd).values() for m in metrics
+              if m.get("posterior_trace")]
+    cols = len(posterior) + (1 if traces else 0)
+    fig, axes = plt.subplots(1, cols, figsize=(4.2 * cols, 4), squeeze=False)
+    for ax, (site, (loc, scale)) in zip(axes[0], posterior.items()):
+        factor = site.removeprefix("z_")
+        labels = (
+            [str(t) for t in structure.tasks] if factor == "task"
+            else [str(v) for v in run.family.factor(factor).all_values]
+        )
+        seen = _seen_contexts(run, factor)
+        for i in seen:
+            ax.errorbar(loc[i, 0], loc[i, 1], xerr=scale[i, 0], yerr=scale[i, 1], fmt="o",
+                        capsize=2)
+            ax.annotate(labels[i] if factor != "task" else str(i), (loc[i, 0], loc[i, 1]),
+                        fontsize=7, xytext=(3, 3), textcoords="offset points")
+        ax.set_title(f"{site}: mean +- std, dims 0-1", fontsize=9)
+        ax.set_xlabel("z[0]")
+        ax.set_ylabel("z[1]")
+    if traces:
+        ax = axes[0][-1]
+        trace = traces[0]
+        for site in trace["posterior_trace"][0]:
+            values = np.array([step[site] for step in trace["posterior_trace"]])
+            for d in range(values.shape[1]):
+                ax.plot(np.arange(1, len(values) + 1), values[:, d], label=f"{site}[{d}]")
+        ax.set_title(f"test latent over adaptation\n{trace['task']}", fontsize=9)
+        ax.set_xlabel("adaptation round")
+        ax.set_ylabel("posterior mean")
+        ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def _seen_contexts(run, factor: str) -> list[int]:
+    tasks = run.learner.structures[0].tasks
+    if factor == "task":
+        return list(range(len(tasks)))
+    f = run.family.factor(factor)
+    return sorted({f.index(t[factor]) for t in tasks})
+
+
+def summary_table(run_dirs: list[Path]) -> str:
+    """A plain-text table of the runs' summaries."""
+    rows = []
+    for d in run_dirs:
+        s = json.loads((Path(d) / "summary.json").read_text())
+        rows.append((s["structure"], s["seed"], s["train"]["return"],
+                     s.get("weak", {}).get("return"), s.get("holdout", {}).get("return")))
+    lines = [f"{'structure':<12}{'seed':>5}{'train':>10}{'weak':>10}{'holdout':>10}"]
+    for r in rows:
+        lines.append(f"{r[0]:<12}{r[1]:>5}" + "".join(
+            f"{'-' if v is None else f'{v:.2f}':>10}" for v in r[2:]))
+    return "\n".join(lines)
