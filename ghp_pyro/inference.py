@@ -91,7 +91,14 @@ class Trainer:
         boot = buffer.bootstrap(self.structure.config.ensemble_size, generator)
         losses = []
         for step, positions in enumerate(_minibatches(len(buffer), batch_size, steps, generator)):
-            loss = self.svi.step(buffer.batch(boot, positions).to(device)) / len(buffer)
+            try:
+                loss = self.svi.step(buffer.batch(boot, positions).to(device)) / len(buffer)
+            except ValueError as e:
+                # The distributions' argument checks are the first to see NaN predictions.
+                if "Expected parameter" not in str(e):
+                    raise
+                raise NonFiniteLossError(f"training diverged (non-finite predictions) at SVI "
+                                         f"step {step}") from e
             if not math.isfinite(loss):
                 raise NonFiniteLossError(f"training loss is {loss} at SVI step {step}")
             losses.append(loss)

@@ -1,0 +1,193 @@
+"""Algorithm 1 end to end through the command line, at the smoke preset."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from click.testing import CliRunner
+
+from ghp_pyro.cli.main import main
+from ghp_pyro.config import resolve
+from ghp_pyro.envs.families import get_family
+from ghp_pyro.loop import schedule
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def readme_structure() -> str:
+    """The README's walk-through structure, verbatim: the docs must run."""
+    text = README.read_text()
+    start = text.index("# three_factor.py")
+    return text[start: text.index("```", start)]
+
+
+def invoke(*args):
+    result = CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+    return result
+
+
+def strip_timing(lines):
+    return [{k: v for k, v in m.items() if k != "wall_s"} for m in lines]
+
+
+def read_jsonl(path):
+    return [json.loads(x) for x in Path(path).read_text().splitlines()]
+
+
+@pytest.mark.parametrize("env", ["cartpole-swingup", "crippled-leg-direction-ant"])
+@pytest.mark.parametrize("structure", ["joint", "structured", "generalist", "specialist",
+                                       "file"])
+def test_smoke_fit_adapt_evaluate_plot(tmp_path, env, structure):
+    if structure == "file":
+        if env != "cartpole-swingup":
+            pytest.skip("the three-factor example structure is written for the cartpole family")
+        path = tmp_path / "three_factor.py"
+        path.write_text(readme_structure())
+        structure = str(path)
+    run = tmp_path / "run"
+    r = invoke("fit", "--env", env, "--structure", structure, "--preset", "smoke",
+               "--run-dir", run, "--quiet")
+    assert r.exit_code == 0, r.output
+    cfg = resolve(env, "smoke")
+    tasks = get_family(env).split("train")
+    metrics = read_jsonl(run / "metrics.jsonl")
+    assert len(metrics) == len(schedule(cfg, tasks))
+    assert {m["phase"] for m in metrics} == {"random", "train"}
+    assert metrics[-1]["total_steps"] == sum(m["steps"] for m in metrics)
+    train_lines = [m for m in metrics if m["phase"] == "train"]
+    assert all(len(m["member_nll"]) == cfg.model.ensemble_size for m in train_lines)
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["env"] == env and summary["total_steps"] == metrics[-1]["total_steps"]
+    assert torch.load(run / "checkpoint.pt", weights_only=True)["episode"] == len(metrics)
+
+    r = invoke("adapt", "--run-dir", run, "--task", "holdout", "--quiet")
+    assert r.exit_code == 0, r.output
+    adapt_lines = read_jsonl(run / "adapt" / "holdout" / "metrics.jsonl")
+    assert len(adapt_lines) == len(get_family(env).split("holdout"))
+    assert all(m["phase"] == "adapt" and m["adapt_rounds"] >= 1 for m in adapt_lines)
+
+    r = invoke("evaluate", "--run-dir", run, "--episodes", 1, "--quiet")
+    assert r.exit_code == 0, r.output
+    evaluation = json.loads((run / "evaluation.json").read_text())
+    assert set(evaluation["splits"]) == {"weak", "holdout"}
+    assert "holdout" in r.output and "weak" in r.output
+
+    r = invoke("plot", run)
+    assert r.exit_code == 0, r.output
+    assert (run / "learning_curves.png").stat().st_size > 1000
+    assert (run / "adaptation.png").exists()
+    if env == "cartpole-swingup":
+        assert all("oracle_fraction" in m for m in metrics)
+
+
+def test_same_seed_same_metrics(tmp_path):
+    for name in ("a", "b"):
+        r = invoke("fit", "--preset", "smoke", "--structure", "joint", "--run-dir",
+                   tmp_path / name, "--quiet")
+        assert r.exit_code == 0, r.output
+    a = strip_timing(read_jsonl(tmp_path / "a" / "metrics.jsonl"))
+    b = strip_timing(read_jsonl(tmp_path / "b" / "metrics.jsonl"))
+    assert a == b
+
+
+def test_sigkill_then_resume_continues_exactly(tmp_path):
+    config = tmp_path / "slow.yaml"
+    config.write_text("loop:\n  rounds: 2\n  episode_steps: 20\n")
+    common = ["fit", "--preset", "smoke", "--structure", "structured", "--config", str(config),
+              "--quiet"]
+    reference = tmp_path / "reference"
+    assert invoke(*common, "--run-dir", reference).exit_code == 0
+    expected = read_jsonl(reference / "metrics.jsonl")
+
+    killed = tmp_path / "killed"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ghp_pyro.cli.main", *common, "--run-dir", str(killed)],
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    target = len(expected) // 2 + 3  # inside the planned episodes
+    deadline = time.time() + 240
+    metrics = killed / "metrics.jsonl"
+    while time.time() < deadline:
+        if metrics.exists() and len(metrics.read_text().splitlines()) >= target:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = torch.load(killed / "checkpoint.pt", weights_only=True)
+    assert 0 < done["episode"] < len(expected)
+
+    r = invoke("fit", "--resume", "--run-dir", killed, "--quiet")
+    assert r.exit_code == 0, r.output
+    assert strip_timing(read_jsonl(metrics)) == strip_timing(expected)
+    a = torch.load(reference / "checkpoint.pt", weights_only=True)["buffer"]
+    b = torch.load(killed / "checkpoint.pt", weights_only=True)["buffer"]
+    for key in ("obs", "act", "next_obs", "reward", "task_index"):
+        assert torch.equal(a[key], b[key]), key
+
+
+def test_bad_inputs_are_one_line_exit_2_and_overwrite_nothing(tmp_path):
+    run = tmp_path / "run"
+    assert invoke("fit", "--preset", "smoke", "--run-dir", run, "--quiet").exit_code == 0
+    before = (run / "metrics.jsonl").read_text()
+    for args, message in [
+        (("fit", "--preset", "smoke", "--run-dir", run), "already holds a run"),
+        (("fit", "--structure", "hierarchical"), "valid: joint, structured"),
+        (("fit", "--env", "hopper"), "unknown env 'hopper'"),
+        (("fit", "--resume", "--run-dir", run, "--env", "direction-ant"), "holds a run of"),
+        (("adapt", "--run-dir", run, "--task", "pole_length=3.0,action_scale=1.0,goal_x=0.0"),
+         "valid: 0.5, 0.7, 0.9"),
+        (("adapt", "--run-dir", tmp_path / "nowhere"), "not a run directory"),
+    ]:
+        r = CliRunner().invoke(main, [str(a) for a in args])
+        assert r.exit_code == 2, (args, r.output)
+        assert message in r.output, (args, r.output)
+        assert "Traceback" not in r.output
+    assert (run / "metrics.jsonl").read_text() == before
+
+    broken = tmp_path / "broken.py"
+    broken.write_text("import pyro\nSTRUCTURE = 3\n")
+    r = CliRunner().invoke(main, ["fit", "--structure", str(broken), "--run-dir",
+                                  str(tmp_path / "b")])
+    assert r.exit_code == 2 and "must be a subclass" in r.output
+    assert not (tmp_path / "b").exists()
+
+
+def test_corrupted_checkpoint_exits_2(tmp_path):
+    run = tmp_path / "run"
+    assert invoke("fit", "--preset", "smoke", "--run-dir", run, "--quiet").exit_code == 0
+    data = (run / "checkpoint.pt").read_bytes()
+    (run / "checkpoint.pt").write_bytes(data[: len(data) // 2])
+    for args in (("adapt", "--run-dir", run), ("fit", "--resume", "--run-dir", run)):
+        r = CliRunner().invoke(main, [str(a) for a in args])
+        assert r.exit_code == 2, r.output
+        assert "not a readable ghp-pyro checkpoint" in r.output
+
+
+def test_nan_loss_stops_naming_the_step_and_keeps_the_checkpoint(tmp_path):
+    config = tmp_path / "nan.yaml"
+    config.write_text("train:\n  lr: 1.0e+30\n")
+    run = tmp_path / "run"
+    r = CliRunner().invoke(main, ["fit", "--preset", "smoke", "--config", str(config),
+                                  "--run-dir", str(run), "--quiet"])
+    assert r.exit_code == 1, r.output
+    assert "at SVI step" in r.output
+    state = torch.load(run / "checkpoint.pt", weights_only=True)
+    assert state["episode"] == len(get_family("cartpole-swingup").split("train"))
+
+
+def test_config_prints_resolved_yaml(tmp_path):
+    r = invoke("config", "--env", "crippled-leg-direction-ant", "--preset", "paper")
+    assert r.exit_code == 0
+    assert "dynamics_hidden:\n  - 256\n  - 256\n  - 256" in r.output
+    assert "population: 512" in r.output
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("planner:\n  populaton: 3\n")
+    r = CliRunner().invoke(main, ["config", "--config", str(bad)])
+    assert r.exit_code == 2 and "unknown key(s) populaton" in r.output
