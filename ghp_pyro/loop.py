@@ -53,7 +53,7 @@ class RunError(ValueError):
 
 
 def seed_for(cfg: Config, purpose: str, index: int) -> int:
-    offsets = {"episode": 0, "train": 1, "adapt": 2, "oracle": 3}
+    offsets = {"episode": 0, "train": 1, "adapt": 2, "oracle": 3, "init": 4}
     return (cfg.seed * 1_000_003 + offsets[purpose] * 100_003 + index) % (2**31)
 
 
@@ -381,6 +381,7 @@ def fit(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
     tasks = family.split("train", cfg.split_seed)
     env = family.make_env(tasks[0])
     obs_dim, act_dim = env_dims(env)
+    reseed(seed_for(cfg, "init", 0))
     learner = Learner(cfg, family, tasks, obs_dim, act_dim)
     buffer = ReplayBuffer(family, tasks)
     done, total_steps, wall_before, last_train = 0, 0, 0.0, {}
@@ -605,6 +606,7 @@ def adapt(run: Run, split: str = "holdout", episodes: int | None = None,
     progress.start(len(tasks) * episodes, 0, f"adapt {split}")
     try:
         for ti, task in enumerate(tasks):
+            reseed(seed_for(cfg, "adapt", ti * 1000 + 999))  # a Specialist's fresh weights
             learner = TestTimeLearner(run, task)
             data = ReplayBuffer(family, [task])
             for ep in range(episodes):
