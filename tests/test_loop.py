@@ -40,13 +40,14 @@ def read_jsonl(path):
     return [json.loads(x) for x in Path(path).read_text().splitlines()]
 
 
-@pytest.mark.parametrize("env", ["cartpole-swingup", "crippled-leg-direction-ant"])
-@pytest.mark.parametrize("structure", ["joint", "structured", "generalist", "specialist",
-                                       "file"])
+CASES = [(env, s) for env in ("cartpole-swingup", "crippled-leg-direction-ant")
+         for s in ("joint", "structured", "generalist", "specialist")]
+CASES.append(("cartpole-swingup", "file"))  # the README's structure is for the cartpole family
+
+
+@pytest.mark.parametrize(("env", "structure"), CASES)
 def test_smoke_fit_adapt_evaluate_plot(tmp_path, env, structure):
     if structure == "file":
-        if env != "cartpole-swingup":
-            pytest.skip("the three-factor example structure is written for the cartpole family")
         path = tmp_path / "three_factor.py"
         path.write_text(readme_structure())
         structure = str(path)
