@@ -3,11 +3,11 @@
 import pyro
 import pytest
 import torch
-from ghp_pyro.models import STRUCTURES
 
 from ghp_pyro.buffer import Context, ReplayBuffer
 from ghp_pyro.envs.families import Factor, TaskFamily
 from ghp_pyro.inference import Adapter, Trainer, member_nll
+from ghp_pyro.models import STRUCTURES
 from ghp_pyro.structure import ModelConfig
 
 # gain scales the action's effect on s[0] (dynamics); goal sets the reward's optimum (reward)
