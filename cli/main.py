@@ -9,6 +9,7 @@ from pathlib import Path
 
 import click
 
+from ghp_pyro.cli.bench import bench
 from ghp_pyro.envs.families import FAMILIES, TaskError, get_family
 
 
@@ -260,12 +261,7 @@ def plot(run_dirs, out):
         click.echo(str(path))
 
 
-try:
-    from ghp_pyro.cli.bench import bench
-
-    main.add_command(bench)
-except ImportError:  # pragma: no cover - the bench module is optional at import time
-    pass
+main.add_command(bench)
 
 
 if __name__ == "__main__":

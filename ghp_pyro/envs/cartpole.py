@@ -115,6 +115,10 @@ def cartpole_dynamics(
 
     Differentiable in ``eta``; matches :meth:`CartPoleSwingUpEnv.step`.
     """
+    if obs.device.type == "cpu" and not _needs_grad(obs, action, eta):
+        # Planning batches are small and RK4 is ~600 elementwise ops: numpy's per-op cost is
+        # several times lower than torch's, so the same equations run there.
+        return _dynamics_numpy(obs, action, eta, friction)
     x, x_dot, cos_t, sin_t, theta_dot = obs.unbind(-1)
     action_scale, length = eta[..., 0], eta[..., 1]
     force = FORCE_SCALE * action_scale * action[..., 0].clamp(-1.0, 1.0)
@@ -123,6 +127,23 @@ def cartpole_dynamics(
         torch, (x, x_dot, theta, theta_dot), force, length, friction
     )
     return torch.stack((x, x_dot, torch.cos(theta), torch.sin(theta), theta_dot), dim=-1)
+
+
+def _needs_grad(*tensors: torch.Tensor) -> bool:
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
+def _dynamics_numpy(obs, action, eta, friction: float) -> torch.Tensor:
+    o = obs.detach().numpy().astype(np.float64)
+    e = torch.as_tensor(eta).detach().numpy().astype(np.float64)
+    a = np.clip(action.detach().numpy()[..., 0].astype(np.float64), -1.0, 1.0)
+    force = FORCE_SCALE * e[..., 0] * a
+    theta = np.arctan2(o[..., 3], o[..., 2])
+    x, x_dot, theta, theta_dot = _rk4_step(
+        np, (o[..., 0], o[..., 1], theta, o[..., 4]), force, e[..., 1], friction
+    )
+    out = np.stack((x, x_dot, np.cos(theta), np.sin(theta), theta_dot), axis=-1)
+    return torch.from_numpy(out.astype(np.float32))
 
 
 def cartpole_reward(

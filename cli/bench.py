@@ -1,0 +1,141 @@
+"""``ghp-pyro bench``: benchmarks of the hot paths, each measured in one process.
+
+Import-light: torch and the benchmarks are imported inside the commands, so attaching this
+group to the main CLI costs nothing until a benchmark runs.
+"""
+
+from __future__ import annotations
+
+import json
+
+import click
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+def bench() -> None:
+    """Benchmarks, measured in one process (timings interleaved with their baselines)."""
+
+
+def _check_device(device: str) -> None:
+    import torch
+
+    try:
+        parsed = torch.device(device)
+    except RuntimeError as e:
+        raise click.UsageError(f"invalid --device {device!r}: {e}") from None
+    if parsed.type == "cuda" and not torch.cuda.is_available():
+        raise click.UsageError(f"--device {device}: CUDA is not available on this machine")
+
+
+@bench.command()
+@click.option("--obs-dim", default=4, show_default=True, help="Observation size.")
+@click.option("--act-dim", default=1, show_default=True, help="Action size.")
+@click.option("--latent-dim", default=4, show_default=True, help="Latent size of each net.")
+@click.option("--hidden", default=200, show_default=True, help="Dynamics hidden width.")
+@click.option("--layers", default=4, show_default=True, help="Dynamics hidden layers.")
+@click.option("--ensemble", default=5, show_default=True, help="Ensemble members.")
+@click.option("--population", default=350, show_default=True, help="CEM candidates.")
+@click.option("--particles", default=20, show_default=True, help="Particles per candidate.")
+@click.option("--horizon", default=15, show_default=True, help="Planning horizon.")
+@click.option("--iterations", default=5, show_default=True, help="CEM iterations.")
+@click.option("--repeats", default=3, show_default=True, help="Timed rounds (after a warm-up).")
+@click.option("--device", default="cpu", show_default=True, help="cpu, cuda or cuda:N.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def planner(
+    obs_dim: int,
+    act_dim: int,
+    latent_dim: int,
+    hidden: int,
+    layers: int,
+    ensemble: int,
+    population: int,
+    particles: int,
+    horizon: int,
+    iterations: int,
+    repeats: int,
+    device: str,
+    as_json: bool,
+) -> None:
+    """Full CEM / TS-infinity planning steps on random nets, against the straightforward
+    implementation and the roofline matmul. Defaults: mbrl-lib's PETS cartpole sizes."""
+    for name, value in (("particles", particles), ("repeats", repeats)):
+        if value < 1:
+            raise click.UsageError(f"--{name} must be at least 1")
+    if particles % ensemble:
+        raise click.UsageError(f"--particles ({particles}) must be a multiple of --ensemble")
+    _check_device(device)
+    from ghp_pyro.bench_planner import bench_planner
+
+    result = bench_planner(
+        obs_dim=obs_dim,
+        act_dim=act_dim,
+        latent_dim=latent_dim,
+        hidden=hidden,
+        layers=layers,
+        ensemble=ensemble,
+        population=population,
+        particles=particles,
+        horizon=horizon,
+        iterations=iterations,
+        device=device,
+        repeats=repeats,
+        progress=lambda message: click.echo(message, err=True),
+    )
+    if as_json:
+        click.echo(json.dumps(result))
+        return
+    click.echo(
+        f"planner: obs {obs_dim}, act {act_dim}, latent {latent_dim}, {layers}x{hidden}, "
+        f"{ensemble} members, population {population}, {particles} particles, "
+        f"horizon {horizon}, {iterations} iterations on {result['device']} "
+        f"(torch {result['torch']}, {result['threads']} threads)"
+    )
+    rows = [
+        ("ours", result["seconds_per_step"], result["gflop_per_s"]),
+        (
+            "straightforward",
+            result["straightforward_seconds_per_step"],
+            result["straightforward_gflop_per_s"],
+        ),
+    ]
+    click.echo(f"  {'':16} {'s/step':>9} {'GFLOP/s':>9}")
+    for name, seconds, gflops in rows:
+        click.echo(f"  {name:16} {seconds:9.3f} {gflops:9.1f}")
+    click.echo(f"  {'roofline matmul':16} {'':9} {result['roofline_gflop_per_s']:9.1f}")
+    click.echo(
+        f"  model steps/s {result['model_steps_per_s']:,.0f}; speedup "
+        f"{result['speedup']:.2f}x; roofline fraction {result['roofline_fraction']:.2f}"
+    )
+
+
+@bench.command()
+@click.option("--env", default="crippled-leg-direction-ant", show_default=True,
+              help="Task family whose structured model is timed.")
+@click.option("--hidden", default="256,256,256", show_default=True,
+              help="Dynamics hidden sizes, comma separated (the paper's 3x256).")
+@click.option("--ensemble", default=5, show_default=True, help="Ensemble members.")
+@click.option("--batch-size", default=256, show_default=True, help="Transitions per member.")
+@click.option("--repeats", default=30, show_default=True, help="Timed steps of each.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def svi(env: str, hidden: str, ensemble: int, batch_size: int, repeats: int,
+        as_json: bool) -> None:
+    """One SVI step (Trace_ELBO, 2 vectorized particles) of the structured model against a
+    hand-written torch step of the same ELBO on the same data and nets, interleaved."""
+    try:
+        sizes = tuple(int(h) for h in hidden.split(","))
+    except ValueError:
+        raise click.UsageError(f"--hidden {hidden!r}: expected sizes like 256,256,256") from None
+    from ghp_pyro.bench_svi import bench_svi
+    from ghp_pyro.envs.families import FAMILIES
+
+    if env not in FAMILIES:
+        raise click.UsageError(f"unknown env {env!r}; valid: {', '.join(FAMILIES)}")
+    result = bench_svi(env=env, hidden=sizes, ensemble=ensemble, batch_size=batch_size,
+                       repeats=repeats)
+    if as_json:
+        click.echo(json.dumps(result))
+        return
+    click.echo(f"structured model on {env}, {ensemble} x {hidden}, batch {batch_size}/member")
+    click.echo(f"pyro SVI step   {result['pyro_ms']:8.2f} ms")
+    click.echo(f"hand-written    {result['torch_ms']:8.2f} ms")
+    click.echo(f"ratio           {result['ratio']:8.3f}")

@@ -1,0 +1,281 @@
+"""Tests of the CEM / TS-infinity planner (real components, small budgets)."""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+import pytest
+import torch
+
+import ghp_pyro  # noqa: F401  (registers the environments)
+from ghp_pyro.envs.cartpole import cartpole_dynamics, cartpole_reward, cartpole_termination
+from ghp_pyro.nets import GaussianEnsemble
+from ghp_pyro.planner import CEMConfig, CEMPlanner, FunctionModel, LearnedModel
+
+
+def _line_model(reward_fn, ensemble_size: int = 1) -> FunctionModel:
+    """A 1-D known model: ``x' = x + a``."""
+    return FunctionModel(lambda o, a, z: o + a, reward_fn, ensemble_size=ensemble_size)
+
+
+# --------------------------------------------------------------------------------------------
+# Control on the true cartpole
+
+
+@pytest.mark.parametrize("goal_x", [0.0, 1.0])
+def test_swings_up_and_holds_on_known_cartpole(goal_x: float) -> None:
+    torch.manual_seed(0)
+    env = gymnasium.make("ghp_pyro/CartPoleSwingUp-v0", goal_x=goal_x, reward_mode="exp")
+    eta = torch.as_tensor(env.unwrapped.eta, dtype=torch.float32)
+    model = FunctionModel(
+        lambda o, a, z: cartpole_dynamics(o, a, eta),
+        lambda o, a, o2, z: cartpole_reward(o, a, o2, eta, mode="exp"),
+    )
+    config = CEMConfig(population=100, horizon=15, iterations=3, particles=1)
+    planner = CEMPlanner(
+        model,
+        env.action_space.low,
+        env.action_space.high,
+        config,
+        termination_fn=cartpole_termination,
+    )
+    obs, _ = env.reset(seed=0)
+    planner.reset()
+    distances = []
+    for _ in range(100):
+        action = planner.plan(torch.as_tensor(obs)).numpy()
+        obs, _, terminated, _, info = env.step(action)
+        distances.append(info["tip_distance"])
+        assert not terminated
+    assert max(distances[-20:]) < 0.1, distances[-20:]
+
+
+# --------------------------------------------------------------------------------------------
+# Early termination
+
+
+@pytest.mark.parametrize("done_penalty", [-100.0, 0.0])
+def test_done_penalty_steers_away_from_termination(done_penalty: float) -> None:
+    # Pushing right pays more (all rewards negative) but x > 0 terminates: with -100 the
+    # planner stays left; with 0 terminating beats any surviving return, so it goes right.
+    torch.manual_seed(0)
+    model = _line_model(lambda o, a, o2, z: a[..., 0] - 2.0)
+    config = CEMConfig(
+        horizon=1, population=100, iterations=3, particles=1, done_penalty=done_penalty
+    )
+    planner = CEMPlanner(model, [-1.0], [1.0], config, termination_fn=lambda o: o[..., 0] > 0)
+    action = planner.plan(torch.zeros(1)).item()
+    if done_penalty < 0:
+        assert action <= 0.0
+    else:
+        assert action > 0.0
+
+
+def test_termination_rules() -> None:
+    # Two members: member 0 moves right by 1 per step, member 1 stays. Reward 1 per step,
+    # termination past x = 1.5, so member 0's particle terminates at step 2 of 3.
+    shift = torch.tensor([1.0, 0.0]).view(2, 1, 1)
+    model = FunctionModel(
+        lambda o, a, z: o + shift, lambda o, a, o2, z: torch.ones(o.shape[:2]), ensemble_size=2
+    )
+    actions = torch.zeros(1, 3, 1)
+    results = {}
+    for rule in ("particle", "candidate"):
+        config = CEMConfig(horizon=3, particles=2, done_penalty=-100.0, termination_rule=rule)
+        planner = CEMPlanner(model, [-1.0], [1.0], config, lambda o: o[..., 0] > 1.5)
+        results[rule] = planner.rollout(torch.zeros(1), actions)
+    particle = results["particle"]
+    assert particle.terminated.tolist() == [[True, False]]
+    # A terminated particle's return is done_penalty, not its rewards before terminating.
+    assert particle.particle_returns.tolist() == [[-100.0, 3.0]]
+    assert particle.returns.item() == pytest.approx((-100.0 + 3.0) / 2)
+    # Algorithm 1: one terminated particle gives the whole candidate done_penalty.
+    assert results["candidate"].returns.item() == -100.0
+
+
+# --------------------------------------------------------------------------------------------
+# Trajectory sampling: members and latents
+
+
+def test_particles_keep_their_member_over_the_horizon() -> None:
+    members = 4
+    shift = torch.arange(1.0, members + 1).view(members, 1, 1)  # member e adds e + 1
+    model = FunctionModel(
+        lambda o, a, z: o + shift, lambda o, a, o2, z: o2[..., 0], ensemble_size=members
+    )
+    config = CEMConfig(horizon=6, particles=8)
+    planner = CEMPlanner(model, [-1.0], [1.0], config)
+    result = planner.rollout(torch.zeros(1), torch.rand(5, 6, 1) * 2 - 1)
+    deltas = result.observations.diff(dim=0)[..., 0]  # [H, population, P]
+    expected = (result.member + 1).float().expand_as(deltas)
+    assert torch.equal(deltas, expected)
+    assert result.member.tolist() == [0, 0, 1, 1, 2, 2, 3, 3]
+
+
+def _latent_echo_planner(particles: int) -> CEMPlanner:
+    # The next observation is the particle's latent: the trajectory shows which z a row saw.
+    model = FunctionModel(
+        lambda o, a, z: z.clone(),
+        lambda o, a, o2, z: z[..., 0],
+        ensemble_size=2,
+        dynamics_latent_dim=2,
+        reward_latent_dim=2,
+    )
+    return CEMPlanner(model, [-1.0], [1.0], CEMConfig(horizon=2, particles=particles))
+
+
+def test_each_particle_sees_its_own_latent() -> None:
+    planner = _latent_echo_planner(particles=6)
+    z = torch.randn(6, 2)  # a wide guide
+    result = planner.rollout(
+        torch.zeros(2), torch.zeros(4, 2, 1), latents={"dynamics": z, "reward": z + 10}
+    )
+    seen = result.observations[1]  # [population, P, 2]
+    assert torch.equal(seen, z.expand(4, 6, 2))  # particle p got sample p, in every candidate
+    assert torch.equal(result.rewards[0], (z[:, 0] + 10).expand(4, 6))
+    assert len({tuple(row.tolist()) for row in seen[0]}) == 6
+
+
+def test_zero_std_guide_gives_every_particle_the_same_latent() -> None:
+    planner = _latent_echo_planner(particles=6)
+    loc = torch.tensor([0.3, -1.2])
+    z = loc + 0.0 * torch.randn(6, 2)
+    result = planner.rollout(
+        torch.zeros(2), torch.zeros(3, 2, 1), latents={"dynamics": z, "reward": z}
+    )
+    assert torch.equal(result.observations[1], loc.expand(3, 6, 2))
+
+
+def test_latents_fresh_per_iteration_or_once_per_step() -> None:
+    seen: list[torch.Tensor] = []
+
+    def dynamics(o, a, z):
+        seen.append(z[0, :2, 0].clone())
+        return o + a
+
+    model = FunctionModel(dynamics, lambda o, a, o2, z: o2[..., 0], dynamics_latent_dim=1)
+    config = CEMConfig(horizon=1, population=4, iterations=3, particles=2)
+    planner = CEMPlanner(model, [-1.0], [1.0], config)
+    assert planner.num_latent_samples == 6
+    fresh = torch.arange(6.0).view(6, 1)
+    planner.plan(torch.zeros(1), {"dynamics": fresh})
+    assert [s.tolist() for s in seen] == [[0.0, 1.0], [2.0, 3.0], [4.0, 5.0]]
+    seen.clear()
+    planner.plan(torch.zeros(1), {"dynamics": fresh[:2]})
+    assert [s.tolist() for s in seen] == [[0.0, 1.0]] * 3
+    once = CEMPlanner(model, [-1.0], [1.0], CEMConfig(iterations=3, particles=2, latents="step"))
+    assert once.num_latent_samples == 2
+    with pytest.raises(ValueError, match="latents"):
+        planner.plan(torch.zeros(1), {"dynamics": fresh[:5]})
+    with pytest.raises(ValueError, match="dynamics"):
+        planner.plan(torch.zeros(1))
+
+
+# --------------------------------------------------------------------------------------------
+# The learned model's fast path
+
+
+def _random_nets(obs_dim=3, act_dim=2, latent_dim=4, ensemble=5, seed=0):
+    torch.manual_seed(seed)
+    dynamics = GaussianEnsemble((obs_dim, act_dim), latent_dim, obs_dim, (32, 48, 32), ensemble)
+    reward = GaussianEnsemble((obs_dim, act_dim, obs_dim), latent_dim, 1, (16,), ensemble)
+    with torch.no_grad():  # non-trivial standardization, to exercise its folding
+        for net in (dynamics, reward):
+            net.fit_normalizer(
+                torch.randn(64, net.input_dim) * 3 + 1, torch.randn(64, net.output_dim) * 0.5 - 0.2
+            )
+            net.max_logvar.uniform_(-1, 1)
+    return dynamics, reward
+
+
+def test_fast_kernels_match_gaussian_ensemble_forward() -> None:
+    dynamics, reward = _random_nets()
+    model = LearnedModel(dynamics, reward)
+    obs, act, nxt = torch.randn(5, 40, 3), torch.randn(5, 40, 2), torch.randn(5, 40, 3)
+    z = torch.randn(5, 40, 4)
+    with torch.inference_mode():
+        for ours, theirs in (
+            (model.dynamics_distribution(obs, act, z), dynamics((obs, act), z)),
+            (model.reward_distribution(obs, act, nxt, z), reward((obs, act, nxt), z)),
+        ):
+            for a, b in zip(ours, theirs):
+                torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
+# (6, ...): several blocks and a ragged last one; row groups 3 fit some blocks, not others.
+@pytest.mark.parametrize(("block_rows", "row_groups"), [(None, None), (6, 1), (6, 2), (6, 3)])
+def test_fast_rollout_matches_forward_row_by_row(
+    block_rows: int | None, row_groups: int | None
+) -> None:
+    dynamics, reward = _random_nets()
+    # The reference: the generic rollout, calling GaussianEnsemble.forward on expanded rows.
+    reference = FunctionModel(
+        lambda o, a, z: o + dynamics((o, a), z)[0],
+        lambda o, a, o2, z: reward((o, a, o2), z)[0][..., 0],
+        ensemble_size=5,
+        dynamics_latent_dim=4,
+        reward_latent_dim=4,
+    )
+    fast = LearnedModel(
+        dynamics, reward, sample_dynamics=False, block_rows=block_rows, row_groups=row_groups
+    )
+    config = CEMConfig(horizon=4, particles=10)
+    latents = {"dynamics": torch.randn(10, 4), "reward": torch.randn(10, 4)}
+    obs, actions = torch.randn(3), torch.rand(7, 4, 2) * 2 - 1
+    expected = CEMPlanner(reference, [-1, -1], [1, 1], config).rollout(obs, actions, latents)
+    got = CEMPlanner(fast, [-1, -1], [1, 1], config).rollout(obs, actions, latents)
+    torch.testing.assert_close(got.observations, expected.observations, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(got.rewards, expected.rewards, rtol=1e-5, atol=1e-5)
+
+
+def test_sampled_rollout_spreads_particles_and_plans() -> None:
+    dynamics, reward = _random_nets()
+    model = LearnedModel(dynamics, reward)
+    config = CEMConfig(horizon=3, population=20, iterations=2, particles=10, reward="sample")
+    planner = CEMPlanner(model, [-1, -1], [1, 1], config)
+    z = torch.zeros(planner.num_latent_samples, 4)
+    result = planner.rollout(torch.randn(3), torch.zeros(2, 3, 2), {"dynamics": z, "reward": z})
+    # Same member, same latent, same actions: particles differ by the model's noise only.
+    assert result.observations[1, 0, 0].ne(result.observations[1, 0, 1]).all()
+    action = planner.plan(torch.randn(3), {"dynamics": z, "reward": z})
+    assert action.shape == (2,) and bool(((action >= -1) & (action <= 1)).all())
+
+
+# --------------------------------------------------------------------------------------------
+# CEM mechanics
+
+
+def test_warm_start_shifts_the_previous_plan() -> None:
+    torch.manual_seed(0)
+    model = _line_model(lambda o, a, o2, z: -((o2[..., 0] - 0.7) ** 2))
+    config = CEMConfig(horizon=5, population=50, iterations=2, particles=1)
+    planner = CEMPlanner(model, [-1.0], [2.0], config)
+    middle = torch.tensor([[0.5]])
+    assert torch.equal(planner.initial_mean(), middle.expand(5, 1))
+    first = planner.plan(torch.zeros(1))
+    plan = planner.last_plan.clone()
+    assert torch.equal(first, plan[0])
+    assert torch.equal(planner.initial_mean(), torch.cat((plan[1:], middle)))
+    planner.reset()
+    assert torch.equal(planner.initial_mean(), middle.expand(5, 1))
+
+
+def test_actions_stay_within_bounds_and_config_is_checked() -> None:
+    model = _line_model(lambda o, a, o2, z: a[..., 0] * 100)  # wants to push past the bound
+    for sampling in ("clip", "truncated"):
+        config = CEMConfig(horizon=2, population=30, iterations=2, particles=1, sampling=sampling)
+        planner = CEMPlanner(model, [-0.5], [0.25], config)
+        action = planner.plan(torch.zeros(1)).item()
+        assert -0.5 <= action <= 0.25
+        assert action > 0.1
+    with pytest.raises(ValueError, match="multiple"):
+        CEMPlanner(
+            _line_model(lambda *a: a[0][..., 0], ensemble_size=3),
+            [-1],
+            [1],
+            CEMConfig(particles=10),
+        )
+    with pytest.raises(ValueError, match="termination_rule"):
+        CEMConfig(termination_rule="any")
+    assert CEMConfig.paper().population == 512
+    assert np.isclose(CEMConfig().num_elites, 10)
