@@ -430,13 +430,15 @@ def fit(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
                 line.update(last_train, member_nll=[round(float(x), 4) for x in nll])
             episode.add_to(buffer, task)
             total_steps = line["total_steps"]
+            # The line first: a kill between the two leaves a line the resume cuts away and an
+            # episode it reruns, never a completed episode without its line.
+            rd.append_metric(line)
             save_checkpoint(rd.checkpoint, {
                 "env": cfg.env, "structure": cfg.structure, "episode": index + 1,
                 "total_steps": total_steps, "wall_s": line["wall_s"],
                 "learner": learner.state_dict(), "buffer": buffer.state_dict(),
                 "last_train": last_train,
             })
-            rd.append_metric(line)
             if writer is not None:
                 writer.add_scalar(f"return/{phase}", line["return"], total_steps)
             progress.advance(line)

@@ -14,7 +14,6 @@ from pathlib import Path
 from ghp_pyro.models.generalist import Generalist
 from ghp_pyro.models.joint import Joint
 from ghp_pyro.models.structured import Structured
-
 from ghp_pyro.structure import Structure, StructureError, check_structure_class
 
 STRUCTURES: dict[str, type[Structure]] = {
