@@ -192,3 +192,31 @@ def test_config_prints_resolved_yaml(tmp_path):
     bad.write_text("planner:\n  populaton: 3\n")
     r = CliRunner().invoke(main, ["config", "--config", str(bad)])
     assert r.exit_code == 2 and "unknown key(s) populaton" in r.output
+
+
+def test_python_api_loads_acts_adapts_and_reads_the_posterior(tmp_path):
+    from ghp_pyro.buffer import ReplayBuffer
+    from ghp_pyro.loop import Run, TestTimeLearner
+
+    run_dir = tmp_path / "run"
+    assert invoke("fit", "--preset", "smoke", "--run-dir", run_dir, "--quiet").exit_code == 0
+    run = Run.load(run_dir)
+    task = run.family.split("holdout")[0]
+    learner = TestTimeLearner(run, task)
+    prior = learner.posterior()
+    obs, _ = run.env.reset(seed=0, options=run.family.env_task_kwargs(task))
+    data = ReplayBuffer(run.family, [task])
+    for _ in range(10):
+        action = learner.agent.act(obs)
+        assert action.shape == run.env.action_space.shape
+        assert run.env.action_space.contains(action)
+        next_obs, reward, *_ = run.env.step(action)
+        data.add(task, obs[None], action[None], next_obs[None], [reward])
+        obs = next_obs
+    learner.update(data)
+    after = learner.posterior()
+    assert set(after) == {"z_pole_length", "z_action_scale", "z_goal_x"}
+    assert after["z_goal_x"] != prior["z_goal_x"]
+    # a training task's agent plans with that task's trained latents
+    agent = run.agent(run.family.split("train")[0])
+    assert agent.act(obs).shape == (1,)
