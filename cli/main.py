@@ -10,6 +10,7 @@ from pathlib import Path
 import click
 
 from ghp_pyro.cli.bench import bench
+from ghp_pyro.cli.toy import toy
 from ghp_pyro.envs.families import FAMILIES, TaskError, get_family
 
 
@@ -262,6 +263,7 @@ def plot(run_dirs, out):
 
 
 main.add_command(bench)
+main.add_command(toy)
 
 
 if __name__ == "__main__":

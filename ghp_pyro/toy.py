@@ -1,0 +1,609 @@
+"""The didactic example: inferring the cartpole's hidden parameters, nothing else learned.
+
+Perez, Such, Karaletsos, "Generalized Hidden Parameter MDPs: Transferable Model-based RL in a
+Handful of Trials", AAAI 2020, Section "Didactic example with multiple factors" (Figure 2).
+The dynamics and reward of the swing-up cartpole are known up to their hidden parameters
+``eta = (eta_a, eta_l, eta_x)`` (action scale, pole length, goal x of the pole tip); the
+parameters are replaced by latent variables and inferred by mean-field variational inference,
+and the cart is controlled by random search (CEM) on the latent-conditioned known model.
+
+Model (one per task, :func:`episode_model`)
+    Latents ``z_a, z_l, z_x`` (one dimension each) with Normal priors; the parameters in
+    natural units are ``eta_a = softplus(z_a)``, ``eta_l = softplus(z_l)``, ``eta_x = z_x``
+    (:func:`to_eta`). Under the initial prior ``N(0, 1)`` the true values (``eta_a = 1``:
+    ``z = 0.54``; ``eta_l = 0.5, 0.7``: ``z = -0.43, 0.01``; goals 0 and 1 m: ``z = 0, 1``)
+    all lie within one prior std. Likelihood of an episode's transitions, under
+    ``pyro.plate("transitions", N, dim=-1)``::
+
+        next_obs ~ Normal(cartpole_dynamics(obs, act, eta), obs_noise)          (5 dims)
+        reward   ~ Normal(cartpole_reward(obs, act, next_obs, eta, "squared"), reward_noise)
+
+    the paper's squared tip-to-goal distance reward (``-d^2``) and no track limit. The env is
+    deterministic: the noise scales (``1e-2`` both by default) only set how sharp the
+    posterior is.
+
+Episodes and the random-walk prior
+    Episode 1 acts uniformly at random for ``random_steps`` (200) steps; inference follows
+    every episode, on that episode's data only; episodes 2+ are planned. So that a changed
+    parameter can be followed without forgetting the others, the posterior after episode
+    ``k`` becomes the prior of episode ``k + 1`` widened by a diffusion ``d`` per latent (a
+    Gaussian random walk of the latents between episodes): ``N(loc_k, sqrt(scale_k^2 + d^2))``
+    (default ``d = 0.1`` in latent units). At the start of episode ``move_episode`` (4) the goal
+    moves from ``goal_x`` (0 m) to ``moved_goal_x`` (1 m); that episode is planned with the
+    old belief, and inference after it must move ``z_x`` only.
+
+Guide and inference (:func:`infer_episode`)
+    A mean-field diagonal Gaussian, one ``Normal(loc, scale)`` per latent site: the guide
+    :class:`~ghp_pyro.structure.Structure` derives with ``AutoNormal``, written out because
+    it starts at the episode's prior loc (per site, which ``AutoNormal``'s init functions do
+    not take from a previous posterior) with a small scale. SVI with ``TraceMeanField_ELBO``
+    (vectorized particles, ``max_plate_nesting=1``) and ``ClippedAdam`` at constant learning
+    rates (locs 0.05, scales 0.1) for 30 % of the steps, then decaying geometrically by
+    ``2e-5``: the posterior std is ``5e-5`` to ``1e-3`` in latent units, so the last steps
+    must be far smaller than that for the posterior mean to settle. Checked against a Laplace
+    approximation on a random episode (see ``docs/RESULTS.md``).
+
+Natural units
+    The posterior mean and std of ``eta`` are Monte-Carlo estimates over ``mc_samples``
+    guide samples pushed through :func:`to_eta` (the prior's too: episode 0).
+
+Control
+    :class:`~ghp_pyro.planner.CEMPlanner` on a :class:`~ghp_pyro.planner.FunctionModel` of
+    the known dynamics and squared reward conditioned on each particle's latent ``z`` (both
+    functions get the whole 3-vector); every planning step draws ``planner.num_latent_samples``
+    fresh guide samples, so each candidate is scored under posterior samples.
+
+Distance
+    An episode's ``distance`` is the mean over its steps of the tip-to-goal distance of the
+    next observation, with the goal in force during that episode.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyro
+import pyro.distributions as dist
+import torch
+import torch.nn.functional as F
+from pyro.infer import SVI, TraceMeanField_ELBO
+from pyro.optim import LambdaLR
+from pyro.optim.clipped_adam import ClippedAdam as TorchClippedAdam
+
+from ghp_pyro.envs.cartpole import (
+    CartPoleSwingUpEnv,
+    cartpole_dynamics,
+    cartpole_reward,
+)
+from ghp_pyro.planner import CEMConfig, CEMPlanner, FunctionModel
+
+__all__ = [
+    "FACTORS",
+    "SITES",
+    "ToyConfig",
+    "ToyError",
+    "episode_model",
+    "infer_episode",
+    "natural_posterior",
+    "plot_toy",
+    "run_toy",
+    "to_eta",
+]
+
+#: hidden parameters, in the order of the cartpole's torch functions
+FACTORS = ("eta_a", "eta_l", "eta_x")
+#: their latent sites
+SITES = ("z_a", "z_l", "z_x")
+_POSITIVE = (True, True, False)
+
+Tensor = torch.Tensor
+ProgressFn = Callable[[int, str], None]
+
+
+class ToyError(ValueError):
+    """A bad setting of the didactic example."""
+
+
+@dataclass
+class ToyConfig:
+    """Settings of the didactic example (defaults: the documented run, a few CPU minutes).
+
+    :param episodes: episodes per task (episode 1 random); at least ``move_episode + 1``
+        to see control after the goal moved.
+    :param steps: steps of each planned episode.
+    :param random_steps: steps of the random episode 1 (the paper's 200).
+    :param pole_lengths: the tasks.
+    :param action_scale: true ``eta_a`` of both tasks.
+    :param goal_x: true goal ``eta_x`` before the move (m).
+    :param moved_goal_x: the goal from episode ``move_episode`` on (m).
+    :param move_episode: the episode at whose start the goal moves (0: never).
+    :param diffusion: std ``d`` of the random walk of each latent between episodes.
+    :param obs_noise: std of the next-observation likelihood.
+    :param reward_noise: std of the reward likelihood.
+    :param svi_steps: SVI steps after each episode.
+    :param lr: initial Adam learning rate of the guide's locs.
+    :param scale_lr: initial learning rate of the guide's scales (in log space).
+    :param lr_decay: factor of both learning rates at the last SVI step.
+    :param warm_fraction: fraction of the SVI steps at the initial learning rates; the rest
+        decays geometrically.
+    :param guide_init_scale: largest initial guide scale (the guide starts at the prior).
+    :param elbo_particles: vectorized ELBO particles.
+    :param mc_samples: guide samples for the natural-unit mean and std.
+    :param population: CEM candidates per iteration.
+    :param horizon: planning horizon.
+    :param iterations: CEM iterations per step.
+    :param particles: particles (posterior samples) per candidate.
+    :param seed: seed of every random draw (env resets, random actions, SVI, CEM).
+    """
+
+    episodes: int = 5
+    steps: int = 200
+    random_steps: int = 200
+    pole_lengths: tuple[float, ...] = (0.5, 0.7)
+    action_scale: float = 1.0
+    goal_x: float = 0.0
+    moved_goal_x: float = 1.0
+    move_episode: int = 4
+    diffusion: float = 0.1
+    obs_noise: float = 1e-2
+    reward_noise: float = 1e-2
+    svi_steps: int = 400
+    lr: float = 0.05
+    scale_lr: float = 0.1
+    lr_decay: float = 2e-5
+    warm_fraction: float = 0.3
+    guide_init_scale: float = 1e-2
+    elbo_particles: int = 4
+    mc_samples: int = 4000
+    population: int = 100
+    horizon: int = 15
+    iterations: int = 3
+    particles: int = 4
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("episodes", "steps", "random_steps", "svi_steps", "elbo_particles",
+                     "mc_samples", "population", "horizon", "iterations", "particles"):
+            if int(getattr(self, name)) < 1:
+                raise ToyError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.move_episode < 0:
+            raise ToyError(f"move_episode must be 0 (never) or positive, got {self.move_episode}")
+        for name in ("obs_noise", "reward_noise", "lr", "scale_lr", "lr_decay",
+                     "guide_init_scale"):
+            if not getattr(self, name) > 0:
+                raise ToyError(f"{name} must be positive, got {getattr(self, name)}")
+        if not 0.0 <= self.warm_fraction < 1.0:
+            raise ToyError(f"warm_fraction must be in [0, 1), got {self.warm_fraction}")
+        if self.diffusion < 0:
+            raise ToyError(f"diffusion must be non-negative, got {self.diffusion}")
+        if not self.pole_lengths or min(self.pole_lengths) <= 0 or self.action_scale <= 0:
+            raise ToyError("pole lengths and the action scale must be positive")
+
+    def goal_in(self, episode: int) -> float:
+        """The true goal during ``episode`` (1-based; 0 is the prior)."""
+        moved = self.move_episode > 0 and episode >= self.move_episode
+        return self.moved_goal_x if moved else self.goal_x
+
+
+# --------------------------------------------------------------------------------------------
+# Parameterization
+
+
+def to_eta(z: Tensor) -> Tensor:
+    """Latents ``[..., 3]`` to natural units: softplus for the positive ``eta_a``, ``eta_l``."""
+    return torch.stack(
+        [F.softplus(z[..., i]) if pos else z[..., i] for i, pos in enumerate(_POSITIVE)], -1
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Model, guide, inference
+
+
+@dataclass
+class Belief:
+    """A mean-field Gaussian over the three latents (a prior or a posterior), latent units."""
+
+    loc: Tensor  # [3]
+    scale: Tensor  # [3]
+
+    @classmethod
+    def standard_normal(cls) -> Belief:
+        return cls(torch.zeros(3), torch.ones(3))
+
+    def widened(self, diffusion: float) -> Belief:
+        """The random-walk step between episodes: variance plus ``diffusion^2``."""
+        return Belief(self.loc.clone(), torch.sqrt(self.scale**2 + diffusion**2))
+
+    def sample(self, n: int, generator: torch.Generator | None = None) -> Tensor:
+        eps = torch.randn(n, 3, generator=generator)
+        return self.loc + self.scale * eps
+
+
+def episode_model(
+    data: dict[str, Tensor], prior: Belief, obs_noise: float, reward_noise: float
+) -> None:
+    """Pyro model of one episode's transitions given the prior ``prior`` of the latents.
+
+    :param data: ``obs [N, 5]``, ``act [N, 1]``, ``next_obs [N, 5]``, ``reward [N]``.
+    """
+    z = [pyro.sample(s, dist.Normal(prior.loc[i], prior.scale[i])) for i, s in enumerate(SITES)]
+    # Sites are scalars (vectorized ELBO particles add a dim at -2): eta [..., 1, 3] broadcasts
+    # against the N transitions.
+    eta = to_eta(torch.stack(torch.broadcast_tensors(*z), -1)).unsqueeze(-2)
+    obs, act, next_obs = data["obs"], data["act"], data["next_obs"]
+    with pyro.plate("transitions", obs.shape[0], dim=-1):
+        pred = cartpole_dynamics(obs, act, eta)
+        pyro.sample("next_obs", dist.Normal(pred, obs_noise).to_event(1), obs=next_obs)
+        r = cartpole_reward(obs, act, next_obs, eta, mode="squared")
+        pyro.sample("reward", dist.Normal(r, reward_noise), obs=data["reward"])
+
+
+def _guide(prefix: str, prior: Belief, init_scale: float) -> Callable[..., None]:
+    """Mean-field Normal guide; parameters ``{prefix}.{site}.loc`` / ``.scale``.
+
+    It starts at the prior's loc with scale ``min(prior scale, init_scale)``: a small initial
+    scale gives low-variance gradients while the loc travels, as ``AutoNormal``'s
+    ``init_scale`` does for the structures.
+    """
+
+    def guide(*args, **kwargs) -> None:
+        for i, s in enumerate(SITES):
+            loc = pyro.param(f"{prefix}.{s}.loc", prior.loc[i].clone())
+            scale = pyro.param(
+                f"{prefix}.{s}.scale", prior.scale[i].clamp(max=init_scale).clone(),
+                constraint=dist.constraints.positive,
+            )
+            pyro.sample(s, dist.Normal(loc, scale))
+
+    return guide
+
+
+def infer_episode(
+    data: dict[str, Tensor], prior: Belief, config: ToyConfig, prefix: str
+) -> tuple[Belief, float]:
+    """Fit the guide to one episode's data under ``prior``: ``(posterior, final loss)``.
+
+    SVI with ``TraceMeanField_ELBO`` (the Normal-Normal KL in closed form) and
+    ``ClippedAdam`` under a ``LambdaLR`` schedule: constant for ``warm_fraction`` of the
+    steps, then a geometric decay by ``lr_decay``; locs and scales have their own base
+    learning rates. The
+    guide's parameters live in the global param store under ``prefix``; any left from an
+    earlier call with the same prefix are replaced.
+    """
+    store = pyro.get_param_store()
+    for name in [n for n in store.keys() if n.startswith(prefix + ".")]:
+        del store[name]
+    guide = _guide(prefix, prior, config.guide_init_scale)
+    n = config.svi_steps
+    warm = int(config.warm_fraction * n)
+
+    def optim_args(module_name: str, param_name: str) -> dict[str, float]:
+        return {"lr": config.lr if param_name.endswith(".loc") else config.scale_lr}
+
+    def schedule(step: int) -> float:
+        # Constant while the locs travel (a moved goal: 1 in latent units), then geometric
+        # decay: the locs must settle far below the posterior std (5e-5 to 1e-3).
+        if step < warm:
+            return 1.0
+        return config.lr_decay ** ((step - warm) / max(1, n - 1 - warm))
+
+    # ClippedAdam clamps each gradient element to 10: the first, huge gradients would
+    # otherwise inflate Adam's second moment for hundreds of steps and stall the scales.
+    scheduler = LambdaLR(
+        {"optimizer": TorchClippedAdam, "optim_args": optim_args, "lr_lambda": schedule}
+    )
+    elbo = TraceMeanField_ELBO(
+        num_particles=config.elbo_particles, vectorize_particles=True, max_plate_nesting=1
+    )
+    svi = SVI(episode_model, guide, scheduler, elbo)
+    args = (data, prior, config.obs_noise, config.reward_noise)
+    losses = []
+    for _ in range(n):
+        losses.append(svi.step(*args))
+        scheduler.step()
+    loss = float(np.mean(losses[-20:]))
+    if not math.isfinite(loss):
+        raise ToyError(f"SVI diverged (loss {loss}); lower lr or raise the noise scales")
+    loc = torch.stack([store[f"{prefix}.{s}.loc"].detach() for s in SITES])
+    scale = torch.stack([store[f"{prefix}.{s}.scale"].detach() for s in SITES])
+    return Belief(loc.clone(), scale.clone()), loss
+
+
+def natural_posterior(
+    belief: Belief, truth: tuple[float, float, float], samples: int, seed: int
+) -> dict[str, dict[str, float]]:
+    """``{factor: {"mean", "std", "true"}}`` in natural units, by Monte Carlo through
+    :func:`to_eta`; the latent ``loc`` / ``scale`` ride along."""
+    g = torch.Generator().manual_seed(seed)
+    # float64: a posterior std of 1e-5 around 0.5 is near float32's resolution of the mean
+    eps = torch.randn(samples, 3, generator=g, dtype=torch.float64)
+    eta = to_eta(belief.loc.double() + belief.scale.double() * eps)
+    out = {}
+    for i, name in enumerate(FACTORS):
+        out[name] = {
+            "mean": float(eta[:, i].mean()),
+            "std": float(eta[:, i].std()),
+            "true": float(truth[i]),
+            "z_loc": float(belief.loc[i]),
+            "z_scale": float(belief.scale[i]),
+        }
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Episodes
+
+
+@dataclass
+class _Episode:
+    obs: list[np.ndarray] = field(default_factory=list)
+    act: list[np.ndarray] = field(default_factory=list)
+    next_obs: list[np.ndarray] = field(default_factory=list)
+    reward: list[float] = field(default_factory=list)
+    distance: list[float] = field(default_factory=list)
+
+    def tensors(self) -> dict[str, Tensor]:
+        return {
+            "obs": torch.as_tensor(np.stack(self.obs), dtype=torch.float32),
+            "act": torch.as_tensor(np.stack(self.act), dtype=torch.float32),
+            "next_obs": torch.as_tensor(np.stack(self.next_obs), dtype=torch.float32),
+            "reward": torch.as_tensor(np.asarray(self.reward), dtype=torch.float32),
+        }
+
+
+def _planner(config: ToyConfig, generator: torch.Generator) -> CEMPlanner:
+    def dynamics(obs: Tensor, act: Tensor, z: Tensor) -> Tensor:
+        return cartpole_dynamics(obs, act, to_eta(z))
+
+    def reward(obs: Tensor, act: Tensor, next_obs: Tensor, z: Tensor) -> Tensor:
+        return cartpole_reward(obs, act, next_obs, to_eta(z), mode="squared")
+
+    model = FunctionModel(dynamics, reward, dynamics_latent_dim=3, reward_latent_dim=3)
+    cfg = CEMConfig(
+        horizon=config.horizon,
+        population=config.population,
+        iterations=config.iterations,
+        particles=config.particles,
+    )
+    return CEMPlanner(model, [-1.0], [1.0], cfg, termination_fn=None, generator=generator)
+
+
+def _run_episode(
+    env: CartPoleSwingUpEnv,
+    steps: int,
+    seed: int,
+    act: Callable[[np.ndarray], np.ndarray] | None,
+    on_step: Callable[[], None],
+) -> _Episode:
+    """One episode; ``act=None`` acts uniformly at random in [-1, 1]."""
+    obs, _ = env.reset(seed=seed)
+    env.action_space.seed(seed)
+    ep = _Episode()
+    for _ in range(steps):
+        a = env.action_space.sample() if act is None else act(obs)
+        a = np.asarray(a, dtype=np.float32).reshape(1)
+        next_obs, r, _, _, info = env.step(a)
+        ep.obs.append(obs)
+        ep.act.append(a)
+        ep.next_obs.append(next_obs)
+        ep.reward.append(float(r))
+        ep.distance.append(float(info["tip_distance"]))
+        obs = next_obs
+        on_step()
+    return ep
+
+
+def _seed(config: ToyConfig, task: int, episode: int, purpose: int) -> int:
+    return (config.seed * 1_000_003 + task * 10_007 + episode * 101 + purpose) % (2**31)
+
+
+def run_toy(
+    config: ToyConfig | None = None,
+    progress: bool = False,
+    out: str | Path | None = None,
+    **overrides: object,
+) -> dict:
+    """Run the didactic example on both tasks; optionally write ``toy.json`` and ``toy.png``.
+
+    :param config: settings (default :class:`ToyConfig`); ``overrides`` replace its fields,
+        e.g. ``run_toy(episodes=4, steps=60)``.
+    :param progress: show a tqdm bar (environment steps) on stderr.
+    :param out: directory for ``toy.json`` and ``toy.png`` (``None``: write nothing).
+    :returns: the content of ``toy.json``: ``{"config", "parameterization", "wall_s",
+        "tasks": [{"pole_length", "episodes": [{"episode", "goal_x", "distance",
+        "random", "eta_a": {"mean", "std", "true", ...}, "eta_l", "eta_x",
+        "svi_loss"}, ...]}]}``; episode 0 is the prior (``distance`` ``None``).
+    """
+    config = config if config is not None else ToyConfig()
+    if overrides:
+        fields = asdict(config)
+        unknown = sorted(set(overrides) - set(fields))
+        if unknown:
+            raise ToyError(f"unknown toy settings: {', '.join(unknown)}")
+        fields.update(overrides)
+        config = ToyConfig(**fields)  # type: ignore[arg-type]
+    pyro.clear_param_store()
+    start = time.perf_counter()
+    # Every tensor here has a few hundred rows: intra-op threads only add wake-up latency
+    # (measured 7 ms per op with 2 threads on a busy 2-core machine, 4 us with one).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    per_task = config.random_steps + (config.episodes - 1) * config.steps
+    bar = None
+    if progress:
+        import sys
+
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=per_task * len(config.pole_lengths), desc="toy", unit="step",
+                   file=sys.stderr, dynamic_ncols=True, mininterval=0.5)
+    try:
+        tasks = [
+            _run_task(config, t, length, bar) for t, length in enumerate(config.pole_lengths)
+        ]
+    finally:
+        torch.set_num_threads(threads)
+        if bar is not None:
+            bar.close()
+    result = {
+        "config": asdict(config),
+        "parameterization": {
+            "eta_a": "softplus(z_a)",
+            "eta_l": "softplus(z_l)",
+            "eta_x": "z_x",
+            "prior": "N(0, 1) per latent before episode 1; then the previous posterior "
+            "with variance + diffusion^2",
+            "likelihood": "next_obs ~ N(cartpole_dynamics, obs_noise), "
+            "reward ~ N(-d^2, reward_noise)",
+        },
+        "wall_s": time.perf_counter() - start,
+        "tasks": tasks,
+    }
+    if out is not None:
+        write_outputs(result, Path(out))
+    return result
+
+
+def _run_task(config: ToyConfig, index: int, pole_length: float, bar) -> dict:
+    env = CartPoleSwingUpEnv(
+        pole_length=pole_length,
+        action_scale=config.action_scale,
+        goal_x=config.goal_x,
+        reward_mode="squared",
+        track_limit=False,
+    )
+    generator = torch.Generator().manual_seed(_seed(config, index, 0, 7))
+    planner = _planner(config, generator)
+    n_latents = planner.num_latent_samples
+    belief = Belief.standard_normal()
+    prefix = f"toy.task{index}.q"
+
+    def truth(episode: int) -> tuple[float, float, float]:
+        return (config.action_scale, pole_length, config.goal_in(episode))
+
+    rows = [{
+        "episode": 0, "goal_x": config.goal_in(0), "distance": None, "random": False,
+        **natural_posterior(belief, truth(0), config.mc_samples, _seed(config, index, 0, 3)),
+        "svi_loss": None,
+    }]
+    for episode in range(1, config.episodes + 1):
+        goal = config.goal_in(episode)
+        env.set_task(goal_x=goal)
+        prior = belief if episode == 1 else belief.widened(config.diffusion)
+        random = episode == 1
+        planner.reset()
+        current = belief  # planning uses the posterior after the previous episode
+
+        def act(obs: np.ndarray, current: Belief = current) -> np.ndarray:
+            z = current.sample(n_latents, generator)
+            latents = {"dynamics": z, "reward": z}
+            return planner.plan(torch.as_tensor(obs, dtype=torch.float32), latents).numpy()
+
+        def on_step() -> None:
+            if bar is not None:
+                bar.update(1)
+
+        if bar is not None:
+            bar.set_postfix_str(f"l={pole_length} episode {episode}")
+        torch.manual_seed(_seed(config, index, episode, 1))
+        data = _run_episode(
+            env,
+            config.random_steps if random else config.steps,
+            _seed(config, index, episode, 0),
+            None if random else act,
+            on_step,
+        )
+        pyro.set_rng_seed(_seed(config, index, episode, 2))
+        belief, loss = infer_episode(data.tensors(), prior, config, prefix)
+        rows.append({
+            "episode": episode,
+            "goal_x": goal,
+            "distance": float(np.mean(data.distance)),
+            "random": random,
+            **natural_posterior(belief, truth(episode), config.mc_samples,
+                                _seed(config, index, episode, 3)),
+            "svi_loss": loss,
+        })
+    return {"pole_length": pole_length, "episodes": rows}
+
+
+# --------------------------------------------------------------------------------------------
+# Outputs
+
+
+def write_outputs(result: dict, out: Path) -> tuple[Path, Path]:
+    """Write ``toy.json`` and ``toy.png`` under ``out`` (created)."""
+    import json
+
+    out.mkdir(parents=True, exist_ok=True)
+    json_path = out / "toy.json"
+    json_path.write_text(json.dumps(result, indent=1) + "\n")
+    png_path = plot_toy(result, out / "toy.png")
+    return json_path, png_path
+
+
+_COLORS = {"eta_a": "tab:blue", "eta_l": "tab:orange", "eta_x": "tab:green"}
+_LABELS = {"eta_a": r"$\eta_a$ action scale", "eta_l": r"$\eta_l$ pole length (m)",
+           "eta_x": r"$\eta_x$ goal x (m)"}
+
+
+def plot_toy(result: dict, path: Path) -> Path:
+    """Figure 2's layout: a column per task; top, distance to the goal per episode; bottom,
+    posterior mean +- one std (solid, band) and the true value (dashed), episode 0 the prior."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = result["tasks"]
+    move = result["config"].get("move_episode", 0)
+    fig, axes = plt.subplots(2, len(tasks), figsize=(5.0 * len(tasks), 6.4), sharex=True,
+                             squeeze=False)
+    d_max = max(r["distance"] for t in tasks for r in t["episodes"] if r["distance"] is not None)
+    for col, task in enumerate(tasks):
+        rows = task["episodes"]
+        top, bottom = axes[0, col], axes[1, col]
+        eps = [r["episode"] for r in rows if r["distance"] is not None]
+        dist_ = [r["distance"] for r in rows if r["distance"] is not None]
+        top.plot(eps, dist_, "o-", color="k")
+        for e, d in zip(eps, dist_):
+            top.annotate(f"{d:.2f}", (e, d), textcoords="offset points", xytext=(0, 6),
+                         ha="center", fontsize=8)
+        top.set_ylim(0, 1.1 * d_max)
+        top.set_title(f"pole length {task['pole_length']} m")
+        top.set_ylabel("mean tip-to-goal distance (m)" if col == 0 else "")
+        top.annotate("random", (eps[0], dist_[0]), textcoords="offset points", xytext=(8, -4),
+                     fontsize=8)
+        episodes = [r["episode"] for r in rows]
+        for name in FACTORS:
+            mean = np.array([r[name]["mean"] for r in rows])
+            std = np.array([r[name]["std"] for r in rows])
+            true = np.array([r[name]["true"] for r in rows])
+            c = _COLORS[name]
+            bottom.plot(episodes, mean, "o-", color=c, label=_LABELS[name], ms=4)
+            bottom.fill_between(episodes, mean - std, mean + std, color=c, alpha=0.25, lw=0)
+            bottom.plot(episodes, true, "--", color=c, lw=1.2)
+        bottom.set_xlabel("episode (0: prior)")
+        bottom.set_ylabel("posterior mean $\\pm$ std" if col == 0 else "")
+        moved = 0 < move <= max(episodes)
+        for ax in (top, bottom):
+            ax.grid(alpha=0.3)
+            if moved:
+                ax.axvline(move - 0.5, color="grey", lw=0.8, ls=":")
+        if moved:
+            top.text(move - 0.45, 1.02 * d_max, "goal moves", fontsize=8, color="grey")
+        bottom.set_xticks(episodes)
+    axes[1, 0].legend(fontsize=8, loc="lower right")
+    fig.suptitle("Didactic example: inferring the hidden parameters (dashed: true values)",
+                 fontsize=11)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

@@ -1,0 +1,124 @@
+"""The didactic example (paper Figure 2): a reduced run must show both properties of the issue.
+
+1. After episode 1 (200 random steps) every hidden parameter's posterior mean is within 10 % of
+   its true value (eta_x within 0.05 m) on both tasks, and every controlled episode's mean
+   tip-to-goal distance is at most half the random episode's (except the episode in which the
+   goal moves, planned with the old goal by design).
+2. After the episode in which the goal moves, the goal's posterior mean is within 0.05 m of the
+   new goal, and each other parameter's mean has moved by less than twice its posterior std
+   before the move.
+
+Reduced: 3 episodes with the goal moving in episode 3 (the default: 5, moving in 4), 45 steps
+per planned episode, a smaller CEM population, 2 particles and 300 SVI steps (default 400);
+the random episode keeps the paper's 200 steps. Thresholds are the issue's.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from click.testing import CliRunner
+
+from ghp_pyro.cli.toy import toy
+from ghp_pyro.toy import FACTORS, ToyConfig, ToyError, run_toy
+
+REDUCED = dict(episodes=3, move_episode=3, steps=45, population=50, particles=2,
+               svi_steps=300, mc_samples=2000)
+
+
+@pytest.fixture(scope="module")
+def reduced(tmp_path_factory):
+    out = tmp_path_factory.mktemp("toy")
+    return run_toy(ToyConfig(**REDUCED), out=out), out
+
+
+def _rows(result):
+    return {t["pole_length"]: t["episodes"] for t in result["tasks"]}
+
+
+def test_posterior_after_random_episode_and_control(reduced):
+    result, _ = reduced
+    tasks = _rows(result)
+    assert sorted(tasks) == [0.5, 0.7]
+    for length, rows in tasks.items():
+        first = rows[1]
+        assert first["random"]
+        for name in ("eta_a", "eta_l"):
+            p = first[name]
+            assert abs(p["mean"] - p["true"]) <= 0.1 * abs(p["true"]), (length, name, p)
+        assert first["eta_l"]["true"] == length
+        assert abs(first["eta_x"]["mean"] - first["eta_x"]["true"]) <= 0.05, (length, first)
+        random_distance = first["distance"]
+        move = result["config"]["move_episode"]
+        # The move episode is planned with the old goal on purpose (the surprise that
+        # inference after it must absorb), so its tip sits about 1 m from the new goal.
+        for row in rows[2:]:
+            assert not row["random"]
+            if row["episode"] == move:
+                continue
+            assert row["distance"] <= 0.5 * random_distance, (length, row["episode"],
+                                                               row["distance"], random_distance)
+
+
+def test_only_the_goal_follows_the_move(reduced):
+    result, _ = reduced
+    move = result["config"]["move_episode"]
+    new_goal = result["config"]["moved_goal_x"]
+    for length, rows in _rows(result).items():
+        before, after = rows[move - 1], rows[move]
+        assert before["eta_x"]["true"] != after["eta_x"]["true"] == new_goal
+        assert abs(after["eta_x"]["mean"] - new_goal) <= 0.05, (length, after["eta_x"])
+        for name in ("eta_a", "eta_l"):
+            moved = abs(after[name]["mean"] - before[name]["mean"])
+            assert moved < 2 * before[name]["std"], (length, name, moved, before[name])
+
+
+def test_outputs_follow_the_schema(reduced):
+    result, out = reduced
+    on_disk = json.loads((out / "toy.json").read_text())
+    assert on_disk["tasks"] == json.loads(json.dumps(result["tasks"]))
+    for task in on_disk["tasks"]:
+        assert set(task) >= {"pole_length", "episodes"}
+        episodes = task["episodes"]
+        assert [e["episode"] for e in episodes] == list(range(REDUCED["episodes"] + 1))
+        assert episodes[0]["distance"] is None  # episode 0 is the prior
+        for e in episodes:
+            for name in FACTORS:
+                assert set(e[name]) >= {"mean", "std", "true"}
+                assert all(isinstance(e[name][k], float) for k in ("mean", "std", "true"))
+                assert e[name]["std"] > 0
+            if e["episode"]:
+                assert isinstance(e["distance"], float) and e["distance"] >= 0
+        # the prior: softplus of N(0, 1) has mean about 0.81
+        assert episodes[0]["eta_a"]["mean"] == pytest.approx(0.81, abs=0.05)
+    png = (out / "toy.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+
+
+def test_cli_tiny_run(tmp_path):
+    out = tmp_path / "cli"
+    res = CliRunner().invoke(toy, [
+        "--out", str(out), "--episodes", "2", "--steps", "3", "--random-steps", "20",
+        "--population", "10", "--particles", "1", "--horizon", "3", "--svi-steps", "5",
+        "--quiet",
+    ])
+    assert res.exit_code == 0, res.output
+    assert (out / "toy.json").exists() and (out / "toy.png").exists()
+    assert "pole 0.5" in res.output and "pole 0.7" in res.output
+
+
+@pytest.mark.parametrize("args", [["--episodes", "0"], ["--population", "0"],
+                                  ["--svi-steps", "-1"]])
+def test_cli_bad_values_are_usage_errors(tmp_path, args):
+    res = CliRunner().invoke(toy, ["--out", str(tmp_path / "x"), "--quiet", *args])
+    assert res.exit_code == 2
+    assert "must be at least 1" in res.output
+    assert not (tmp_path / "x").exists()
+
+
+def test_config_validation():
+    with pytest.raises(ToyError, match="unknown toy settings"):
+        run_toy(bogus=1)
+    with pytest.raises(ToyError, match="obs_noise"):
+        ToyConfig(obs_noise=0.0)
