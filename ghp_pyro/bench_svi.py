@@ -61,7 +61,7 @@ class HandWrittenELBO:
         elbo = scale * log_lik.sum((-2, -1)) + log_p_minus_q
         penalty = batch.num_data * (self.dynamics.logvar_bound_penalty()
                                     + self.reward.logvar_bound_penalty())
-        return -elbo.mean() + penalty
+        return (-elbo.mean() + penalty) / batch.num_data  # per transition, as Trainer's
 
     def step(self, batch: TransitionBatch) -> float:
         self.optim.zero_grad(set_to_none=True)
@@ -97,6 +97,7 @@ def bench_svi(
     structure = Structured(family, tasks, obs_dim, act_dim,
                            ModelConfig(ensemble_size=ensemble, dynamics_hidden=tuple(hidden)))
     trainer = Trainer(structure, weight_decay=0.0)
+    svi = trainer.svi_for(len(buffer))
     hand = HandWrittenELBO(structure)
     boot = buffer.bootstrap(ensemble)
     batches = [buffer.batch(boot, torch.randint(0, len(buffer), (batch_size,)))
@@ -105,7 +106,7 @@ def bench_svi(
     for i in range(warmup + repeats):
         batch = batches[i % len(batches)]
         t0 = time.perf_counter()
-        trainer.svi.step(batch)
+        svi.step(batch)
         t1 = time.perf_counter()
         hand.step(batch)
         t2 = time.perf_counter()

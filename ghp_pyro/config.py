@@ -30,14 +30,14 @@ class TrainConfig:
     :param steps: SVI steps per round.
     :param batch_size: transitions per member per step.
     :param lr: Adam learning rate.
-    :param weight_decay: L2 decay on net weights.
+    :param weight_decay: L2 decay on net weights, against the per-transition loss (PETS').
     :param num_particles: latent samples per step (the paper's M = 2).
     """
 
     steps: int = 1500
     batch_size: int = 256
     lr: float = 1e-3
-    weight_decay: float = 1e-5
+    weight_decay: float = 5e-5
     num_particles: int = 2
 
 

@@ -59,7 +59,7 @@ class Trainer:
         self,
         structure: Structure,
         lr: float = 1e-3,
-        weight_decay: float = 1e-5,
+        weight_decay: float = 5e-5,
         num_particles: int = 2,
     ) -> None:
         self.structure = structure
@@ -70,8 +70,17 @@ class Trainer:
             return {"lr": lr, "weight_decay": decay}
 
         self.optim = pyro.optim.Adam(optim_args)
-        self.svi = SVI(structure.model, structure.guide, self.optim,
-                       loss=make_elbo(structure, num_particles))
+        self.elbo = make_elbo(structure, num_particles)
+
+    def svi_for(self, num_data: int) -> SVI:
+        """SVI on the ELBO per transition (the full-data ELBO over ``num_data``).
+
+        The optimum is the same; the scale makes the weight decay mean what it means in PETS
+        (a decay against a mean loss), whatever the amount of data.
+        """
+        scale = 1.0 / max(1, num_data)
+        return SVI(poutine.scale(self.structure.model, scale),
+                   poutine.scale(self.structure.guide, scale), self.optim, loss=self.elbo)
 
     def fit(
         self,
@@ -89,10 +98,11 @@ class Trainer:
         device = self.structure.dynamics.input_loc.device
         fit_normalizers(self.structure, buffer.to(device))
         boot = buffer.bootstrap(self.structure.config.ensemble_size, generator)
+        svi = self.svi_for(len(buffer))
         losses = []
         for step, positions in enumerate(_minibatches(len(buffer), batch_size, steps, generator)):
             try:
-                loss = self.svi.step(buffer.batch(boot, positions).to(device)) / len(buffer)
+                loss = svi.step(buffer.batch(boot, positions).to(device))
             except ValueError as e:
                 # The distributions' argument checks are the first to see NaN predictions.
                 if "Expected parameter" not in str(e):
