@@ -14,8 +14,10 @@ from ghp_pyro.cli.toy import toy
 from ghp_pyro.envs.families import FAMILIES, TaskError, get_family
 
 
-class UsageFailure(click.UsageError):
-    """A bad input: printed as one line, exit code 2."""
+class UsageFailure(click.ClickException):
+    """A bad input: printed as one line (``Error: ...``), exit code 2."""
+
+    exit_code = 2
 
 
 def fail(message: str) -> None:
@@ -159,8 +161,12 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
             fail(f"unknown structure {structure!r}; valid: "
                  f"{', '.join(loop.STRUCTURE_CHOICES)} or a .py file")
         if resume:
-            if not run_dir:
-                fail("--resume needs --run-dir (or use the default run directory)")
+            if not run_dir:  # the default directory of the given env, structure and seed
+                run_dir = str(loop.default_run_dir(resolve(
+                    env_name or "cartpole-swingup", preset_name, None,
+                    structure=structure, seed=seed)))
+            if not (Path(run_dir) / "config.yaml").exists():
+                fail(f"--resume: {run_dir} holds no run to resume")
             cfg = Config.load(Path(run_dir) / "config.yaml")
             if env_name and get_family(env_name).name != cfg.env:
                 fail(f"{run_dir} holds a run of {cfg.env}, not {env_name}")
