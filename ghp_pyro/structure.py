@@ -248,8 +248,11 @@ def check_structure_class(obj: object, origin: str) -> type[Structure]:
             f"{origin}: STRUCTURE must be a subclass of ghp_pyro.structure.Structure, "
             f"got {obj!r}"
         )
-    missing = [m for m in REQUIRED if getattr(obj, m, None) in (None,)
-               or getattr(getattr(obj, m), "__isabstractmethod__", False)]
+    def written(name: str) -> bool:  # present and no longer the abstract placeholder
+        attr = getattr(obj, name, None)
+        return attr is not None and not getattr(attr, "__isabstractmethod__", False)
+
+    missing = [m for m in REQUIRED if not written(m)]
     if missing:
         raise StructureError(f"{origin}: structure {obj.__name__} lacks {', '.join(missing)}")
     return obj
