@@ -398,6 +398,7 @@ def fit(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
         rd.path.mkdir(parents=True, exist_ok=True)
         cfg.save(rd.config)
         rd.write_metrics([])
+    point_latest(rd.path)  # now, so that a fit still running or killed is the latest too
     writer = _tensorboard(rd.path) if tensorboard else None
     plan = schedule(cfg, tasks)
     planners = {}
@@ -446,9 +447,7 @@ def fit(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
         progress.close()
         if writer is not None:
             writer.close()
-    summary = summarize_fit(cfg, rd, total_steps, time.perf_counter() - t_start)
-    point_latest(rd.path)
-    return summary
+    return summarize_fit(cfg, rd, total_steps, time.perf_counter() - t_start)
 
 
 def _tensorboard(path: Path):
