@@ -67,12 +67,13 @@ def reseed(seed: int) -> None:
 
 @dataclass
 class Episode:
-    """The transitions of one episode."""
+    """The transitions of one episode, and the env's ``info`` of each step."""
 
     obs: list[np.ndarray] = field(default_factory=list)
     act: list[np.ndarray] = field(default_factory=list)
     next_obs: list[np.ndarray] = field(default_factory=list)
     reward: list[float] = field(default_factory=list)
+    info: list[dict] = field(default_factory=list)
     terminated: bool = False
 
     @property
@@ -87,6 +88,48 @@ class Episode:
             buffer.add(task, np.stack(self.obs), np.stack(self.act), np.stack(self.next_obs),
                        np.asarray(self.reward))
 
+    def tensors(self) -> dict[str, torch.Tensor]:
+        """``obs``, ``act``, ``next_obs`` and ``reward`` as float32 tensors."""
+        def f32(rows) -> torch.Tensor:
+            return torch.as_tensor(np.asarray(rows), dtype=torch.float32)
+
+        return {"obs": f32(np.stack(self.obs)), "act": f32(np.stack(self.act)),
+                "next_obs": f32(np.stack(self.next_obs)), "reward": f32(self.reward)}
+
+
+def play(
+    env: gym.Env,
+    policy: Callable[[np.ndarray], np.ndarray] | None,
+    steps: int,
+    seed: int,
+    reset_options: dict | None = None,
+    on_step: Callable[[Episode], None] | None = None,
+) -> Episode:
+    """One episode of at most ``steps`` steps; ``policy=None`` acts uniformly at random.
+
+    :param reset_options: passed to ``env.reset`` (a family's task settings).
+    :param on_step: called after every step with the episode so far.
+    """
+    obs, _ = env.reset(seed=seed, options=reset_options)
+    env.action_space.seed(seed)
+    episode = Episode()
+    for _ in range(steps):
+        action = env.action_space.sample() if policy is None else policy(obs)
+        action = np.asarray(action, dtype=np.float32).reshape(env.action_space.shape)
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        episode.obs.append(obs)
+        episode.act.append(action)
+        episode.next_obs.append(next_obs)
+        episode.reward.append(float(reward))
+        episode.info.append(info)
+        if on_step is not None:
+            on_step(episode)
+        obs = next_obs
+        if terminated or truncated:
+            episode.terminated = bool(terminated)
+            break
+    return episode
+
 
 def run_episode(
     env: gym.Env,
@@ -97,25 +140,8 @@ def run_episode(
     seed: int,
     on_step: Callable[[Episode], None] | None = None,
 ) -> Episode:
-    """One episode on ``task``; ``policy=None`` acts uniformly at random."""
-    obs, _ = env.reset(seed=seed, options=family.env_task_kwargs(task))
-    env.action_space.seed(seed)
-    episode = Episode()
-    for _ in range(steps):
-        action = env.action_space.sample() if policy is None else policy(obs)
-        action = np.asarray(action, dtype=np.float32).reshape(env.action_space.shape)
-        next_obs, reward, terminated, truncated, _ = env.step(action)
-        episode.obs.append(obs)
-        episode.act.append(action)
-        episode.next_obs.append(next_obs)
-        episode.reward.append(float(reward))
-        if on_step is not None:
-            on_step(episode)
-        obs = next_obs
-        if terminated or truncated:
-            episode.terminated = bool(terminated)
-            break
-    return episode
+    """One episode on ``task`` of ``family`` (see :func:`play`)."""
+    return play(env, policy, steps, seed, family.env_task_kwargs(task), on_step)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -46,6 +46,10 @@ class GaussianEnsemble(PyroModule):
     :param output_dim: size of the target.
     :param hidden: hidden layer sizes, e.g. ``(256, 256, 256)``.
     :param ensemble_size: number of members ``E``.
+    :param heteroscedastic: predict the log-variance from the inputs (PETS). ``False`` learns
+        one log-variance per member and output dimension instead, so that every row weighs the
+        same in the fit of the mean: with a sparse target (a reward that is zero almost
+        everywhere) a heteroscedastic net explains its rare large values away as noise.
     """
 
     def __init__(
@@ -55,8 +59,10 @@ class GaussianEnsemble(PyroModule):
         output_dim: int,
         hidden: Sequence[int],
         ensemble_size: int,
+        heteroscedastic: bool = True,
     ) -> None:
         super().__init__()
+        self.heteroscedastic = bool(heteroscedastic)
         self.input_dims = tuple(int(d) for d in input_dims)
         self.input_dim = sum(self.input_dims)
         self.latent_dim = int(latent_dim)
@@ -110,7 +116,11 @@ class GaussianEnsemble(PyroModule):
         h = F.silu(h)
         for i in range(1, len(self.layers)):
             h = F.silu(self.layers[i](h))
-        return self.head_to_gaussian(self.head(h))
+        out = self.head(h)
+        if not self.heteroscedastic:  # the head's bias alone sets the log-variance
+            d = self.output_dim
+            out = torch.cat((out[..., :d], self.head.bias[..., d:].expand_as(out[..., d:])), -1)
+        return self.head_to_gaussian(out)
 
     def head_to_gaussian(self, out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Split the head's output into mean and softly bounded log-variance, de-standardized."""

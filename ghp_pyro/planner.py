@@ -313,6 +313,8 @@ class _FoldedEnsemble:
         d = net.output_dim
         scale = net.target_scale
         w_head, b_head = net.head.weight.detach(), net.head.bias.detach()
+        if not net.heteroscedastic:  # a constant log-variance: the head's bias alone
+            w_head = torch.cat((w_head[..., :d], torch.zeros_like(w_head[..., d:])), -1)
         # Stored transposed (a column-major view): MKL's skinny-output GEMM runs about twice
         # as fast this way for the head's few output columns (measured, 2 cores).
         self.head_weight = _column_major(

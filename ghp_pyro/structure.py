@@ -47,6 +47,9 @@ class ModelConfig:
     :param reward_hidden: hidden layer sizes of the reward net (paper: 1 x 32).
     :param latent_dim: latent dimensions per factor of variation (paper: 4).
     :param guide_init_scale: initial posterior std of the training latents.
+    :param heteroscedastic_reward: whether the reward net predicts its log-variance from the
+        inputs (as the dynamics net does) or learns one per member; see
+        :class:`~ghp_pyro.nets.GaussianEnsemble`.
     """
 
     ensemble_size: int = 5
@@ -54,6 +57,7 @@ class ModelConfig:
     reward_hidden: tuple[int, ...] = (32,)
     latent_dim: int = 4
     guide_init_scale: float = 0.1
+    heteroscedastic_reward: bool = True
 
 
 class StructureError(TypeError):
@@ -97,7 +101,8 @@ class Structure(PyroModule):
             (obs_dim, act_dim), d_dyn, obs_dim, c.dynamics_hidden, c.ensemble_size
         )
         self.reward = GaussianEnsemble(
-            (obs_dim, act_dim, obs_dim), d_rew, 1, c.reward_hidden, c.ensemble_size
+            (obs_dim, act_dim, obs_dim), d_rew, 1, c.reward_hidden, c.ensemble_size,
+            heteroscedastic=c.heteroscedastic_reward,
         )
         self.guide = AutoNormal(self.model, init_scale=c.guide_init_scale)
         self._captured: dict[str, torch.Tensor | None] | None = None

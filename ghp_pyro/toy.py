@@ -63,7 +63,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -80,6 +80,7 @@ from ghp_pyro.envs.cartpole import (
     cartpole_dynamics,
     cartpole_reward,
 )
+from ghp_pyro.loop import Episode, play
 from ghp_pyro.planner import CEMConfig, CEMPlanner, FunctionModel
 
 __all__ = [
@@ -340,23 +341,6 @@ def natural_posterior(
 # Episodes
 
 
-@dataclass
-class _Episode:
-    obs: list[np.ndarray] = field(default_factory=list)
-    act: list[np.ndarray] = field(default_factory=list)
-    next_obs: list[np.ndarray] = field(default_factory=list)
-    reward: list[float] = field(default_factory=list)
-    distance: list[float] = field(default_factory=list)
-
-    def tensors(self) -> dict[str, Tensor]:
-        return {
-            "obs": torch.as_tensor(np.stack(self.obs), dtype=torch.float32),
-            "act": torch.as_tensor(np.stack(self.act), dtype=torch.float32),
-            "next_obs": torch.as_tensor(np.stack(self.next_obs), dtype=torch.float32),
-            "reward": torch.as_tensor(np.asarray(self.reward), dtype=torch.float32),
-        }
-
-
 def _planner(config: ToyConfig, generator: torch.Generator) -> CEMPlanner:
     def dynamics(obs: Tensor, act: Tensor, z: Tensor) -> Tensor:
         return cartpole_dynamics(obs, act, to_eta(z))
@@ -372,31 +356,6 @@ def _planner(config: ToyConfig, generator: torch.Generator) -> CEMPlanner:
         particles=config.particles,
     )
     return CEMPlanner(model, [-1.0], [1.0], cfg, termination_fn=None, generator=generator)
-
-
-def _run_episode(
-    env: CartPoleSwingUpEnv,
-    steps: int,
-    seed: int,
-    act: Callable[[np.ndarray], np.ndarray] | None,
-    on_step: Callable[[], None],
-) -> _Episode:
-    """One episode; ``act=None`` acts uniformly at random in [-1, 1]."""
-    obs, _ = env.reset(seed=seed)
-    env.action_space.seed(seed)
-    ep = _Episode()
-    for _ in range(steps):
-        a = env.action_space.sample() if act is None else act(obs)
-        a = np.asarray(a, dtype=np.float32).reshape(1)
-        next_obs, r, _, _, info = env.step(a)
-        ep.obs.append(obs)
-        ep.act.append(a)
-        ep.next_obs.append(next_obs)
-        ep.reward.append(float(r))
-        ep.distance.append(float(info["tip_distance"]))
-        obs = next_obs
-        on_step()
-    return ep
 
 
 def _seed(config: ToyConfig, task: int, episode: int, purpose: int) -> int:
@@ -505,26 +464,26 @@ def _run_task(config: ToyConfig, index: int, pole_length: float, bar) -> dict:
             latents = {"dynamics": z, "reward": z}
             return planner.plan(torch.as_tensor(obs, dtype=torch.float32), latents).numpy()
 
-        def on_step() -> None:
+        def on_step(_episode: Episode) -> None:
             if bar is not None:
                 bar.update(1)
 
         if bar is not None:
             bar.set_postfix_str(f"l={pole_length} episode {episode}")
         torch.manual_seed(_seed(config, index, episode, 1))
-        data = _run_episode(
+        data = play(
             env,
+            None if random else act,
             config.random_steps if random else config.steps,
             _seed(config, index, episode, 0),
-            None if random else act,
-            on_step,
+            on_step=on_step,
         )
         pyro.set_rng_seed(_seed(config, index, episode, 2))
         belief, loss = infer_episode(data.tensors(), prior, config, prefix)
         rows.append({
             "episode": episode,
             "goal_x": goal,
-            "distance": float(np.mean(data.distance)),
+            "distance": float(np.mean([info["tip_distance"] for info in data.info])),
             "random": random,
             **natural_posterior(belief, truth(episode), config.mc_samples,
                                 _seed(config, index, episode, 3)),

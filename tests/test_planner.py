@@ -175,10 +175,12 @@ def test_latents_fresh_per_iteration_or_once_per_step() -> None:
 # The learned model's fast path
 
 
-def _random_nets(obs_dim=3, act_dim=2, latent_dim=4, ensemble=5, seed=0):
+def _random_nets(obs_dim=3, act_dim=2, latent_dim=4, ensemble=5, seed=0,
+                 heteroscedastic_reward=True):
     torch.manual_seed(seed)
     dynamics = GaussianEnsemble((obs_dim, act_dim), latent_dim, obs_dim, (32, 48, 32), ensemble)
-    reward = GaussianEnsemble((obs_dim, act_dim, obs_dim), latent_dim, 1, (16,), ensemble)
+    reward = GaussianEnsemble((obs_dim, act_dim, obs_dim), latent_dim, 1, (16,), ensemble,
+                              heteroscedastic=heteroscedastic_reward)
     with torch.no_grad():  # non-trivial standardization, to exercise its folding
         for net in (dynamics, reward):
             net.fit_normalizer(
@@ -188,8 +190,9 @@ def _random_nets(obs_dim=3, act_dim=2, latent_dim=4, ensemble=5, seed=0):
     return dynamics, reward
 
 
-def test_fast_kernels_match_gaussian_ensemble_forward() -> None:
-    dynamics, reward = _random_nets()
+@pytest.mark.parametrize("heteroscedastic_reward", [True, False])
+def test_fast_kernels_match_gaussian_ensemble_forward(heteroscedastic_reward: bool) -> None:
+    dynamics, reward = _random_nets(heteroscedastic_reward=heteroscedastic_reward)
     model = LearnedModel(dynamics, reward)
     obs, act, nxt = torch.randn(5, 40, 3), torch.randn(5, 40, 2), torch.randn(5, 40, 3)
     z = torch.randn(5, 40, 4)

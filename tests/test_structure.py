@@ -182,3 +182,30 @@ def test_bad_structure_files_say_what_is_wrong(tmp_path):
     )
     with pytest.raises(StructureError, match="lacks model"):
         load_structure(str(incomplete))
+
+
+def test_homoscedastic_reward_fits_rare_rewards_a_heteroscedastic_net_explains_away():
+    # A reward that is zero almost everywhere (a sharp bump, as the swing-up's): a net that
+    # predicts its own variance calls the rare bump rows noise; a constant variance fits them.
+    family = get_family("cartpole-swingup")
+    task = family.split("train", 0)[0]
+    g = torch.Generator().manual_seed(0)
+    obs, act = torch.randn(600, 5, generator=g), torch.rand(600, 1, generator=g) * 2 - 1
+    nxt = obs + 0.1 * torch.randn(600, 5, generator=g)
+    reward = torch.exp(-((nxt[:, :2] - 1.0) ** 2).sum(-1) / (2 * 0.3**2))
+    bump = reward > 0.1
+    assert 10 < int(bump.sum()) < 60
+    buf = ReplayBuffer(family, [task])
+    buf.add(task, obs, act, nxt, reward)
+    error = {}
+    for heteroscedastic in (True, False):
+        pyro.clear_param_store()
+        pyro.set_rng_seed(0)
+        config = ModelConfig(ensemble_size=3, dynamics_hidden=(16,), reward_hidden=(32,),
+                             heteroscedastic_reward=heteroscedastic)
+        structure = STRUCTURES["generalist"](family, [task], 5, 1, config)
+        Trainer(structure, lr=1e-2).fit(buf, 300, 600, torch.Generator().manual_seed(0))
+        with torch.no_grad():
+            mean = structure.reward((obs, act, nxt))[0].squeeze(-1).mean(0)
+        error[heteroscedastic] = float(((mean - reward)[bump] ** 2).mean().sqrt())
+    assert error[False] < 0.6 * error[True], error
