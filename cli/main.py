@@ -10,6 +10,7 @@ from pathlib import Path
 import click
 
 from ghp_pyro.cli.bench import bench
+from ghp_pyro.cli.pearl import pearl
 from ghp_pyro.cli.toy import toy
 from ghp_pyro.envs.families import FAMILIES, TaskError, get_family
 
@@ -193,7 +194,8 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
 
 
 @main.command()
-@click.option("--run-dir", default=None, help="A fit's run directory (default: runs/latest).")
+@click.option("--run-dir", default=None,
+              help="A fit's (or pearl's) run directory (default: runs/latest).")
 @click.option("--task", "split", default="holdout", show_default=True,
               help="A split (holdout, weak, train) or one task as factor=value,...")
 @click.option("--episodes", type=int, default=None,
@@ -207,17 +209,25 @@ def adapt(run_dir, split, episodes, quiet):
     adapt/<split>/metrics.jsonl and summary.json in the run directory.
     """
     from ghp_pyro import loop
+    from ghp_pyro.baselines.pearl import PearlRun, adapt_pearl, is_pearl_run
 
     with user_errors():
-        run = loop.Run.load(_latest_run(run_dir))
-        run.family.resolve_tasks(split, run.cfg.split_seed)
-        summary = loop.adapt(run, split, episodes, _progress(quiet))
+        path = _latest_run(run_dir)
+        if is_pearl_run(path):
+            run = PearlRun.load(path)[0]
+            run.family.resolve_tasks(split, run.cfg.split_seed)
+            summary = adapt_pearl(run, split, episodes, _progress(quiet))
+        else:
+            run = loop.Run.load(path)
+            run.family.resolve_tasks(split, run.cfg.split_seed)
+            summary = loop.adapt(run, split, episodes, _progress(quiet))
     click.echo(f"{split}: return {summary['return']}, first episode "
                f"{summary['first_episode_return']}, oracle fraction {summary['oracle_fraction']}")
 
 
 @main.command()
-@click.option("--run-dir", default=None, help="A fit's run directory (default: runs/latest).")
+@click.option("--run-dir", default=None,
+              help="A fit's (or pearl's) run directory (default: runs/latest).")
 @click.option("--episodes", type=int, default=None,
               help="Episodes per task (default: the config's adapt.eval_episodes, 5).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
@@ -227,10 +237,14 @@ def evaluate(run_dir, episodes, quiet):
     Prints a table and writes evaluation.json in the run directory.
     """
     from ghp_pyro import loop
+    from ghp_pyro.baselines.pearl import evaluate_pearl, is_pearl_run
 
     with user_errors():
-        run = loop.Run.load(_latest_run(run_dir))
-        result = loop.evaluate(run, episodes, _progress(quiet))
+        path = _latest_run(run_dir)
+        if is_pearl_run(path):
+            result = evaluate_pearl(path, episodes, _progress(quiet))
+        else:
+            result = loop.evaluate(loop.Run.load(path), episodes, _progress(quiet))
     click.echo(f"{'split':<9}{'return':>10}{'first ep.':>11}{'oracle frac.':>14}")
     for split, s in result["splits"].items():
         frac = "-" if s["oracle_fraction"] is None else f"{s['oracle_fraction']:.3f}"
@@ -269,6 +283,7 @@ def plot(run_dirs, out):
 
 
 main.add_command(bench)
+main.add_command(pearl)
 main.add_command(toy)
 
 

@@ -132,12 +132,14 @@ def _plot_adaptation(runs: list[RunDir], path: Path) -> Path | None:
 
 
 def _plot_posteriors(runs: list[RunDir], path: Path) -> Path | None:
-    """The first run's trained per-value latents, and its test latents over adaptation."""
+    """The first latent model's trained per-value latents, and its test latents over adaptation."""
+    from ghp_pyro.baselines.pearl import is_pearl_run
     from ghp_pyro.loop import Run
 
-    rd = runs[0]
-    if not rd.checkpoint.exists():
+    fitted = [r for r in runs if r.checkpoint.exists() and not is_pearl_run(r.path)]
+    if not fitted:
         return None
+    rd = fitted[0]
     run = Run.load(rd.path)
     structure = run.learner.structures[0]
     if not structure.has_latents:

@@ -1,0 +1,155 @@
+"""``ghp-pyro pearl``: train the PEARL baseline, see :mod:`ghp_pyro.baselines.pearl`.
+
+Import-light: torch is imported inside the command, so attaching it to the main CLI group
+costs nothing until it runs.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import click
+
+if TYPE_CHECKING:
+    from ghp_pyro.baselines.pearl import PearlConfig
+    from ghp_pyro.loop import Progress
+
+# Spelled out, not imported, to keep this module free of torch (a test checks they match).
+ENV_NAMES = ("cartpole-swingup", "direction-ant", "crippled-leg-direction-ant")
+PRESETS = ("smoke", "cpu", "paper")
+TASK_SETS = ("train", "wide")
+
+
+class PearlUsageError(click.ClickException):
+    """A bad input: printed as one line (``Error: ...``), exit code 2."""
+
+    exit_code = 2
+
+
+def _progress(quiet: bool) -> Progress:
+    from ghp_pyro.loop import Progress
+
+    if quiet:
+        return Progress()
+    from tqdm.auto import tqdm
+
+    state: dict = {}
+
+    def start(total: int, done: int, desc: str) -> None:
+        state["bar"] = tqdm(total=total, initial=done, desc=desc, unit="iteration",
+                            dynamic_ncols=True, file=sys.stderr)
+
+    def advance(line: dict) -> None:
+        bar = state["bar"]
+        extra = f", q loss {line['q_loss']:.3g}" if "q_loss" in line else ""
+        bar.set_postfix_str(f"return {line['return']:.2f}{extra}")
+        bar.update(1)
+
+    def close() -> None:
+        if "bar" in state:
+            state.pop("bar").close()
+
+    return Progress(start, advance, close)
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("--env", "env_name", default=None,
+              help="Task family: " + ", ".join(ENV_NAMES) + ". Default: cartpole-swingup.")
+@click.option("--preset", "preset_name", default=None,
+              help="smoke: seconds (tests); cpu: the cartpole family on a 2-core CPU in about "
+                   "40 minutes; paper: the original's hyperparameters (GPU scale). "
+                   "Default: cpu.")
+@click.option("--tasks", "task_set", default=None,
+              help="train: the family's training tasks (PEARL); wide: the larger 'wide' task "
+                   "set, never the weak or holdout tasks (PEARL-N). Default: train.")
+@click.option("--seed", type=int, default=None, help="Run seed (default 0).")
+@click.option("--run-dir", default=None,
+              help="Run directory (default: runs/<env>_pearl_seed<seed>, or "
+                   "runs/<env>_pearl-wide_seed<seed> with --tasks wide).")
+@click.option("--resume", is_flag=True,
+              help="Continue the run in --run-dir from its last completed iteration.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def pearl(env_name: str | None, preset_name: str | None, task_set: str | None,
+          seed: int | None, run_dir: str | None, resume: bool, quiet: bool) -> None:
+    """Train PEARL (Rakelly et al., ICML 2019), the model-free meta-RL baseline.
+
+    SAC with twin Q nets, a value net and a tanh-Gaussian policy, conditioned on a task latent
+    z inferred by a permutation-invariant context encoder (a product of Gaussian factors, one
+    per transition). Each iteration collects episodes on sampled training tasks with z from
+    the prior and from the posterior, then takes gradient steps on meta-batches of tasks.
+
+    The run directory gets config.yaml, metrics.jsonl (one line per episode), a checkpoint
+    after every iteration and summary.json. Test it on unseen tasks with
+    `ghp-pyro evaluate --run-dir DIR`: one episode with z from the prior, then z from the
+    posterior of everything collected in the task.
+    """
+    from ghp_pyro.checkpoint import CheckpointError
+    from ghp_pyro.config import ConfigError
+    from ghp_pyro.envs.families import TaskError, get_family
+    from ghp_pyro.inference import NonFiniteLossError
+    from ghp_pyro.loop import RunError
+
+    try:
+        for value, valid, what in ((preset_name, PRESETS, "preset"),
+                                   (task_set, TASK_SETS, "task set")):
+            if value is not None and value not in valid:
+                raise PearlUsageError(f"unknown {what} {value!r}; valid: {', '.join(valid)}")
+        if env_name is not None:
+            env_name = get_family(env_name).name
+        cfg, run_dir = _resolve(env_name, preset_name, task_set, seed, run_dir, resume)
+    except (TaskError, ConfigError, CheckpointError, RunError) as e:
+        raise PearlUsageError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
+
+    import torch  # noqa: F401  (the heavy imports, after the input is checked)
+
+    from ghp_pyro.baselines.pearl import fit_pearl
+
+    click.echo(f"pearl ({cfg.structure}) on {cfg.env} ({cfg.preset} preset, seed {cfg.seed}) "
+               f"-> {run_dir}", err=True)
+    try:
+        summary = fit_pearl(cfg, run_dir, resume=resume, progress=_progress(quiet))
+    except (CheckpointError, RunError) as e:
+        raise PearlUsageError(str(e).splitlines()[0]) from None
+    except NonFiniteLossError as e:
+        raise click.ClickException(f"{e}; the last good checkpoint is kept") from None
+    except KeyboardInterrupt:
+        click.echo(f"interrupted; the last completed iteration is saved. Continue with: "
+                   f"ghp-pyro pearl --resume --run-dir {run_dir}", err=True)
+        sys.exit(130)
+    train = summary["train"]
+    click.echo(f"done in {summary['wall_s']:.0f} s, {summary['total_steps']} steps; "
+               f"training tasks: return {train['return']}, oracle fraction "
+               f"{train['oracle_fraction']}")
+
+
+def _resolve(env_name: str | None, preset_name: str | None, task_set: str | None,
+             seed: int | None, run_dir: str | None, resume: bool) -> tuple[PearlConfig, str]:
+    """The config and run directory of the command (bad input raises one-line errors)."""
+    from ghp_pyro.baselines.pearl import (
+        PearlConfig,
+        default_run_dir,
+        is_pearl_run,
+        pearl_preset,
+    )
+
+    fresh = pearl_preset(env_name or "cartpole-swingup", preset_name or "cpu",
+                         task_set or "train", **({} if seed is None else {"seed": seed}))
+    run_dir = run_dir or str(default_run_dir(fresh))
+    path = Path(run_dir)
+    if not resume:
+        if (path / "checkpoint.pt").exists():
+            raise PearlUsageError(f"{run_dir} already holds a run; pass --resume to continue "
+                                  "it, or --run-dir for a new one")
+        return fresh, run_dir
+    if not (path / "config.yaml").exists():
+        raise PearlUsageError(f"--resume: {run_dir} holds no run to resume")
+    if not is_pearl_run(path):
+        raise PearlUsageError(f"--resume: {run_dir} holds a GHP-MDP run, not a PEARL run")
+    cfg = PearlConfig.load(path / "config.yaml")
+    for given, held, what in ((env_name, cfg.env, "env"), (task_set, cfg.tasks, "task set"),
+                              (seed, cfg.seed, "seed"), (preset_name, cfg.preset, "preset")):
+        if given is not None and given != held:
+            raise PearlUsageError(f"{run_dir} holds a run of {what} {held}, not {given}")
+    return cfg, run_dir

@@ -1,0 +1,311 @@
+"""The PEARL baseline: encoder, SAC, task inference, resume, the command line (tiny budgets)."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from ghp_pyro.baselines.pearl import (
+    ContextEncoder,
+    PearlLearner,
+    TaskBuffers,
+    context_of,
+    default_run_dir,
+    evaluate_pearl,
+    fit_pearl,
+    is_pearl_run,
+    pearl_preset,
+    training_tasks,
+)
+from ghp_pyro.checkpoint import CheckpointError, save_checkpoint
+from ghp_pyro.cli.pearl import ENV_NAMES, PRESETS, TASK_SETS, pearl
+from ghp_pyro.config import PRESETS as GHP_PRESETS
+from ghp_pyro.envs.families import FAMILIES, get_family
+from ghp_pyro.loop import Progress, reseed
+
+
+@pytest.fixture(autouse=True)
+def single_thread(fresh_pyro):
+    """After conftest's fixture: one thread, as the shared CPU asks."""
+    torch.set_num_threads(1)
+
+
+def read_jsonl(path):
+    return [json.loads(x) for x in Path(path).read_text().splitlines()]
+
+
+def strip_timing(lines):
+    return [{k: v for k, v in m.items() if k != "wall_s"} for m in lines]
+
+
+def tiny(**overrides):
+    """A smoke config for a synthetic task: 1-D observations and actions."""
+    return pearl_preset("cartpole-swingup", "smoke", **overrides)
+
+
+# ---------------------------------------------------------------------------------------------
+# 1. The encoder
+
+
+def test_encoder_is_permutation_invariant_product_of_gaussians():
+    torch.manual_seed(0)
+    encoder = ContextEncoder(context_dim=7, latent_dim=5, hidden=(32, 32))
+    context = torch.randn(3, 60, 7)
+    loc, var = encoder(context)
+    perm = torch.randperm(60)
+    loc_p, var_p = encoder(context[:, perm])
+    assert loc.shape == var.shape == (3, 5)
+    torch.testing.assert_close(loc_p, loc, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(var_p, var, atol=1e-5, rtol=1e-5)
+    # A product: the same context twice is twice the evidence (half the variance, same mean).
+    loc2, var2 = encoder(torch.cat([context, context], 1))
+    torch.testing.assert_close(var2, var / 2, atol=1e-6, rtol=1e-4)
+    torch.testing.assert_close(loc2, loc, atol=1e-5, rtol=1e-4)
+    # Different tasks' contexts give different posteriors (the rows are not mixed).
+    assert not torch.allclose(loc[0], loc[1])
+
+
+# ---------------------------------------------------------------------------------------------
+# 2. Task inference: two tasks whose reward differs in sign
+
+
+def test_posteriors_of_two_reward_tasks_separate_after_training():
+    reseed(0)
+    cfg = tiny(latent_dim=2, hidden=(32, 32), encoder_hidden=(32,), meta_batch=4,
+               batch_size=32, context_batch=16, lr=3e-3, discount=0.5)
+    learner = PearlLearner(cfg, obs_dim=1, act_dim=1)
+    buffers = TaskBuffers(2, 1, 1, capacity=1000)
+    rng = np.random.default_rng(0)
+    for task, sign in enumerate((1.0, -1.0)):  # r = a on task 0, r = -a on task 1
+        x, a = rng.uniform(-1, 1, (500, 1)), rng.uniform(-1, 1, (500, 1))
+        buffers.add(task, x, a, sign * a[:, 0], x, np.zeros(500))
+
+    def posteriors():
+        out = []
+        for task in (0, 1):
+            ctx = context_of(buffers.sample(torch.tensor([task]), 32), True)[0]
+            loc, var = learner.posterior(ctx)
+            out.append((loc, var.sqrt()))
+        return out
+
+    (m0, s0), (m1, s1) = posteriors()
+    assert (m0 - m1).norm() < 2 * max(s0.max(), s1.max())  # untrained: not separated
+    losses = learner.train(buffers, buffers, 400)  # the Bellman loss trains the encoder
+    assert all(np.isfinite(v) for v in losses.values())
+    (m0, s0), (m1, s1) = posteriors()
+    assert (m0 - m1).norm() > 2 * max(s0.max(), s1.max()), (m0, s0, m1, s1)
+
+
+# ---------------------------------------------------------------------------------------------
+# 3. SAC on one easy task
+
+
+def point_episode(policy, seed, steps=15):
+    """A 1-D point from x ~ 0 to the goal x = 1; reward -|x - 1|; x' = x + 0.25 a."""
+    rng = np.random.default_rng(seed)
+    x = float(rng.normal(0.0, 0.05))
+    obs, act, rew, nxt = [], [], [], []
+    for _ in range(steps):
+        o = np.array([x], np.float32)
+        a = np.asarray(policy(o), np.float32).reshape(1)
+        x = float(np.clip(x + 0.25 * a[0], -3.0, 3.0))
+        obs.append(o), act.append(a), nxt.append(np.array([x], np.float32))
+        rew.append(-abs(x - 1.0))
+    return np.stack(obs), np.stack(act), np.array(rew), np.stack(nxt), np.zeros(steps)
+
+
+def test_sac_beats_a_random_policy_on_an_easy_task():
+    reseed(0)
+    cfg = tiny(latent_dim=1, hidden=(32, 32), meta_batch=1, batch_size=64, context_batch=8,
+               discount=0.9, lr=3e-3)
+    learner = PearlLearner(cfg, obs_dim=1, act_dim=1)
+    replay, context = TaskBuffers(1, 1, 1, 10_000), TaskBuffers(1, 1, 1, 10_000)
+    z = torch.zeros(1)  # one task: z carries nothing
+    for it in range(15):
+        data = point_episode(lambda o: learner.act(o, z), 1000 + it)
+        replay.add(0, *data)
+        context.add(0, *data)
+        learner.train(replay, context, 40)
+    rng = np.random.default_rng(0)
+    trained = np.mean([point_episode(lambda o: learner.act(o, z, deterministic=True), s)[2].sum()
+                       for s in range(5)])
+    random = np.mean([point_episode(lambda o: rng.uniform(-1, 1, 1), s)[2].sum()
+                      for s in range(5)])
+    # Random: about -16; straight to the goal: about -1.5.
+    assert trained > random + 8.0, (trained, random)
+
+
+# ---------------------------------------------------------------------------------------------
+# 4. Checkpoints and resume
+
+
+class Stop(Exception):
+    pass
+
+
+def stop_after(iterations: int) -> Progress:
+    count = {"n": 0}
+
+    def advance(line: dict) -> None:
+        count["n"] += 1
+        if count["n"] == iterations:
+            raise Stop
+
+    return Progress(advance=advance)
+
+
+def test_resume_continues_exactly_and_a_bad_checkpoint_is_named(tmp_path):
+    cfg = pearl_preset("cartpole-swingup", "smoke", iterations=3, oracle_preset=None,
+                       posterior_episodes=1)
+    reference = tmp_path / "reference"
+    summary = fit_pearl(cfg, reference)
+    expected = read_jsonl(reference / "metrics.jsonl")
+    assert summary["total_steps"] == expected[-1]["total_steps"]
+    assert {m["iteration"] for m in expected} == {0, 1, 2}
+    assert {m["phase"] for m in expected} == {"initial", "prior", "posterior", "posterior_rl"}
+    assert all(m["oracle_fraction"] is None for m in expected)
+
+    run = tmp_path / "run"
+    with pytest.raises(Stop):
+        fit_pearl(cfg, run, progress=stop_after(1))
+    state = torch.load(run / "checkpoint.pt", weights_only=True)
+    assert state["iteration"] == 1 and 0 < state["episode"] < len(expected)
+    # A kill inside the next iteration: lines past the checkpoint, the last one cut short.
+    partial = json.dumps({**expected[state["episode"]], "return": 123.0}) + "\n"
+    metrics = run / "metrics.jsonl"
+    metrics.write_text(metrics.read_text() + partial + '{"episode": 9')
+    fit_pearl(cfg, run, resume=True)
+    assert strip_timing(read_jsonl(metrics)) == strip_timing(expected)
+    a = torch.load(reference / "checkpoint.pt", weights_only=True)
+    b = torch.load(run / "checkpoint.pt", weights_only=True)
+    for net, params in a["learner"]["nets"].items():
+        for name, value in params.items():
+            assert torch.equal(value, b["learner"]["nets"][net][name]), (net, name)
+    for key in ("obs", "act", "reward", "size"):
+        assert torch.equal(a["replay"][key], b["replay"][key]), key
+
+    data = (run / "checkpoint.pt").read_bytes()
+    (run / "checkpoint.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="not a readable ghp-pyro checkpoint"):
+        fit_pearl(cfg, run, resume=True)
+    with pytest.raises(CheckpointError, match="not a readable ghp-pyro checkpoint"):
+        evaluate_pearl(run)
+    r = CliRunner().invoke(pearl, ["--resume", "--run-dir", str(run), "--quiet"])
+    assert r.exit_code == 2 and "not a readable ghp-pyro checkpoint" in r.output, r.output
+    save_checkpoint(run / "checkpoint.pt", {"env": "cartpole-swingup", "episode": 3})
+    with pytest.raises(CheckpointError, match="not a PEARL checkpoint"):
+        fit_pearl(cfg, run, resume=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# 5. The command line and the evaluation
+
+
+def test_cli_smoke_run_then_evaluate(tmp_path):
+    run = tmp_path / "run"
+    r = CliRunner().invoke(pearl, ["--preset", "smoke", "--run-dir", str(run), "--quiet"],
+                           catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    for name in ("config.yaml", "metrics.jsonl", "summary.json", "checkpoint.pt"):
+        assert (run / name).exists(), name
+    assert is_pearl_run(run)
+    cfg = pearl_preset("cartpole-swingup", "smoke")
+    tasks = get_family("cartpole-swingup").split("train")
+    metrics = read_jsonl(run / "metrics.jsonl")
+    per_iteration = cfg.tasks_per_iteration * (cfg.prior_episodes + cfg.extra_posterior_episodes)
+    assert len(metrics) == len(tasks) * cfg.initial_episodes + cfg.iterations * per_iteration
+    assert [m["episode"] for m in metrics] == list(range(len(metrics)))
+    assert {m["phase"] for m in metrics} == {"initial", "prior", "posterior_rl"}
+    assert metrics[-1]["total_steps"] == sum(m["steps"] for m in metrics)
+    assert all("oracle_fraction" in m for m in metrics)
+    assert any(m["oracle_fraction"] is not None for m in metrics)
+    assert "q_loss" in metrics[-1] and "q_loss" not in metrics[0]
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["structure"] == "pearl" and summary["env"] == "cartpole-swingup"
+    assert summary["total_steps"] == metrics[-1]["total_steps"]
+    assert summary["train"]["return"] is not None
+    state = torch.load(run / "checkpoint.pt", weights_only=True)
+    assert state["iteration"] == cfg.iterations and state["episode"] == len(metrics)
+
+    # Resuming a finished run does nothing more.
+    r = CliRunner().invoke(pearl, ["--resume", "--run-dir", str(run), "--quiet"])
+    assert r.exit_code == 0, r.output
+    assert len(read_jsonl(run / "metrics.jsonl")) == len(metrics)
+
+    result = evaluate_pearl(run, episodes=2)
+    assert set(result["splits"]) == {"weak", "holdout"}
+    assert json.loads((run / "evaluation.json").read_text()) == result
+    family = get_family("cartpole-swingup")
+    for split in ("weak", "holdout"):
+        lines = read_jsonl(run / "adapt" / f"eval_{split}" / "metrics.jsonl")
+        assert len(lines) == 2 * len(family.split(split))
+        assert [m["z_source"] for m in lines[:2]] == ["prior", "posterior"]
+        assert lines[1]["context_transitions"] == lines[0]["steps"]
+        s = json.loads((run / "adapt" / f"eval_{split}" / "summary.json").read_text())
+        assert s["episodes_per_task"] == 2 and len(s["tasks"]) == len(family.split(split))
+        firsts = [m["return"] for m in lines if m["episode"] == 0]
+        assert s["first_episode_return"] == pytest.approx(np.mean(firsts), abs=1e-4)
+    summary = json.loads((run / "summary.json").read_text())
+    assert {"weak", "holdout"} <= set(summary)
+
+
+def test_cli_bad_inputs_are_one_line_exit_2(tmp_path):
+    run = tmp_path / "run"
+    assert ENV_NAMES == tuple(FAMILIES) and PRESETS == GHP_PRESETS
+    assert TASK_SETS == ("train", "wide")
+    r = CliRunner().invoke(pearl, ["--help"])
+    assert r.exit_code == 0 and "Rakelly" in r.output and "--tasks" in r.output
+    for args, message in [
+        (["--env", "hopper"], "unknown env 'hopper'; valid: cartpole-swingup"),
+        (["--tasks", "weak"], "unknown task set 'weak'; valid: train, wide"),
+        (["--preset", "huge"], "unknown preset 'huge'; valid: smoke, cpu, paper"),
+        (["--resume", "--run-dir", str(tmp_path / "nowhere")], "holds no run to resume"),
+    ]:
+        r = CliRunner().invoke(pearl, args)
+        assert r.exit_code == 2, (args, r.output)
+        assert message in r.output, (args, r.output)
+        assert len(r.output.strip().splitlines()) == 1 and "Traceback" not in r.output
+    save_checkpoint(run / "checkpoint.pt", {"env": "cartpole-swingup"})
+    r = CliRunner().invoke(pearl, ["--preset", "smoke", "--run-dir", str(run)])
+    assert r.exit_code == 2 and "already holds a run" in r.output, r.output
+    (run / "config.yaml").write_text("env: cartpole-swingup\nstructure: structured\n")
+    assert not is_pearl_run(run)
+    r = CliRunner().invoke(pearl, ["--resume", "--run-dir", str(run)])
+    assert r.exit_code == 2 and "not a PEARL run" in r.output, r.output
+
+
+def test_wide_task_set_never_trains_on_test_tasks():
+    family = get_family("cartpole-swingup")
+    cfg = pearl_preset("cartpole-swingup", "cpu", tasks="wide", seed=3)
+    wide = training_tasks(cfg)
+    assert wide == family.split("wide")
+    assert len(wide) > len(family.split("train"))
+    assert not set(wide) & (set(family.split("weak")) | set(family.split("holdout")))
+    assert cfg.structure == "pearl-wide"
+    assert default_run_dir(cfg) == Path("runs/cartpole-swingup_pearl-wide_seed3")
+    assert pearl_preset("cartpole-swingup", "paper").hidden == (300, 300, 300)
+
+
+def test_main_cli_treats_a_pearl_run_like_a_fit(tmp_path):
+    from ghp_pyro.cli.main import main
+
+    def ghp(*args):
+        r = CliRunner().invoke(main, [str(a) for a in args])
+        assert r.exit_code == 0, r.output
+        return r.output
+
+    pearl_run, fit_run = tmp_path / "pearl", tmp_path / "fit"
+    ghp("pearl", "--preset", "smoke", "--run-dir", pearl_run, "--quiet")
+    ghp("fit", "--preset", "smoke", "--run-dir", fit_run, "--quiet")
+    out = ghp("evaluate", "--run-dir", pearl_run, "--episodes", "1", "--quiet")
+    assert "weak" in out and "holdout" in out
+    assert (pearl_run / "evaluation.json").exists()
+    out = ghp("adapt", "--run-dir", pearl_run, "--task", "holdout", "--quiet")
+    assert out.startswith("holdout: return")
+    assert (pearl_run / "adapt" / "holdout" / "summary.json").exists()
+    written = ghp("plot", pearl_run, fit_run, "--out", tmp_path / "plots").split()
+    assert any(p.endswith("learning_curves.png") for p in written), written
+    assert all(Path(p).stat().st_size > 0 for p in written)
