@@ -11,6 +11,7 @@ import click
 
 from ghp_pyro.cli.bench import bench
 from ghp_pyro.cli.pearl import pearl
+from ghp_pyro.cli.sweep import sweep
 from ghp_pyro.cli.toy import toy
 from ghp_pyro.envs.families import FAMILIES, TaskError, get_family
 
@@ -284,6 +285,7 @@ def plot(run_dirs, out):
 
 main.add_command(bench)
 main.add_command(pearl)
+main.add_command(sweep)
 main.add_command(toy)
 
 

@@ -1,0 +1,119 @@
+"""``ghp-pyro sweep``: every (structure, seed) fit and evaluation as Ray tasks, see
+:mod:`ghp_pyro.sweep`.
+
+Import-light: Ray and the library are imported inside the command, so attaching it to the main
+CLI group costs nothing until it runs, and the CLI works without Ray installed.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import click
+
+STRUCTURES = "joint,structured,generalist,specialist"
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("--env", "env_name", default="cartpole-swingup", show_default=True,
+              help="Task family: cartpole-swingup, direction-ant, crippled-leg-direction-ant.")
+@click.option("--structures", default=STRUCTURES, show_default=True,
+              help="Comma-separated structures: joint, structured, generalist, specialist, "
+                   "or PATH.py files defining STRUCTURE.")
+@click.option("--seeds", default="0-4", show_default=True,
+              help="Run seeds: a range (0-4), a list (0,2,5) or both (0-2,7).")
+@click.option("--preset", "preset_name", default="cpu", show_default=True,
+              type=click.Choice(["smoke", "cpu", "paper"]),
+              help="smoke: seconds (tests); cpu: laptop scale; paper: the paper's sizes.")
+@click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
+              help="YAML file overriding any value of the preset, for every run.")
+@click.option("--root", default="runs/sweep", show_default=True,
+              type=click.Path(file_okay=False),
+              help="Where the run directories (<env>_<structure>_seed<seed>), plots, "
+                   "sweep.json and sweep.md go.")
+@click.option("--address", default=None,
+              help="An existing Ray cluster (auto, HOST:6379 or ray://HOST:10001); its nodes "
+                   "need ghp-pyro installed and --root on a shared filesystem. "
+                   "Default: start a local Ray instance.")
+@click.option("--num-cpus", type=int, default=None,
+              help="CPUs of the local Ray instance, i.e. runs at once (default: all cores).")
+@click.option("--threads-per-run", "threads", type=int, default=1, show_default=True,
+              help="Torch threads (and Ray CPUs) per run.")
+@click.option("--quiet", is_flag=True, help="No line per finished run, no worker output.")
+def sweep(env_name, structures, seeds, preset_name, config_file, root, address, num_cpus,
+          threads, quiet):
+    """Fit and evaluate every structure with every seed, in parallel on Ray; then plot and
+    tabulate.
+
+    Each run is `ghp-pyro fit` then `ghp-pyro evaluate` in its own run directory under --root.
+    Run the same command again to continue a stopped sweep: finished runs are kept, a run
+    with a checkpoint resumes from it, a fitted run is only evaluated. Ends with learning and
+    adaptation plots and a table (mean and 95% bootstrap interval over seeds) printed and
+    written to sweep.json and sweep.md. A failed run stops no other; the exit code is 1 when
+    any failed.
+    """
+    from ghp_pyro.cli.main import fail, user_errors
+
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        fail("sweep runs on Ray, which is not installed: pip install 'ghp-pyro[sweep]'")
+
+    from ghp_pyro import sweep as sw
+
+    if num_cpus is not None and num_cpus < 1:
+        fail(f"--num-cpus {num_cpus}: must be at least 1")
+    if threads < 1:
+        fail(f"--threads-per-run {threads}: must be at least 1")
+    if address and num_cpus is not None:
+        fail("--num-cpus sizes a local Ray instance; with --address the cluster's CPUs are used")
+    with user_errors():
+        try:
+            plan = sw.plan_sweep(env_name, sw.parse_structures(structures),
+                                 sw.parse_seeds(seeds), preset_name, root, config_file)
+        except sw.SweepError as e:
+            fail(str(e))
+    todo = [p for p in plan if p.action != sw.SKIP]
+    counts = [(sum(p.action == a for p in plan), label) for a, label in (
+        (sw.SKIP, "finished"), (sw.FIT, "to fit"), (sw.RESUME, "to resume"),
+        (sw.EVALUATE, "to evaluate"))]
+    where = f" on {address or 'a local Ray instance'}" if todo else ""
+    click.echo(f"sweep of {len(plan)} runs ({plan[0].cfg.env}, {preset_name} preset) -> {root}: "
+               + ", ".join(f"{n} {label}" for n, label in counts if n) + where, err=True)
+
+    def report(result, done, total):
+        if quiet:
+            return
+        p = result.run
+        what = {"fit": "fit+evaluate", "resume": "resumed+evaluate",
+                "evaluate": "evaluate"}.get(result.action, result.action)
+        if result.error is None:
+            click.echo(f"[{done}/{total}] {p.label} seed {p.seed}: {what} in "
+                       f"{result.wall_s:.0f} s", err=True)
+        else:
+            click.echo(f"[{done}/{total}] FAILED {p.label} seed {p.seed}: {result.error}",
+                       err=True)
+
+    try:
+        results = sw.run_sweep(plan, address, num_cpus, threads, report, quiet)
+    except sw.SweepError as e:
+        fail(str(e))
+    except KeyboardInterrupt:
+        click.echo("interrupted; finished runs and checkpoints are kept. Continue with the "
+                   "same command.", err=True)
+        sys.exit(130)
+    outcome = sw.finish_sweep(plan, results, root)
+    click.echo(sw.markdown_table(outcome.report))
+    for path in outcome.files:
+        click.echo(f"wrote {path}", err=True)
+    if outcome.plot_error:
+        click.echo(f"plots failed: {outcome.plot_error}", err=True)
+    failed = [x for x in outcome.report["runs"] if x["status"] == "failed"]
+    for x in failed:
+        click.echo(f"failed: {x['structure']} seed {x['seed']} ({x['run_dir']}): {x['error']}",
+                   err=True)
+    if failed:
+        raise click.ClickException(f"{len(failed)} of {len(plan)} runs failed; run the same "
+                                   "command again to retry them")
+    if outcome.plot_error:
+        raise click.ClickException(f"the plots failed: {outcome.plot_error}")
