@@ -180,14 +180,18 @@ def preset(env: str = "cartpole-swingup", name: str = "cpu", **top: Any) -> Conf
     ant = family.name != "cartpole-swingup"
     if name == "smoke":
         cfg = Config(
-            model=ModelConfig(ensemble_size=2, dynamics_hidden=(16, 16), reward_hidden=(8,)),
+            model=ModelConfig(ensemble_size=2, dynamics_hidden=(16, 16), reward_hidden=(8,),
+                              heteroscedastic_reward=ant),  # as the cpu presets
             train=TrainConfig(steps=20, batch_size=64),
             planner=CEMConfig(horizon=5, population=16, iterations=2, particles=2),
             loop=LoopConfig(random_episodes=1, rounds=1, episode_steps=12),
             adapt=AdaptConfig(every=5, iterations=5, episodes=1, eval_episodes=1),
         )
     elif name == "cpu" and not ant:
-        cfg = Config()
+        # The swing-up's reward is a narrow bump, zero almost everywhere: a reward net with a
+        # constant variance (and two layers) fits it; a heteroscedastic one explains it away
+        # and the agent never learns to balance (docs/RESULTS.md).
+        cfg = Config(model=ModelConfig(reward_hidden=(64, 64), heteroscedastic_reward=False))
     elif name == "cpu":
         cfg = Config(
             model=ModelConfig(dynamics_hidden=(128, 128)),
