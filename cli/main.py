@@ -274,6 +274,8 @@ def plot(run_dirs, out):
     """Learning curves, adaptation curves and latent posteriors of runs, as PNG files.
 
     Curves are means with 95% bootstrap intervals over seeds and tasks, one line per structure.
+    With PEARL runs beside structured or joint ones, also sample_efficiency.json: the steps
+    PEARL needs to reach the model's final training return, over the model's steps.
     """
     from ghp_pyro.plots import plot_runs
 
@@ -281,6 +283,11 @@ def plot(run_dirs, out):
         written = plot_runs([Path(d) for d in run_dirs], Path(out) if out else None)
     for path in written:
         click.echo(str(path))
+        if path.name == "sample_efficiency.json":
+            for r in json.loads(path.read_text()):
+                bound = "" if r["reached"] else " (lower bound: PEARL never reached it)"
+                click.echo(f"  PEARL needs {r['ratio']}x the steps of {r['model']} to reach its "
+                           f"final return {r['model_final_return']}{bound}")
 
 
 main.add_command(bench)

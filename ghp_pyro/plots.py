@@ -72,7 +72,63 @@ def plot_runs(run_dirs: list[Path], out: Path | None = None) -> list[Path]:
     post_png = _plot_posteriors(runs, out / "posteriors.png")
     if post_png:
         written.append(post_png)
+    ratios = sample_efficiency(runs)
+    if ratios:
+        path = out / "sample_efficiency.json"
+        path.write_text(json.dumps(ratios, indent=2))
+        written.append(path)
     return written
+
+
+#: Episodes that show what a method has learned: planned ones for a model, PEARL's with z
+#: from the posterior (its prior-z episodes explore).
+LEARNED_PHASES = ("train", "posterior", "posterior_rl")
+
+
+def final_return(rd: RunDir) -> tuple[float, int]:
+    """Mean return of a run's last round (one episode per training task), and its steps."""
+    metrics = rd.read_metrics()
+    tasks = len({m["task"] for m in metrics})
+    learned = [m for m in metrics if m["phase"] in LEARNED_PHASES]
+    return float(np.mean([m["return"] for m in learned[-tasks:]])), metrics[-1]["total_steps"]
+
+
+def steps_to_reach(rd: RunDir, target: float, window: int) -> int | None:
+    """Total steps at the first point where the mean of the last ``window`` learned episodes
+    reaches ``target``; ``None`` if it never does."""
+    returns = []
+    for m in rd.read_metrics():
+        if m["phase"] in LEARNED_PHASES:
+            returns.append(m["return"])
+            if len(returns) >= window and np.mean(returns[-window:]) >= target:
+                return int(m["total_steps"])
+    return None
+
+
+def sample_efficiency(runs: list[RunDir]) -> list[dict]:
+    """PEARL's data over a latent model's: for each (PEARL run, structured or joint run) pair
+    of one seed, the steps PEARL needs until its learned episodes (mean over as many as the
+    model has training tasks) reach the model's final training return, over the steps the
+    model took. A lower bound (``reached: false``) when PEARL never reaches it."""
+    by_kind: dict[str, list[RunDir]] = defaultdict(list)
+    for rd in runs:
+        by_kind[_structure_of(rd)].append(rd)
+    out = []
+    for model in ("structured", "joint"):
+        for ref in by_kind.get(model, []):
+            target, ref_steps = final_return(ref)
+            window = len({m["task"] for m in ref.read_metrics()})
+            for pearl in by_kind.get("pearl", []) + by_kind.get("pearl-wide", []):
+                steps = steps_to_reach(pearl, target, window)
+                total = pearl.read_metrics()[-1]["total_steps"]
+                out.append({
+                    "model": str(ref.path), "pearl": str(pearl.path),
+                    "model_final_return": round(target, 3), "model_steps": ref_steps,
+                    "pearl_steps": steps if steps is not None else total,
+                    "reached": steps is not None,
+                    "ratio": round((steps if steps is not None else total) / ref_steps, 3),
+                })
+    return out
 
 
 def _plot_learning(runs: list[RunDir], path: Path) -> Path:

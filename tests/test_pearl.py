@@ -309,3 +309,34 @@ def test_main_cli_treats_a_pearl_run_like_a_fit(tmp_path):
     written = ghp("plot", pearl_run, fit_run, "--out", tmp_path / "plots").split()
     assert any(p.endswith("learning_curves.png") for p in written), written
     assert all(Path(p).stat().st_size > 0 for p in written)
+
+
+def test_sample_efficiency_ratio_from_real_metric_files(tmp_path):
+    from ghp_pyro.loop import RunDir
+    from ghp_pyro.plots import sample_efficiency
+
+    def write_run(path, structure, lines):
+        path.mkdir()
+        (path / "config.yaml").write_text(f"structure: {structure}\n")
+        (path / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in lines))
+        return RunDir(path)
+
+    def line(i, phase, task, ret, total):
+        return {"episode": i, "phase": phase, "task": task, "return": ret, "total_steps": total}
+
+    # The model: 2 tasks, last round returns 60 and 80 (target 70) after 400 steps.
+    model = write_run(tmp_path / "m", "structured", [
+        line(0, "random", "a", 0, 100), line(1, "random", "b", 0, 200),
+        line(2, "train", "a", 60, 300), line(3, "train", "b", 80, 400)])
+    # PEARL: prior-z episodes (ignored) score high; learned ones reach a mean of 70 at 2000.
+    pearl_lines = [line(0, "prior", "a", 99, 500), line(1, "posterior_rl", "a", 50, 1000),
+                   line(2, "posterior_rl", "b", 60, 1500), line(3, "posterior_rl", "a", 80, 2000),
+                   line(4, "posterior_rl", "b", 90, 2500)]
+    pearl = write_run(tmp_path / "p", "pearl", pearl_lines)
+    (result,) = sample_efficiency([model, pearl])
+    assert result["model_final_return"] == 70 and result["model_steps"] == 400
+    assert result["reached"] and result["pearl_steps"] == 2000 and result["ratio"] == 5.0
+    # Never reached: the ratio is a lower bound from all of PEARL's steps.
+    low = write_run(tmp_path / "q", "pearl", [dict(m, **{"return": 10}) for m in pearl_lines])
+    (result,) = sample_efficiency([model, low])
+    assert not result["reached"] and result["ratio"] == 2500 / 400
