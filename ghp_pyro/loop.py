@@ -505,14 +505,20 @@ def summarize_fit(cfg: Config, rd: RunDir, total_steps: int, wall: float) -> dic
     rounds = [m for m in metrics if m["phase"] == "train"]
     tasks = {m["task"] for m in metrics}
     last = rounds[-len(tasks):] if rounds else []
-    summary = {
+    return write_summary(rd, {
         "env": cfg.env, "structure": cfg.structure, "seed": cfg.seed, "preset": cfg.preset,
         "total_steps": total_steps, "wall_s": round(wall, 2), "versions": versions(),
-        "train": {
-            "return": _round(_mean([m["return"] for m in last])),
-            "oracle_fraction": _round(_mean([m["oracle_fraction"] for m in last])),
-        },
-    }
+    }, last)
+
+
+def write_summary(rd: RunDir, summary: dict, last: list[dict]) -> dict:
+    """Write ``summary.json``: ``summary`` plus, as ``train``, the mean return and oracle
+    fraction of ``last`` (each training task's latest episode), keeping the ``weak`` and
+    ``holdout`` entries an evaluation wrote before."""
+    summary = dict(summary, train={
+        "return": _round(_mean([m["return"] for m in last])),
+        "oracle_fraction": _round(_mean([m["oracle_fraction"] for m in last])),
+    })
     previous = json.loads(rd.summary.read_text()) if rd.summary.exists() else {}
     for split in ("weak", "holdout"):
         if split in previous:
@@ -697,11 +703,16 @@ def evaluate(run: Run, episodes: int | None = None, progress: Progress | None = 
             continue
         result["splits"][split] = adapt(run, split, episodes, progress,
                                         out_name=f"eval_{split}")
-    run.rd.evaluation.write_text(json.dumps(result, indent=2))
-    if run.rd.summary.exists():
-        summary = json.loads(run.rd.summary.read_text())
+    return record_evaluation(run.rd, result)
+
+
+def record_evaluation(rd: RunDir, result: dict) -> dict:
+    """Write ``evaluation.json`` and each split's returns into ``summary.json``."""
+    rd.evaluation.write_text(json.dumps(result, indent=2))
+    if rd.summary.exists():
+        summary = json.loads(rd.summary.read_text())
         for split, s in result["splits"].items():
             summary[split] = {"return": s["return"], "oracle_fraction": s["oracle_fraction"],
                               "first_episode_return": s["first_episode_return"]}
-        run.rd.summary.write_text(json.dumps(summary, indent=2))
+        rd.summary.write_text(json.dumps(summary, indent=2))
     return result

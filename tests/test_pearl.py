@@ -306,9 +306,13 @@ def test_main_cli_treats_a_pearl_run_like_a_fit(tmp_path):
     out = ghp("adapt", "--run-dir", pearl_run, "--task", "holdout", "--quiet")
     assert out.startswith("holdout: return")
     assert (pearl_run / "adapt" / "holdout" / "summary.json").exists()
-    written = ghp("plot", pearl_run, fit_run, "--out", tmp_path / "plots").split()
+    out = ghp("plot", pearl_run, fit_run, "--out", tmp_path / "plots").splitlines()
+    written = [line for line in out if not line.startswith(" ")]
     assert any(p.endswith("learning_curves.png") for p in written), written
     assert all(Path(p).stat().st_size > 0 for p in written)
+    ratios = json.loads((tmp_path / "plots" / "sample_efficiency.json").read_text())
+    assert [r["pearl"] for r in ratios] == [str(pearl_run)]
+    assert any("PEARL needs" in line for line in out)
 
 
 def test_sample_efficiency_ratio_from_real_metric_files(tmp_path):

@@ -77,11 +77,13 @@ from ghp_pyro.loop import (
     fraction,
     oracle_return,
     point_latest,
+    record_evaluation,
     reseed,
     run_episode,
     seed_for,
     summarize_adapt,
     versions,
+    write_summary,
 )
 
 __all__ = [
@@ -901,23 +903,12 @@ def summarize_pearl(cfg: PearlConfig, rd: RunDir, total_steps: int, wall: float)
             last[m["task"]] = m
     if not last:  # no posterior episodes yet: each task's last episode
         last = {m["task"]: m for m in metrics}
-    rows = list(last.values())
-    summary = {
+    return write_summary(rd, {
         "env": cfg.env, "structure": cfg.structure, "seed": cfg.seed, "preset": cfg.preset,
         "tasks": cfg.tasks, "total_steps": total_steps, "wall_s": round(wall, 2),
         "iterations": max([m.get("iteration", -1) for m in metrics], default=-1) + 1,
         "versions": versions(),
-        "train": {
-            "return": _round(_mean([m["return"] for m in rows])),
-            "oracle_fraction": _round(_mean([m["oracle_fraction"] for m in rows])),
-        },
-    }
-    previous = json.loads(rd.summary.read_text()) if rd.summary.exists() else {}
-    for split in ("weak", "holdout"):
-        if split in previous:
-            summary[split] = previous[split]
-    rd.summary.write_text(json.dumps(summary, indent=2))
-    return summary
+    }, list(last.values()))
 
 
 def adapt_pearl(run: PearlRun, split: str = "holdout", episodes: int | None = None,
@@ -1001,20 +992,8 @@ def evaluate_pearl(run_dir: str | os.PathLike, episodes: int | None = None,
             continue
         result["splits"][split] = adapt_pearl(run, split, episodes, progress,
                                               out_name=f"eval_{split}")
-    run.rd.evaluation.write_text(json.dumps(result, indent=2))
-    if run.rd.summary.exists():
-        summary = json.loads(run.rd.summary.read_text())
-        for split, s in result["splits"].items():
-            summary[split] = {"return": s["return"], "oracle_fraction": s["oracle_fraction"],
-                              "first_episode_return": s["first_episode_return"]}
-        run.rd.summary.write_text(json.dumps(summary, indent=2))
-    return result
+    return record_evaluation(run.rd, result)
 
 
 def _round(x: float | None, digits: int = 4) -> float | None:
     return None if x is None else round(x, digits)
-
-
-def _mean(xs: list) -> float | None:
-    xs = [x for x in xs if x is not None]
-    return float(np.mean(xs)) if xs else None
