@@ -10,16 +10,11 @@ from pathlib import Path
 import click
 
 from ghp_pyro.cli.bench import bench
+from ghp_pyro.cli.common import UsageFailure, progress_bar
 from ghp_pyro.cli.pearl import pearl
 from ghp_pyro.cli.sweep import sweep
 from ghp_pyro.cli.toy import toy
 from ghp_pyro.envs.families import FAMILIES, TaskError, get_family
-
-
-class UsageFailure(click.ClickException):
-    """A bad input: printed as one line (``Error: ...``), exit code 2."""
-
-    exit_code = 2
 
 
 def fail(message: str) -> None:
@@ -82,31 +77,6 @@ def tasks(env_name: str | None, split_seed: int, as_json: bool) -> None:
             click.echo(f"  {split} ({len(ts)}): {'; '.join(ts)}")
         click.echo()
 
-
-
-def _progress(quiet: bool):
-    from tqdm.auto import tqdm
-
-    from ghp_pyro.loop import Progress
-
-    if quiet:
-        return Progress()
-    state = {}
-
-    def start(total: int, done: int, desc: str) -> None:
-        state["bar"] = tqdm(total=total, initial=done, desc=desc, unit="episode",
-                            dynamic_ncols=True, file=sys.stderr)
-
-    def advance(line: dict) -> None:
-        bar = state["bar"]
-        bar.set_postfix_str(f"{line['phase']} return {line['return']:.2f}")
-        bar.update(1)
-
-    def close() -> None:
-        if "bar" in state:
-            state.pop("bar").close()
-
-    return Progress(start, advance, close)
 
 
 def _latest_run(run_dir: str | None) -> Path:
@@ -182,7 +152,7 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
         click.echo(f"fit {cfg.structure} on {cfg.env} ({cfg.preset} preset, seed {cfg.seed}) "
                    f"-> {run_dir}", err=True)
         try:
-            summary = loop.fit(cfg, run_dir, resume=resume, progress=_progress(quiet),
+            summary = loop.fit(cfg, run_dir, resume=resume, progress=progress_bar(quiet),
                                tensorboard=tensorboard)
         except KeyboardInterrupt:
             click.echo(f"interrupted; the last completed episode is saved. Continue with: "
@@ -217,11 +187,11 @@ def adapt(run_dir, split, episodes, quiet):
         if is_pearl_run(path):
             run = PearlRun.load(path)[0]
             run.family.resolve_tasks(split, run.cfg.split_seed)
-            summary = adapt_pearl(run, split, episodes, _progress(quiet))
+            summary = adapt_pearl(run, split, episodes, progress_bar(quiet))
         else:
             run = loop.Run.load(path)
             run.family.resolve_tasks(split, run.cfg.split_seed)
-            summary = loop.adapt(run, split, episodes, _progress(quiet))
+            summary = loop.adapt(run, split, episodes, progress_bar(quiet))
     click.echo(f"{split}: return {summary['return']}, first episode "
                f"{summary['first_episode_return']}, oracle fraction {summary['oracle_fraction']}")
 
@@ -243,9 +213,9 @@ def evaluate(run_dir, episodes, quiet):
     with user_errors():
         path = _latest_run(run_dir)
         if is_pearl_run(path):
-            result = evaluate_pearl(path, episodes, _progress(quiet))
+            result = evaluate_pearl(path, episodes, progress_bar(quiet))
         else:
-            result = loop.evaluate(loop.Run.load(path), episodes, _progress(quiet))
+            result = loop.evaluate(loop.Run.load(path), episodes, progress_bar(quiet))
     click.echo(f"{'split':<9}{'return':>10}{'first ep.':>11}{'oracle frac.':>14}")
     for split, s in result["splits"].items():
         frac = "-" if s["oracle_fraction"] is None else f"{s['oracle_fraction']:.3f}"

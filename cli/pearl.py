@@ -12,9 +12,10 @@ from typing import TYPE_CHECKING
 
 import click
 
+from ghp_pyro.cli.common import UsageFailure, progress_bar
+
 if TYPE_CHECKING:
     from ghp_pyro.baselines.pearl import PearlConfig
-    from ghp_pyro.loop import Progress
 
 # Spelled out, not imported, to keep this module free of torch (a test checks they match).
 ENV_NAMES = ("cartpole-swingup", "direction-ant", "crippled-leg-direction-ant")
@@ -22,36 +23,9 @@ PRESETS = ("smoke", "cpu", "paper")
 TASK_SETS = ("train", "wide")
 
 
-class PearlUsageError(click.ClickException):
-    """A bad input: printed as one line (``Error: ...``), exit code 2."""
-
-    exit_code = 2
-
-
-def _progress(quiet: bool) -> Progress:
-    from ghp_pyro.loop import Progress
-
-    if quiet:
-        return Progress()
-    from tqdm.auto import tqdm
-
-    state: dict = {}
-
-    def start(total: int, done: int, desc: str) -> None:
-        state["bar"] = tqdm(total=total, initial=done, desc=desc, unit="iteration",
-                            dynamic_ncols=True, file=sys.stderr)
-
-    def advance(line: dict) -> None:
-        bar = state["bar"]
-        extra = f", q loss {line['q_loss']:.3g}" if "q_loss" in line else ""
-        bar.set_postfix_str(f"return {line['return']:.2f}{extra}")
-        bar.update(1)
-
-    def close() -> None:
-        if "bar" in state:
-            state.pop("bar").close()
-
-    return Progress(start, advance, close)
+def _iteration_postfix(line: dict) -> str:
+    extra = f", q loss {line['q_loss']:.3g}" if "q_loss" in line else ""
+    return f"return {line['return']:.2f}{extra}"
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
@@ -95,12 +69,12 @@ def pearl(env_name: str | None, preset_name: str | None, task_set: str | None,
         for value, valid, what in ((preset_name, PRESETS, "preset"),
                                    (task_set, TASK_SETS, "task set")):
             if value is not None and value not in valid:
-                raise PearlUsageError(f"unknown {what} {value!r}; valid: {', '.join(valid)}")
+                raise UsageFailure(f"unknown {what} {value!r}; valid: {', '.join(valid)}")
         if env_name is not None:
             env_name = get_family(env_name).name
         cfg, run_dir = _resolve(env_name, preset_name, task_set, seed, run_dir, resume)
     except (TaskError, ConfigError, CheckpointError, RunError) as e:
-        raise PearlUsageError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
+        raise UsageFailure(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
 
     import torch  # noqa: F401  (the heavy imports, after the input is checked)
 
@@ -109,9 +83,10 @@ def pearl(env_name: str | None, preset_name: str | None, task_set: str | None,
     click.echo(f"pearl ({cfg.structure}) on {cfg.env} ({cfg.preset} preset, seed {cfg.seed}) "
                f"-> {run_dir}", err=True)
     try:
-        summary = fit_pearl(cfg, run_dir, resume=resume, progress=_progress(quiet))
+        bar = progress_bar(quiet, "iteration", _iteration_postfix)
+        summary = fit_pearl(cfg, run_dir, resume=resume, progress=bar)
     except (CheckpointError, RunError) as e:
-        raise PearlUsageError(str(e).splitlines()[0]) from None
+        raise UsageFailure(str(e).splitlines()[0]) from None
     except NonFiniteLossError as e:
         raise click.ClickException(f"{e}; the last good checkpoint is kept") from None
     except KeyboardInterrupt:
@@ -140,16 +115,16 @@ def _resolve(env_name: str | None, preset_name: str | None, task_set: str | None
     path = Path(run_dir)
     if not resume:
         if (path / "checkpoint.pt").exists():
-            raise PearlUsageError(f"{run_dir} already holds a run; pass --resume to continue "
+            raise UsageFailure(f"{run_dir} already holds a run; pass --resume to continue "
                                   "it, or --run-dir for a new one")
         return fresh, run_dir
     if not (path / "config.yaml").exists():
-        raise PearlUsageError(f"--resume: {run_dir} holds no run to resume")
+        raise UsageFailure(f"--resume: {run_dir} holds no run to resume")
     if not is_pearl_run(path):
-        raise PearlUsageError(f"--resume: {run_dir} holds a GHP-MDP run, not a PEARL run")
+        raise UsageFailure(f"--resume: {run_dir} holds a GHP-MDP run, not a PEARL run")
     cfg = PearlConfig.load(path / "config.yaml")
     for given, held, what in ((env_name, cfg.env, "env"), (task_set, cfg.tasks, "task set"),
                               (seed, cfg.seed, "seed"), (preset_name, cfg.preset, "preset")):
         if given is not None and given != held:
-            raise PearlUsageError(f"{run_dir} holds a run of {what} {held}, not {given}")
+            raise UsageFailure(f"{run_dir} holds a run of {what} {held}, not {given}")
     return cfg, run_dir

@@ -1,0 +1,49 @@
+"""What every command shares: the one-line usage failure and the progress bar."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+import click
+
+if TYPE_CHECKING:
+    from ghp_pyro.loop import Progress
+
+
+class UsageFailure(click.ClickException):
+    """A bad input: printed as one line (``Error: ...``), exit code 2."""
+
+    exit_code = 2
+
+
+def _phase_and_return(line: dict) -> str:
+    return f"{line['phase']} return {line['return']:.2f}"
+
+
+def progress_bar(quiet: bool, unit: str = "episode",
+                 postfix: Callable[[dict], str] = _phase_and_return) -> Progress:
+    """A tqdm bar with an ETA on stderr (nothing with ``quiet``), fed by the library's
+    :class:`~ghp_pyro.loop.Progress` callbacks; ``postfix`` formats each line it advances on."""
+    from ghp_pyro.loop import Progress
+
+    if quiet:
+        return Progress()
+    from tqdm.auto import tqdm
+
+    state: dict = {}
+
+    def start(total: int, done: int, desc: str) -> None:
+        state["bar"] = tqdm(total=total, initial=done, desc=desc, unit=unit,
+                            dynamic_ncols=True, file=sys.stderr)
+
+    def advance(line: dict) -> None:
+        state["bar"].set_postfix_str(postfix(line))
+        state["bar"].update(1)
+
+    def close() -> None:
+        if "bar" in state:
+            state.pop("bar").close()
+
+    return Progress(start, advance, close)
