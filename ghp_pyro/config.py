@@ -32,6 +32,8 @@ class TrainConfig:
     :param lr: Adam learning rate.
     :param weight_decay: L2 decay on net weights, against the per-transition loss (PETS').
     :param num_particles: latent samples per step (the paper's M = 2).
+    :param specialist_steps: SVI steps per round for each of the Specialist's per-task models;
+        ``None`` gives each ``steps`` (ten tasks then cost ten times one model's training).
     """
 
     steps: int = 1500
@@ -39,6 +41,7 @@ class TrainConfig:
     lr: float = 1e-3
     weight_decay: float = 5e-5
     num_particles: int = 2
+    specialist_steps: int | None = None
 
 
 @dataclass

@@ -232,9 +232,12 @@ class Learner:
         reseed(seed)
         gen = torch.Generator().manual_seed(seed)
         losses = []
+        steps = self.cfg.train.steps
+        if self.specialist and self.cfg.train.specialist_steps is not None:
+            steps = self.cfg.train.specialist_steps
         for task, trainer in zip(self.tasks, self.trainers):
             data = buffer.of_task(task) if self.specialist else buffer
-            out = trainer.fit(data, self.cfg.train.steps, self.cfg.train.batch_size, gen)
+            out = trainer.fit(data, steps, self.cfg.train.batch_size, gen)
             losses.append(float(np.mean(out[-50:])))
             if not self.specialist:
                 break

@@ -220,3 +220,26 @@ def test_python_api_loads_acts_adapts_and_reads_the_posterior(tmp_path):
     # a training task's agent plans with that task's trained latents
     agent = run.agent(run.family.split("train")[0])
     assert agent.act(obs).shape == (1,)
+
+
+def test_specialist_steps_set_each_per_task_models_training():
+    from ghp_pyro.buffer import ReplayBuffer
+    from ghp_pyro.loop import Learner, env_dims, run_episode
+
+    cfg = resolve("cartpole-swingup", "smoke", structure="specialist")
+    family = get_family(cfg.env)
+    tasks = family.split("train")
+    env = family.make_env(tasks[0])
+    buffer = ReplayBuffer(family, tasks)
+    for i, task in enumerate(tasks):
+        run_episode(env, family, task, None, cfg.loop.episode_steps, i).add_to(buffer, task)
+
+    def adam_steps(trainer):
+        states = trainer.optim.get_state().values()
+        return {int(s["state"][0]["step"]) for s in states}
+
+    for specialist_steps, expected in ((None, cfg.train.steps), (3, 3)):
+        cfg.train.specialist_steps = specialist_steps
+        learner = Learner(cfg, family, tasks, *env_dims(env))
+        learner.train(buffer, seed=0)
+        assert [adam_steps(t) for t in learner.trainers] == [{expected}] * len(tasks)
