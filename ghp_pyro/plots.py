@@ -257,3 +257,32 @@ def summary_table(run_dirs: list[Path]) -> str:
         lines.append(f"{r[0]:<12}{r[1]:>5}" + "".join(
             f"{'-' if v is None else f'{v:.2f}':>10}" for v in r[2:]))
     return "\n".join(lines)
+
+
+def plot_claims(claims: dict, path: Path) -> Path:
+    """One panel per claim's metric: each structure's mean and 95% interval over (seed, task)
+    pairs, in oracle fractions where there are any (``claims`` from
+    :func:`ghp_pyro.claims.report`)."""
+    key = "oracle_fraction" if "oracle_fraction" in claims else "return"
+    table = claims[key]["table"]
+    panels = [("train_mean", "transfer: training tasks,\nmean over rounds"),
+              ("weak_first", "weak generalization:\nfirst episode, unseen combinations"),
+              ("holdout_first", "strong generalization:\nfirst episode, holdout goal")]
+    everyone = sorted({s for per in table.values() for s, v in per.items() if v["n"]})
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), squeeze=False)
+    for ax, (metric, title) in zip(axes[0], panels):
+        per = {s: v for s, v in table[metric].items() if v["n"]}
+        names = list(per)
+        means = np.array([per[s]["mean"] for s in names])
+        err = np.array([[per[s]["mean"] - per[s]["lo"] for s in names],
+                        [per[s]["hi"] - per[s]["mean"] for s in names]])
+        ax.bar(range(len(names)), means, yerr=err if names else None, capsize=4,
+               color=[f"C{everyone.index(s)}" for s in names])  # one colour per structure
+        ax.set_xticks(range(len(names)), names, rotation=20)
+        ax.set_title(title, fontsize=9)
+        ax.set_ylabel(key.replace("_", " "))
+    fig.suptitle("Mean and 95% bootstrap interval over (seed, task) pairs", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

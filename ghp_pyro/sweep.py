@@ -415,6 +415,10 @@ def markdown_report(report: dict) -> str:
         text += [f"- {x['structure']} seed {x['seed']} ({x['run_dir']}): {x['error']}"
                  for x in failed]
         text.append("")
+    if report.get("claims"):
+        from ghp_pyro.claims import markdown
+
+        text += ["## The paper's claims", "", markdown(report["claims"])]
     if report.get("plots"):
         text += ["## Plots", ""] + [f"![{Path(p).stem}]({Path(p).name})"
                                     for p in report["plots"]] + [""]
@@ -460,10 +464,17 @@ class SweepOutcome:
 def finish_sweep(plan: list[PlannedRun], results: list[RunResult], root: str | Path
                  ) -> SweepOutcome:
     """Table, plots and the report files, after :func:`run_sweep`."""
+    from ghp_pyro import claims
+    from ghp_pyro.plots import plot_claims
+
     report = summarize_sweep(plan, results, root)
+    finished = [Path(x["run_dir"]) for x in report["runs"] if x["status"] == "finished"]
+    report["claims"] = claims.report(finished) if finished else {}
     plot_error = None
     try:
         plots = plot_sweep(report, root)
+        if finished:
+            plots.append(plot_claims(report["claims"], Path(root) / "claims.png"))
     except Exception as e:  # noqa: BLE001 (the table is still worth writing)
         plots, plot_error = [], _error_line(e)
     report["plots"] = [str(p) for p in plots]

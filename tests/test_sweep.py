@@ -77,7 +77,7 @@ def test_smoke_sweep_writes_runs_table_and_plots(swept):
         summary = json.loads((d / "summary.json").read_text())
         assert {"train", "weak", "holdout"} <= set(summary)
     for name in ("sweep.json", "sweep.md", "learning_curves.png", "adaptation.png",
-                 "posteriors.png"):
+                 "posteriors.png", "claims.png"):
         assert (root / name).exists(), name
     report = json.loads((root / "sweep.json").read_text())
     assert report["failed"] == [] and report["seeds"] == [0, 1]
@@ -90,6 +90,14 @@ def test_smoke_sweep_writes_runs_table_and_plots(swept):
             stat = row[key]
             assert stat["n"] == 2 and stat["lo"] <= stat["mean"] <= stat["hi"], key
     assert "| joint | 2 |" in output and "| joint | 2 |" in (root / "sweep.md").read_text()
+    claims = report["claims"]["return"]  # smoke episodes are too short for oracle fractions
+    train_tasks = len(get_family(ENV).split("train"))
+    assert claims["table"]["train_mean"]["joint"]["n"] == 2 * train_tasks  # seeds x tasks
+    weak = next(c for c in claims["comparisons"]
+                if c["metric"] == "weak_first" and c["a"] == "joint")
+    assert weak["n"] == 2 * len(get_family(ENV).split("weak")) and weak["verdict"] in (
+        "holds", "reversed", "inconclusive")
+    assert "## The paper's claims" in (root / "sweep.md").read_text()
     import ray
 
     assert not ray.is_initialized()  # the sweep shut down the instance it started

@@ -1,0 +1,156 @@
+"""The paper's three kinds of generalization, tested on a set of finished runs.
+
+Perez, Such & Karaletsos (2020), Section 5, compare latent-variable models (joint, structured)
+against a Generalist (the same ensembles, no latent) and a Specialist (the Generalist trained
+on each task alone) for:
+
+- **transfer**: learning across the training tasks is faster with latents than per task
+  (Specialist), and the Generalist does worse than both latent models;
+- **weak generalization**: on unseen combinations of seen factor values (``weak`` split), the
+  latent models' first-episode return beats the Generalist's;
+- **strong generalization**: on unseen factor values (``holdout`` split), the structured model
+  does best.
+
+Every value here is per (seed, task) pair: a training task's return in a fit, or a test task's
+first-episode return in ``evaluate``. Intervals are 95% bootstrap intervals over those pairs
+(seeds and tasks resampled together); a comparison ``a - b`` resamples the pairs both
+structures share, so it is paired by seed and task. A claim *holds* when its interval lies
+above 0, is *reversed* when it lies below, and is *inconclusive* otherwise.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from ghp_pyro.loop import RunDir
+from ghp_pyro.plots import bootstrap_interval
+
+#: (metric, what it is): every metric in return and, where an oracle exists, oracle fraction.
+METRICS = {
+    "train_mean": "training tasks, mean over all planned rounds (area under the learning curve)",
+    "train_final": "training tasks, last round",
+    "weak_first": "weak split (unseen combinations), first test episode",
+    "holdout_first": "holdout split (unseen goal), first test episode",
+}
+
+#: (claim, metric, a, b): the claim holds when ``a - b > 0``.
+COMPARISONS = (
+    ("transfer", "train_mean", "joint", "specialist"),
+    ("transfer", "train_mean", "structured", "specialist"),
+    ("transfer", "train_mean", "joint", "generalist"),
+    ("transfer", "train_mean", "structured", "generalist"),
+    ("weak", "weak_first", "joint", "generalist"),
+    ("weak", "weak_first", "structured", "generalist"),
+    ("strong", "holdout_first", "structured", "joint"),
+    ("strong", "holdout_first", "structured", "generalist"),
+    ("strong", "holdout_first", "structured", "specialist"),
+)
+
+Values = dict[tuple[int, str], float]
+
+
+def structure_of(rd: RunDir) -> str:
+    name = str(yaml.safe_load(rd.config.read_text())["structure"])
+    return Path(name).stem if name.endswith(".py") else name
+
+
+def run_values(rd: RunDir, key: str = "return") -> dict[str, Values]:
+    """Per metric, the run's value for each (seed, task); ``key`` is ``return`` or
+    ``oracle_fraction`` (pairs without an oracle are left out)."""
+    seed = int(yaml.safe_load(rd.config.read_text())["seed"])
+    out: dict[str, Values] = {m: {} for m in METRICS}
+    by_task: dict[str, list[float]] = defaultdict(list)
+    for m in rd.read_metrics():
+        if m["phase"] == "train" and m.get(key) is not None:
+            by_task[m["task"]].append(float(m[key]))
+    for task, values in by_task.items():
+        out["train_mean"][seed, task] = float(np.mean(values))
+        out["train_final"][seed, task] = values[-1]
+    for metric, split in (("weak_first", "eval_weak"), ("holdout_first", "eval_holdout")):
+        path = rd.path / "adapt" / split / "metrics.jsonl"
+        if path.exists():
+            for m in rd.read_metrics(path):
+                if m.get(key) is not None:
+                    out[metric].setdefault((seed, m["task"]), float(m[key]))  # first episode
+    return out
+
+
+def collect(run_dirs: list[Path], key: str = "return") -> dict[str, dict[str, Values]]:
+    """Per metric and structure, the values of all runs (one entry per (seed, task))."""
+    out: dict[str, dict[str, Values]] = {m: defaultdict(dict) for m in METRICS}
+    for d in run_dirs:
+        rd = RunDir(d)
+        structure = structure_of(rd)
+        for metric, values in run_values(rd, key).items():
+            out[metric][structure].update(values)
+    return {m: dict(v) for m, v in out.items()}
+
+
+def _stat(x: np.ndarray) -> dict:
+    mean, lo, hi = bootstrap_interval(x)
+    return {"mean": mean, "lo": lo, "hi": hi, "n": int(len(x))}
+
+
+def verdict(lo: float, hi: float) -> str:
+    if not np.isfinite(lo):
+        return "missing"
+    return "holds" if lo > 0 else "reversed" if hi < 0 else "inconclusive"
+
+
+def evaluate_claims(run_dirs: list[Path], key: str = "return") -> dict:
+    """Every metric per structure and every comparison of :data:`COMPARISONS`."""
+    values = collect(run_dirs, key)
+    table = {metric: {s: _stat(np.array(list(v.values()))) for s, v in sorted(per.items())}
+             for metric, per in values.items()}
+    comparisons = []
+    for claim, metric, a, b in COMPARISONS:
+        va, vb = values[metric].get(a, {}), values[metric].get(b, {})
+        shared = sorted(set(va) & set(vb))
+        diff = np.array([va[k] - vb[k] for k in shared])
+        stat = _stat(diff)
+        comparisons.append({"claim": claim, "metric": metric, "a": a, "b": b, **stat,
+                            "verdict": verdict(stat["lo"], stat["hi"])})
+    return {"key": key, "unit": "(seed, task) pairs", "interval": "95% bootstrap",
+            "metrics": METRICS, "table": table, "comparisons": comparisons}
+
+
+def report(run_dirs: list[Path]) -> dict:
+    """:func:`evaluate_claims` in returns, and in oracle fractions where any run has them."""
+    out = {"return": evaluate_claims(run_dirs, "return")}
+    fractions = evaluate_claims(run_dirs, "oracle_fraction")
+    if any(row["n"] for per in fractions["table"].values() for row in per.values()):
+        out["oracle_fraction"] = fractions
+    return out
+
+
+def _fmt(stat: dict, fmt: str) -> str:
+    if not stat["n"]:
+        return "-"
+    return f"{stat['mean']:{fmt}} [{stat['lo']:{fmt}}, {stat['hi']:{fmt}}]"
+
+
+def markdown(claims: dict) -> str:
+    """Tables of the metrics and of the claims' comparisons."""
+    text = []
+    for key, part in claims.items():
+        fmt = ".3f" if key == "oracle_fraction" else ".2f"
+        structures = sorted({s for per in part["table"].values() for s in per})
+        text += [f"### Per structure ({key.replace('_', ' ')}; mean [95% bootstrap interval] "
+                 "over (seed, task) pairs)", "",
+                 "| metric | " + " | ".join(structures) + " |",
+                 "|---|" + "---|" * len(structures)]
+        for metric, per in part["table"].items():
+            cells = [_fmt(per[s], fmt) if s in per else "-" for s in structures]
+            text.append(f"| {metric} | " + " | ".join(cells) + " |")
+        text += ["", f"### Claims ({key.replace('_', ' ')}; paired difference a - b)", "",
+                 "| claim | metric | a - b | difference [95% CI] | pairs | verdict |",
+                 "|---|---|---|---|---|---|"]
+        for c in part["comparisons"]:
+            text.append(f"| {c['claim']} | {c['metric']} | {c['a']} - {c['b']} | "
+                        f"{_fmt(c, fmt)} | {c['n']} | {c['verdict']} |")
+        text.append("")
+    return "\n".join(text)

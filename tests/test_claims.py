@@ -1,0 +1,88 @@
+"""The claims' analysis on run directories written as a fit and ``evaluate`` write them."""
+
+import json
+
+import pytest
+
+from ghp_pyro import claims
+
+TRAIN = ["a=0", "a=1", "a=2"]
+WEAK = ["a=0,b=1", "a=1,b=0"]
+HOLDOUT = ["goal=0.5"]
+
+
+def write_run(root, structure, seed, train, weak, holdout, rounds=3):
+    """A run directory: ``train`` maps a task to its return in every round (plus the round
+    index, so the curve rises), ``weak`` / ``holdout`` to the first test episode's return."""
+    d = root / f"{structure}_seed{seed}"
+    (d / "adapt").mkdir(parents=True)
+    (d / "config.yaml").write_text(f"structure: {structure}\nseed: {seed}\n")
+    lines = [{"episode": i, "phase": "random", "task": t, "return": 99.0, "oracle_fraction": 1}
+             for i, t in enumerate(TRAIN)]
+    for r in range(rounds):
+        lines += [{"episode": len(lines), "phase": "train", "task": t, "return": train[t] + r,
+                   "oracle_fraction": (train[t] + r) / 100} for t in TRAIN]
+    (d / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in lines))
+    for split, values in (("eval_weak", weak), ("eval_holdout", holdout)):
+        (d / "adapt" / split).mkdir()
+        episodes = [{"episode": e, "phase": "adapt", "task": t, "return": v + 50 * e,
+                     "oracle_fraction": None} for t, v in values.items() for e in range(2)]
+        (d / "adapt" / split / "metrics.jsonl").write_text(
+            "".join(json.dumps(m) + "\n" for m in episodes))
+    return d
+
+
+@pytest.fixture
+def runs(tmp_path):
+    dirs = []
+    for seed in range(3):
+        dirs += [
+            # structured: best everywhere; specialist: the worst learner; generalist: weakest
+            # at test time; joint: ties the generalist on the holdout task.
+            write_run(tmp_path, "structured", seed, {t: 30 + seed for t in TRAIN},
+                      {t: 20 + seed for t in WEAK}, {HOLDOUT[0]: 15}),
+            write_run(tmp_path, "joint", seed, {t: 25 + i for i, t in enumerate(TRAIN)},
+                      {t: 18 for t in WEAK}, {HOLDOUT[0]: 5 + seed}),
+            write_run(tmp_path, "generalist", seed, {t: 12 for t in TRAIN},
+                      {t: 4 for t in WEAK}, {HOLDOUT[0]: 5 + (seed - 1) * 2}),
+            write_run(tmp_path, "specialist", seed, {t: 5 + seed for t in TRAIN},
+                      {t: 1 for t in WEAK}, {HOLDOUT[0]: 1}),
+        ]
+    return dirs
+
+
+def test_values_are_per_seed_and_task_first_episode_and_mean_over_rounds(runs):
+    values = claims.collect(runs)
+    assert values["train_mean"]["structured"][1, "a=2"] == pytest.approx(31 + 1)  # rounds 0-2
+    assert values["train_final"]["joint"][0, "a=1"] == 26 + 2
+    assert values["weak_first"]["generalist"] == {(s, t): 4 for s in range(3) for t in WEAK}
+    assert len(values["holdout_first"]["joint"]) == 3
+    fractions = claims.collect(runs, "oracle_fraction")
+    assert fractions["train_final"]["structured"][2, "a=0"] == pytest.approx(0.34)
+    assert fractions["weak_first"] == {"structured": {}, "joint": {}, "generalist": {},
+                                       "specialist": {}}  # no oracle on those lines
+
+
+def test_verdicts_follow_the_paired_intervals(runs):
+    out = claims.report(runs)
+    got = {(c["metric"], c["a"], c["b"]): c for c in out["return"]["comparisons"]}
+    assert got["train_mean", "structured", "specialist"]["verdict"] == "holds"
+    assert got["train_mean", "joint", "generalist"]["mean"] == pytest.approx(14)
+    assert got["weak_first", "joint", "generalist"]["n"] == 3 * len(WEAK)
+    assert got["holdout_first", "structured", "joint"]["verdict"] == "holds"
+    assert claims.evaluate_claims(runs)["table"]["holdout_first"]["joint"]["mean"] == 6
+    assert claims.verdict(-1.0, 2.0) == "inconclusive" and claims.verdict(-3, -1) == "reversed"
+    flipped = [d for d in runs if "specialist" not in d.name]
+    for d in runs:
+        if "specialist" in d.name:  # the Specialist now learns fastest
+            lines = [json.loads(x) for x in (d / "metrics.jsonl").read_text().splitlines()]
+            for m in lines:
+                m["return"] += 100
+            (d / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in lines))
+            flipped.append(d)
+    got = {(c["metric"], c["a"], c["b"]): c
+           for c in claims.report(flipped)["return"]["comparisons"]}
+    assert got["train_mean", "joint", "specialist"]["verdict"] == "reversed"
+    assert "oracle_fraction" in claims.report(runs)  # the training lines have oracle fractions
+    text = claims.markdown(out)
+    assert "| transfer | train_mean | structured - specialist |" in text and "holds" in text
