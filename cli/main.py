@@ -244,6 +244,9 @@ def plot(run_dirs, out):
     """Learning curves, adaptation curves and latent posteriors of runs, as PNG files.
 
     Curves are means with 95% bootstrap intervals over seeds and tasks, one line per structure.
+    With runs of several structures, also the paper's three claims tested on them (claims.md,
+    claims.json, claims.png: paired differences per seed and task with 95% bootstrap
+    intervals and a verdict each).
     With PEARL runs beside structured or joint ones, also sample_efficiency.json: the steps
     PEARL needs to reach the model's final training return, over the model's steps.
     """
@@ -253,6 +256,11 @@ def plot(run_dirs, out):
         written = plot_runs([Path(d) for d in run_dirs], Path(out) if out else None)
     for path in written:
         click.echo(str(path))
+        if path.name == "claims.json":
+            for c in json.loads(path.read_text()).get("return", {}).get("comparisons", []):
+                if c["n"]:
+                    click.echo(f"  {c['claim']}: {c['metric']} {c['a']} - {c['b']} = "
+                               f"{c['mean']:.2f} [{c['lo']:.2f}, {c['hi']:.2f}]: {c['verdict']}")
         if path.name == "sample_efficiency.json":
             for r in json.loads(path.read_text()):
                 bound = "" if r["reached"] else " (lower bound: PEARL never reached it)"

@@ -58,7 +58,9 @@ def learning_curves(runs: list[RunDir]) -> dict[str, list[tuple[float, float, fl
 
 
 def plot_runs(run_dirs: list[Path], out: Path | None = None) -> list[Path]:
-    """Write ``learning_curves.png``, ``adaptation.png`` and ``posteriors.png``."""
+    """Write ``learning_curves.png``, ``adaptation.png`` and ``posteriors.png``; with runs of
+    more than one structure also the claims' tests (``claims.png``, ``.json``, ``.md``, see
+    :mod:`ghp_pyro.claims`)."""
     runs = [RunDir(d) for d in run_dirs]
     for rd in runs:
         if not rd.config.exists():
@@ -72,6 +74,14 @@ def plot_runs(run_dirs: list[Path], out: Path | None = None) -> list[Path]:
     post_png = _plot_posteriors(runs, out / "posteriors.png")
     if post_png:
         written.append(post_png)
+    if len({_structure_of(rd) for rd in runs}) > 1:
+        from ghp_pyro import claims
+
+        tested = claims.report([rd.path for rd in runs])
+        (out / "claims.json").write_text(json.dumps(tested, indent=2))
+        (out / "claims.md").write_text(claims.markdown(tested))
+        written += [plot_claims(tested, out / "claims.png"), out / "claims.json",
+                    out / "claims.md"]
     ratios = sample_efficiency(runs)
     if ratios:
         path = out / "sample_efficiency.json"

@@ -465,7 +465,6 @@ def finish_sweep(plan: list[PlannedRun], results: list[RunResult], root: str | P
                  ) -> SweepOutcome:
     """Table, plots and the report files, after :func:`run_sweep`."""
     from ghp_pyro import claims
-    from ghp_pyro.plots import plot_claims
 
     report = summarize_sweep(plan, results, root)
     finished = [Path(x["run_dir"]) for x in report["runs"] if x["status"] == "finished"]
@@ -473,8 +472,6 @@ def finish_sweep(plan: list[PlannedRun], results: list[RunResult], root: str | P
     plot_error = None
     try:
         plots = plot_sweep(report, root)
-        if finished:
-            plots.append(plot_claims(report["claims"], Path(root) / "claims.png"))
     except Exception as e:  # noqa: BLE001 (the table is still worth writing)
         plots, plot_error = [], _error_line(e)
     report["plots"] = [str(p) for p in plots]

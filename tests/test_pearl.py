@@ -313,6 +313,12 @@ def test_main_cli_treats_a_pearl_run_like_a_fit(tmp_path):
     ratios = json.loads((tmp_path / "plots" / "sample_efficiency.json").read_text())
     assert [r["pearl"] for r in ratios] == [str(pearl_run)]
     assert any("PEARL needs" in line for line in out)
+    from ghp_pyro.envs.families import get_family
+
+    tested = json.loads((tmp_path / "plots" / "claims.json").read_text())["return"]["table"]
+    family = get_family("cartpole-swingup")
+    assert tested["train_mean"]["structured"]["n"] == len(family.split("train"))
+    assert tested["weak_first"]["pearl"]["n"] == len(family.split("weak"))
 
 
 def test_sample_efficiency_ratio_from_real_metric_files(tmp_path):
