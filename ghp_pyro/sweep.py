@@ -133,10 +133,12 @@ def run_state(cfg: Config, run_dir: str | Path) -> str:
     The fit is complete when summary.json is readable and metrics.jsonl holds every episode of
     the schedule; the run is finished when evaluation.json is readable too, was made with the
     config's ``eval_episodes`` and summary.json holds its splits (``evaluate`` writes them last).
+    A finished run needs no checkpoint (a report's committed per-run files are kept as they are);
+    evaluating or resuming does.
     """
     rd = RunDir(run_dir)
     summary = _read_json(rd.summary)
-    if summary is not None and "train" in summary and rd.checkpoint.exists():
+    if summary is not None and "train" in summary:
         from ghp_pyro.envs.families import get_family
 
         tasks = get_family(cfg.env).split("train", cfg.split_seed)
@@ -146,7 +148,8 @@ def run_state(cfg: Config, run_dir: str | Path) -> str:
                     and evaluation.get("episodes_per_task") == cfg.adapt.eval_episodes
                     and all(split in summary for split in evaluation.get("splits", {}))):
                 return SKIP
-            return EVALUATE
+            if rd.checkpoint.exists():
+                return EVALUATE
     return RESUME if rd.checkpoint.exists() else FIT
 
 
@@ -161,12 +164,13 @@ def _flat(d: dict, prefix: str = "") -> dict[str, Any]:
 
 
 def check_run_dir(cfg: Config, run_dir: Path) -> None:
-    """A run directory with a checkpoint must hold a run of ``cfg``, else :class:`SweepError`."""
+    """A run directory with a checkpoint or a summary must hold a run of ``cfg``, else
+    :class:`SweepError`."""
     rd = RunDir(run_dir)
-    if not rd.checkpoint.exists():
-        return  # nothing to continue: a fresh fit rewrites the directory
+    if not rd.checkpoint.exists() and not rd.summary.exists():
+        return  # nothing to continue or keep: a fresh fit rewrites the directory
     if not rd.config.exists():
-        raise SweepError(f"{run_dir} holds a checkpoint but no config.yaml; remove it "
+        raise SweepError(f"{run_dir} holds a run but no config.yaml; remove it "
                          "or pick another --root")
     from ghp_pyro.config import ConfigError
 

@@ -212,3 +212,21 @@ def test_without_ray_exits_2_naming_the_extra(monkeypatch, tmp_path):
     assert "pip install 'ghp-pyro[sweep]'" in r.output
     assert len(r.output.strip().splitlines()) == 1
     assert not (tmp_path / "r").exists()
+
+
+@needs_ray
+def test_committed_run_files_without_checkpoints_are_kept_and_reported(swept, tmp_path):
+    root = tmp_path / "committed"
+    for d in (p for p in swept[0].iterdir() if p.is_dir() and not p.is_symlink()):
+        shutil.copytree(d, root / d.name, ignore=shutil.ignore_patterns("checkpoint.pt"))
+    r = invoke(*ARGS, "--root", root)
+    assert r.exit_code == 0, r.output
+    report = json.loads((root / "sweep.json").read_text())
+    assert {x["action"] for x in report["runs"]} == {"skip"}
+    original = json.loads((swept[0] / "sweep.json").read_text())
+    assert report["table"] == original["table"] and report["claims"] == original["claims"]
+    assert not list(root.rglob("checkpoint.pt"))  # nothing was refitted
+    other = tmp_path / "other.yaml"
+    other.write_text("train: {steps: 7}\n")
+    r = invoke(*ARGS, "--root", root, "--config", other, catch=True)
+    assert r.exit_code == 2 and "train.steps is 20 there, 7 here" in r.output, r.output
