@@ -181,12 +181,15 @@ def _plot_adaptation(runs: list[RunDir], path: Path) -> Path | None:
         return None
     fig, axes = plt.subplots(1, len(by_split), figsize=(5 * len(by_split), 3.6), squeeze=False)
     for ax, (split, per_structure) in zip(axes[0], sorted(by_split.items())):
-        for structure, episodes in sorted(per_structure.items()):
+        for i, (structure, episodes) in enumerate(sorted(per_structure.items())):
             xs = sorted(episodes)
             stats = np.array([bootstrap_interval(episodes[e]) for e in xs])
-            x = np.array(xs) + 1
-            ax.plot(x, stats[:, 0], marker="o", label=structure)
-            ax.fill_between(x, stats[:, 1], stats[:, 2], alpha=0.25)
+            x = np.array(xs) + 1 + 0.06 * (i - (len(per_structure) - 1) / 2)  # side by side
+            # Error bars as well as a band: one test episode per task gives no band.
+            ax.errorbar(x, stats[:, 0], yerr=[stats[:, 0] - stats[:, 1], stats[:, 2] - stats[:, 0]],
+                        marker="o", capsize=3, label=structure)
+            ax.fill_between(x, stats[:, 1], stats[:, 2], alpha=0.15)
+        ax.set_xticks(range(1, 1 + max(len(e) for e in per_structure.values())))
         ax.set_title(f"adaptation: {split}")
         ax.set_xlabel("test episode")
         ax.set_ylabel("return")

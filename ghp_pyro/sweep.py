@@ -436,8 +436,10 @@ def plot_sweep(report: dict, out: str | Path) -> list[Path]:
     finished = [Path(x["run_dir"]) for x in report["runs"] if x["status"] == "finished"]
     if not finished:
         return []
-    # plot_runs draws the posteriors of its first run: put a structure with latents first.
-    finished.sort(key=lambda d: structure_label_of(d) in ("generalist", loop.SPECIALIST))
+    # plot_runs draws the posteriors of its first run: a structure with latents, the
+    # structured one (a latent per factor) if there is one.
+    finished.sort(key=lambda d: (structure_label_of(d) in ("generalist", loop.SPECIALIST),
+                                 structure_label_of(d) != "structured"))
     return plot_runs(finished, Path(out))
 
 
