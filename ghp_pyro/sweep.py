@@ -381,12 +381,22 @@ def summarize_sweep(plan: list[PlannedRun], results: list[RunResult],
     first = plan[0].cfg if plan else Config()
     return {
         "env": first.env, "preset": first.preset, "root": str(root),
+        "overrides": overrides(first),
         "structures": list(table), "seeds": list(dict.fromkeys(p.seed for p in plan)),
         "interval": "95% bootstrap interval of the mean over seeds",
         "metrics": {key: header for key, header, _ in METRICS},
         "table": table, "runs": runs,
         "failed": [x["run_dir"] for x in runs if x["status"] == "failed"],
     }
+
+
+def overrides(cfg: Config) -> dict[str, Any]:
+    """The values of ``cfg`` that differ from its preset's (a ``--config`` file's), flattened."""
+    from ghp_pyro.config import preset
+
+    base = _flat(preset(cfg.env, cfg.preset).to_dict())
+    return {k: v for k, v in _flat(cfg.to_dict()).items()
+            if k not in ("structure", "seed") and base.get(k) != v}
 
 
 def _cell(stat: dict, fmt: str) -> str:
@@ -411,8 +421,11 @@ def markdown_table(report: dict) -> str:
 def markdown_report(report: dict) -> str:
     seeds = ", ".join(map(str, report["seeds"]))
     text = [f"# Sweep: {report['env']}, {report['preset']} preset, seeds {seeds}", "",
-            f"Mean and {report['interval']} (a single run: its value).", "",
-            markdown_table(report), ""]
+            f"Mean and {report['interval']} (a single run: its value).", ""]
+    if report.get("overrides"):
+        text += ["Overrides of the preset: " + ", ".join(
+            f"`{k}: {v}`" for k, v in report["overrides"].items()) + ".", ""]
+    text += [markdown_table(report), ""]
     failed = [x for x in report["runs"] if x["status"] == "failed"]
     if failed:
         text += ["## Failed runs", ""]

@@ -230,3 +230,13 @@ def test_committed_run_files_without_checkpoints_are_kept_and_reported(swept, tm
     other.write_text("train: {steps: 7}\n")
     r = invoke(*ARGS, "--root", root, "--config", other, catch=True)
     assert r.exit_code == 2 and "train.steps is 20 there, 7 here" in r.output, r.output
+
+
+def test_overrides_name_what_a_config_file_changes_in_the_preset(tmp_path):
+    from ghp_pyro.sweep import overrides
+
+    path = tmp_path / "budget.yaml"
+    path.write_text("loop: {rounds: 2}\ntrain: {specialist_steps: 5}\n")
+    cfg = resolve(ENV, "smoke", path, structure="joint", seed=3)
+    assert overrides(cfg) == {"loop.rounds": 2, "train.specialist_steps": 5}
+    assert overrides(resolve(ENV, "smoke", structure="specialist")) == {}
