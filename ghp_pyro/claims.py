@@ -27,7 +27,7 @@ import numpy as np
 import yaml
 
 from ghp_pyro.loop import RunDir
-from ghp_pyro.plots import bootstrap_interval
+from ghp_pyro.plots import bootstrap_interval, structure_of
 
 #: (metric, what it is): every metric in return and, where an oracle exists, oracle fraction.
 METRICS = {
@@ -53,11 +53,6 @@ COMPARISONS = (
 Values = dict[tuple[int, str], float]
 
 
-def structure_of(rd: RunDir) -> str:
-    name = str(yaml.safe_load(rd.config.read_text())["structure"])
-    return Path(name).stem if name.endswith(".py") else name
-
-
 def run_values(rd: RunDir, key: str = "return") -> dict[str, Values]:
     """Per metric, the run's value for each (seed, task); ``key`` is ``return`` or
     ``oracle_fraction`` (pairs without an oracle are left out)."""
@@ -74,8 +69,8 @@ def run_values(rd: RunDir, key: str = "return") -> dict[str, Values]:
         path = rd.path / "adapt" / split / "metrics.jsonl"
         if path.exists():
             for m in rd.read_metrics(path):
-                if m.get(key) is not None:
-                    out[metric].setdefault((seed, m["task"]), float(m[key]))  # first episode
+                if m["episode"] == 0 and m.get(key) is not None:  # a task's first episode
+                    out[metric][seed, m["task"]] = float(m[key])
     return out
 
 

@@ -30,7 +30,8 @@ def bootstrap_interval(values, n_boot: int = 1000, level: float = 0.95, seed: in
     return float(x.mean()), float(lo), float(hi)
 
 
-def _structure_of(rd: RunDir) -> str:
+def structure_of(rd: RunDir) -> str:
+    """The structure a run directory holds (a user's file: its name without ``.py``)."""
     import yaml
 
     name = yaml.safe_load(rd.config.read_text())["structure"]
@@ -41,7 +42,7 @@ def learning_curves(runs: list[RunDir]) -> dict[str, list[tuple[float, float, fl
     """Per structure: ``(total_steps, mean, lo, hi)`` per round, over seeds and tasks."""
     grouped: dict[str, list[list[dict]]] = defaultdict(list)
     for rd in runs:
-        grouped[_structure_of(rd)].append(rd.read_metrics())
+        grouped[structure_of(rd)].append(rd.read_metrics())
     curves = {}
     for structure, per_run in grouped.items():
         rounds: dict[int, list] = defaultdict(list)
@@ -74,7 +75,7 @@ def plot_runs(run_dirs: list[Path], out: Path | None = None) -> list[Path]:
     post_png = _plot_posteriors(runs, out / "posteriors.png")
     if post_png:
         written.append(post_png)
-    if len({_structure_of(rd) for rd in runs}) > 1:
+    if len({structure_of(rd) for rd in runs}) > 1:
         from ghp_pyro import claims
 
         tested = claims.report([rd.path for rd in runs])
@@ -122,7 +123,7 @@ def sample_efficiency(runs: list[RunDir]) -> list[dict]:
     model took. A lower bound (``reached: false``) when PEARL never reaches it."""
     by_kind: dict[str, list[RunDir]] = defaultdict(list)
     for rd in runs:
-        by_kind[_structure_of(rd)].append(rd)
+        by_kind[structure_of(rd)].append(rd)
     out = []
     for model in ("structured", "joint"):
         for ref in by_kind.get(model, []):
@@ -173,7 +174,7 @@ def _plot_adaptation(runs: list[RunDir], path: Path) -> Path | None:
     by_split: dict[str, dict[str, dict[int, list]]] = defaultdict(
         lambda: defaultdict(lambda: defaultdict(list)))
     for rd in runs:
-        structure = _structure_of(rd)
+        structure = structure_of(rd)
         for split, metrics in _adapt_metrics(rd).items():
             for m in metrics:
                 by_split[split][structure][m["episode"]].append(m["return"])
