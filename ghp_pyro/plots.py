@@ -58,10 +58,11 @@ def learning_curves(runs: list[RunDir]) -> dict[str, list[tuple[float, float, fl
     return curves
 
 
-def plot_runs(run_dirs: list[Path], out: Path | None = None) -> list[Path]:
+def plot_runs(run_dirs: list[Path], out: Path | None = None, tested: dict | None = None
+              ) -> list[Path]:
     """Write ``learning_curves.png``, ``adaptation.png`` and ``posteriors.png``; with runs of
     more than one structure also the claims' tests (``claims.png``, ``.json``, ``.md``, see
-    :mod:`ghp_pyro.claims`)."""
+    :mod:`ghp_pyro.claims`), from ``tested`` when the caller has already computed them."""
     runs = [RunDir(d) for d in run_dirs]
     for rd in runs:
         if not rd.config.exists():
@@ -78,7 +79,7 @@ def plot_runs(run_dirs: list[Path], out: Path | None = None) -> list[Path]:
     if len({structure_of(rd) for rd in runs}) > 1:
         from ghp_pyro import claims
 
-        tested = claims.report([rd.path for rd in runs])
+        tested = tested or claims.report([rd.path for rd in runs])
         (out / "claims.json").write_text(json.dumps(tested, indent=2))
         (out / "claims.md").write_text(claims.markdown(tested))
         written += [plot_claims(tested, out / "claims.png"), out / "claims.json",

@@ -446,14 +446,21 @@ def plot_sweep(report: dict, out: str | Path) -> list[Path]:
     """Learning curves, adaptation curves and posteriors of the finished runs, into ``out``."""
     from ghp_pyro.plots import plot_runs
 
-    finished = [Path(x["run_dir"]) for x in report["runs"] if x["status"] == "finished"]
+    finished = finished_runs(report)
     if not finished:
         return []
-    # plot_runs draws the posteriors of its first run: a structure with latents, the
-    # structured one (a latent per factor) if there is one.
-    finished.sort(key=lambda d: (structure_label_of(d) in ("generalist", loop.SPECIALIST),
-                                 structure_label_of(d) != "structured"))
-    return plot_runs(finished, Path(out))
+
+    def posterior_first(run_dir: Path) -> tuple[bool, bool]:
+        # plot_runs draws the posteriors of its first run: a structure with latents, the
+        # structured one (a latent per factor) if there is one.
+        label = structure_label_of(run_dir)
+        return label in ("generalist", loop.SPECIALIST), label != "structured"
+
+    return plot_runs(sorted(finished, key=posterior_first), Path(out), report.get("claims"))
+
+
+def finished_runs(report: dict) -> list[Path]:
+    return [Path(x["run_dir"]) for x in report["runs"] if x["status"] == "finished"]
 
 
 def structure_label_of(run_dir: Path) -> str:
@@ -486,7 +493,7 @@ def finish_sweep(plan: list[PlannedRun], results: list[RunResult], root: str | P
     from ghp_pyro import claims
 
     report = summarize_sweep(plan, results, root)
-    finished = [Path(x["run_dir"]) for x in report["runs"] if x["status"] == "finished"]
+    finished = finished_runs(report)
     report["claims"] = claims.report(finished) if finished else {}
     plot_error = None
     try:
