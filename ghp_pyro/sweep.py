@@ -444,7 +444,7 @@ def markdown_report(report: dict) -> str:
 
 def plot_sweep(report: dict, out: str | Path) -> list[Path]:
     """Learning curves, adaptation curves and posteriors of the finished runs, into ``out``."""
-    from ghp_pyro.plots import plot_runs
+    from ghp_pyro.plots import plot_runs, structure_of
 
     finished = finished_runs(report)
     if not finished:
@@ -453,7 +453,7 @@ def plot_sweep(report: dict, out: str | Path) -> list[Path]:
     def posterior_first(run_dir: Path) -> tuple[bool, bool]:
         # plot_runs draws the posteriors of its first run: a structure with latents, the
         # structured one (a latent per factor) if there is one.
-        label = structure_label_of(run_dir)
+        label = structure_of(RunDir(run_dir))
         return label in ("generalist", loop.SPECIALIST), label != "structured"
 
     return plot_runs(sorted(finished, key=posterior_first), Path(out), report.get("claims"))
@@ -461,10 +461,6 @@ def plot_sweep(report: dict, out: str | Path) -> list[Path]:
 
 def finished_runs(report: dict) -> list[Path]:
     return [Path(x["run_dir"]) for x in report["runs"] if x["status"] == "finished"]
-
-
-def structure_label_of(run_dir: Path) -> str:
-    return structure_label(Config.load(RunDir(run_dir).config).structure)
 
 
 def write_report(report: dict, root: str | Path) -> list[Path]:
