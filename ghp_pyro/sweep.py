@@ -437,8 +437,12 @@ def markdown_report(report: dict) -> str:
 
         text += ["## The paper's claims", "", markdown(report["claims"])]
     if report.get("plots"):
-        text += ["## Plots", ""] + [f"![{Path(p).stem}]({Path(p).name})"
-                                    for p in report["plots"]] + [""]
+        files = [Path(p) for p in report["plots"]]
+        text += ["## Plots", ""] + [f"![{p.stem}]({p.name})" for p in files
+                                    if p.suffix == ".png"] + [""]
+        others = [f"[{p.name}]({p.name})" for p in files if p.suffix != ".png"]
+        if others:
+            text += ["The claims' tests alone: " + ", ".join(others) + ".", ""]
     return "\n".join(text)
 
 

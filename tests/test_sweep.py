@@ -97,7 +97,10 @@ def test_smoke_sweep_writes_runs_table_and_plots(swept):
                 if c["metric"] == "weak_first" and c["a"] == "joint")
     assert weak["n"] == 2 * len(get_family(ENV).split("weak")) and weak["verdict"] in (
         "holds", "reversed", "inconclusive")
-    assert "## The paper's claims" in (root / "sweep.md").read_text()
+    md = (root / "sweep.md").read_text()
+    assert "## The paper's claims" in md
+    assert "![claims](claims.png)" in md and "[claims.json](claims.json)" in md
+    assert "![claims](claims.json)" not in md  # only images are embedded
     import ray
 
     assert not ray.is_initialized()  # the sweep shut down the instance it started
