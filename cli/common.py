@@ -1,4 +1,4 @@
-"""What every command shares: the one-line usage failure and the progress bar."""
+"""What every command shares: the one-line usage failure, the progress bar, ``--threads``."""
 
 from __future__ import annotations
 
@@ -47,3 +47,17 @@ def progress_bar(quiet: bool, unit: str = "episode",
             state.pop("bar").close()
 
     return Progress(start, advance, close)
+
+
+def _set_threads(ctx: click.Context, param: click.Parameter, value: int | None) -> None:
+    if value is not None:
+        import torch
+
+        torch.set_num_threads(value)
+
+
+threads_option = click.option(
+    "--threads", type=click.IntRange(min=1), default=None, expose_value=False,
+    callback=_set_threads,
+    help="Torch CPU threads (default: torch's, one per core). Use 1 on a machine busy with "
+         "other work: threads competing for busy cores slow every step many times over.")

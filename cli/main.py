@@ -10,7 +10,7 @@ from pathlib import Path
 import click
 
 from ghp_pyro.cli.bench import bench
-from ghp_pyro.cli.common import UsageFailure, progress_bar
+from ghp_pyro.cli.common import UsageFailure, progress_bar, threads_option
 from ghp_pyro.cli.pearl import pearl
 from ghp_pyro.cli.sweep import sweep
 from ghp_pyro.cli.toy import toy
@@ -108,6 +108,7 @@ STRUCTURE_HELP = ("joint, structured, generalist, specialist, or PATH.py definin
 @click.option("--resume", is_flag=True,
               help="Continue the run in --run-dir from its last completed episode.")
 @click.option("--tensorboard", is_flag=True, help="Also write TensorBoard scalars.")
+@threads_option
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, resume,
         tensorboard, quiet):
@@ -171,6 +172,7 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
               help="A split (holdout, weak, train) or one task as factor=value,...")
 @click.option("--episodes", type=int, default=None,
               help="Episodes per task (default: the config's adapt.episodes).")
+@threads_option
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def adapt(run_dir, split, episodes, quiet):
     """Test-time inference on unseen tasks, with the nets frozen (the paper's protocol).
@@ -201,6 +203,7 @@ def adapt(run_dir, split, episodes, quiet):
               help="A fit's (or pearl's) run directory (default: runs/latest).")
 @click.option("--episodes", type=int, default=None,
               help="Episodes per task (default: the config's adapt.eval_episodes, 5).")
+@threads_option
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def evaluate(run_dir, episodes, quiet):
     """Weak and strong generalization: adaptation on the weak and holdout splits.

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 
 import click
 
-from ghp_pyro.cli.common import UsageFailure, progress_bar
+from ghp_pyro.cli.common import UsageFailure, progress_bar, threads_option
 
 if TYPE_CHECKING:
     from ghp_pyro.baselines.pearl import PearlConfig
@@ -44,6 +44,7 @@ def _iteration_postfix(line: dict) -> str:
                    "runs/<env>_pearl-wide_seed<seed> with --tasks wide).")
 @click.option("--resume", is_flag=True,
               help="Continue the run in --run-dir from its last completed iteration.")
+@threads_option
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def pearl(env_name: str | None, preset_name: str | None, task_set: str | None,
           seed: int | None, run_dir: str | None, resume: bool, quiet: bool) -> None:

@@ -510,7 +510,8 @@ def summarize_fit(cfg: Config, rd: RunDir, total_steps: int, wall: float) -> dic
     last = rounds[-len(tasks):] if rounds else []
     return write_summary(rd, {
         "env": cfg.env, "structure": cfg.structure, "seed": cfg.seed, "preset": cfg.preset,
-        "total_steps": total_steps, "wall_s": round(wall, 2), "versions": versions(),
+        "total_steps": total_steps, "wall_s": round(wall, 2),
+        "threads": torch.get_num_threads(), "versions": versions(),
     }, last)
 
 

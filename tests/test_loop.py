@@ -53,8 +53,9 @@ def test_smoke_fit_adapt_evaluate_plot(tmp_path, env, structure):
         structure = str(path)
     run = tmp_path / "run"
     r = invoke("fit", "--env", env, "--structure", structure, "--preset", "smoke",
-               "--run-dir", run, "--quiet")
+               "--run-dir", run, "--threads", 1, "--quiet")
     assert r.exit_code == 0, r.output
+    assert torch.get_num_threads() == 1  # conftest set 2
     cfg = resolve(env, "smoke")
     tasks = get_family(env).split("train")
     metrics = read_jsonl(run / "metrics.jsonl")
@@ -65,6 +66,7 @@ def test_smoke_fit_adapt_evaluate_plot(tmp_path, env, structure):
     assert all(len(m["member_nll"]) == cfg.model.ensemble_size for m in train_lines)
     summary = json.loads((run / "summary.json").read_text())
     assert summary["env"] == env and summary["total_steps"] == metrics[-1]["total_steps"]
+    assert summary["threads"] == 1
     assert torch.load(run / "checkpoint.pt", weights_only=True)["episode"] == len(metrics)
 
     r = invoke("adapt", "--run-dir", run, "--task", "holdout", "--quiet")
@@ -145,6 +147,7 @@ def test_bad_inputs_are_one_line_exit_2_and_overwrite_nothing(tmp_path):
         (("adapt", "--run-dir", run, "--task", "pole_length=3.0,action_scale=1.0,goal_x=0.0"),
          "valid: 0.5, 0.7, 0.9"),
         (("adapt", "--run-dir", tmp_path / "nowhere"), "not a run directory"),
+        (("adapt", "--run-dir", run, "--threads", 0), "'--threads': 0 is not in the range x>=1"),
     ]:
         r = CliRunner().invoke(main, [str(a) for a in args])
         assert r.exit_code == 2, (args, r.output)

@@ -906,6 +906,7 @@ def summarize_pearl(cfg: PearlConfig, rd: RunDir, total_steps: int, wall: float)
     return write_summary(rd, {
         "env": cfg.env, "structure": cfg.structure, "seed": cfg.seed, "preset": cfg.preset,
         "tasks": cfg.tasks, "total_steps": total_steps, "wall_s": round(wall, 2),
+        "threads": torch.get_num_threads(),
         "iterations": max([m.get("iteration", -1) for m in metrics], default=-1) + 1,
         "versions": versions(),
     }, list(last.values()))
