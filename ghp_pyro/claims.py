@@ -50,6 +50,13 @@ COMPARISONS = (
     ("strong", "holdout_first", "structured", "specialist"),
 )
 
+#: (phase, what a point is): the curves of :func:`curves`.
+CURVES = {
+    "train": "round (training tasks)",
+    "eval_weak": "test episode (weak split)",
+    "eval_holdout": "test episode (holdout split)",
+}
+
 Values = dict[tuple[int, str], float]
 
 
@@ -71,6 +78,42 @@ def run_values(rd: RunDir, key: str = "return") -> dict[str, Values]:
             for m in rd.read_metrics(path):
                 if m["episode"] == 0 and m.get(key) is not None:  # a task's first episode
                     out[metric][seed, m["task"]] = float(m[key])
+    return out
+
+
+def run_curves(rd: RunDir, key: str = "return") -> dict[str, dict[tuple[int, str], list[float]]]:
+    """Per phase (``train``, ``eval_weak``, ``eval_holdout``), each (seed, task)'s values in
+    order: a training task's per round, a test task's per test episode."""
+    seed = int(yaml.safe_load(rd.config.read_text())["seed"])
+    out: dict[str, dict[tuple[int, str], list[float]]] = {p: defaultdict(list) for p in CURVES}
+    for m in rd.read_metrics():
+        if m["phase"] == "train" and m.get(key) is not None:
+            out["train"][seed, m["task"]].append(float(m[key]))
+    for split in ("eval_weak", "eval_holdout"):
+        path = rd.path / "adapt" / split / "metrics.jsonl"
+        if path.exists():
+            for m in sorted(rd.read_metrics(path), key=lambda m: m["episode"]):
+                if m.get(key) is not None:
+                    out[split][seed, m["task"]].append(float(m[key]))
+    return {p: dict(v) for p, v in out.items()}
+
+
+def curves(run_dirs: list[Path], key: str = "return") -> dict[str, dict[str, list[dict]]]:
+    """Per phase and structure, the mean over (seed, task) pairs of each round (training
+    tasks) or test episode (``eval_weak``, ``eval_holdout``), with the number of pairs; a
+    pair without a value there (no oracle, a shorter run) is left out of that point."""
+    pooled: dict[str, dict[str, list[list[float]]]] = {p: defaultdict(list) for p in CURVES}
+    for d in run_dirs:
+        rd = RunDir(d)
+        for phase, per_pair in run_curves(rd, key).items():
+            pooled[phase][structure_of(rd)] += per_pair.values()
+    out: dict[str, dict[str, list[dict]]] = {}
+    for phase, per in pooled.items():
+        out[phase] = {}
+        for structure, series in sorted(per.items()):
+            length = max(map(len, series), default=0)
+            points = [[s[i] for s in series if len(s) > i] for i in range(length)]
+            out[phase][structure] = [{"mean": float(np.mean(v)), "n": len(v)} for v in points]
     return out
 
 
@@ -110,7 +153,8 @@ def evaluate_claims(run_dirs: list[Path], key: str = "return") -> dict:
         comparisons.append({"claim": claim, "metric": metric, "a": a, "b": b, **stat,
                             "verdict": verdict(stat["lo"], stat["hi"])})
     return {"key": key, "unit": "(seed, task) pairs", "interval": "95% bootstrap",
-            "metrics": METRICS, "table": table, "comparisons": comparisons}
+            "metrics": METRICS, "table": table, "comparisons": comparisons,
+            "curves": curves(run_dirs, key)}
 
 
 def report(run_dirs: list[Path]) -> dict:
@@ -148,4 +192,23 @@ def markdown(claims: dict) -> str:
             text.append(f"| {c['claim']} | {c['metric']} | {c['a']} - {c['b']} | "
                         f"{_fmt(c, fmt)} | {c['n']} | {c['verdict']} |")
         text.append("")
+        text += _curve_tables(part.get("curves", {}), key, fmt)
     return "\n".join(text)
+
+
+def _curve_tables(per_phase: dict, key: str, fmt: str) -> list[str]:
+    text = []
+    for phase, per in per_phase.items():
+        length = max((len(points) for points in per.values()), default=0)
+        if not length:
+            continue
+        point = CURVES[phase]
+        name = key.replace("_", " ").capitalize()
+        text += [f"### {name} per {point}: mean over (seed, task) pairs", "",
+                 "| structure | " + " | ".join(str(i + 1) for i in range(length)) + " |",
+                 "|---|" + "---|" * length]
+        for structure, points in per.items():
+            cells = [format(p["mean"], fmt) for p in points] + ["-"] * (length - len(points))
+            text.append(f"| {structure} | " + " | ".join(cells) + " |")
+        text.append("")
+    return text

@@ -86,3 +86,19 @@ def test_verdicts_follow_the_paired_intervals(runs):
     assert "oracle_fraction" in claims.report(runs)  # the training lines have oracle fractions
     text = claims.markdown(out)
     assert "| transfer | train_mean | structured - specialist |" in text and "holds" in text
+
+
+def test_curves_are_per_round_and_test_episode_means_over_seeds_and_tasks(runs):
+    out = claims.report(runs)
+    train = out["return"]["curves"]["train"]
+    # structured: 30 + seed + round, over seeds 0-2 and the three tasks
+    assert [p["mean"] for p in train["structured"]] == pytest.approx([31, 32, 33])
+    assert [p["n"] for p in train["structured"]] == [9, 9, 9]
+    weak = out["return"]["curves"]["eval_weak"]
+    assert [p["mean"] for p in weak["structured"]] == pytest.approx([21, 71])  # + 50 a episode
+    assert out["oracle_fraction"]["curves"]["eval_holdout"]["joint"] == []  # no oracle there
+    text = claims.markdown(out)
+    assert "### Return per round (training tasks): mean over (seed, task) pairs" in text
+    assert "| structured | 31.00 | 32.00 | 33.00 |" in text
+    assert "| structured | 21.00 | 71.00 |" in text
+    assert "Oracle fraction per test episode" not in text  # no oracle fractions to tabulate
