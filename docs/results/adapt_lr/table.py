@@ -3,7 +3,9 @@
 Each ``<structure>_seed<N>_m<M>`` directory is one fitted run (checkpoint left out), evaluated
 for one episode per test task with ``adapt.lr_multiplier: M`` in its config.yaml. Prints, per
 structure, split and multiplier, the first-episode oracle fraction (mean [95% bootstrap
-interval] over (seed, task) pairs) and its paired difference from the default multiplier, 5.
+interval] over (seed, task) pairs) and its paired difference from the default multiplier, 5;
+then each latent model's paired difference from the Generalist (which has no latents, so the
+multiplier does not change it), with the claims' verdict.
 
     python docs/results/adapt_lr/table.py
 """
@@ -13,6 +15,7 @@ import re
 import sys
 from pathlib import Path
 
+from ghp_pyro.claims import verdict
 from ghp_pyro.plots import bootstrap_interval
 
 DEFAULT = 5.0
@@ -44,6 +47,20 @@ def main(root: Path) -> None:
             diff = f"{d_mean:+.3f} [{d_lo:+.3f}, {d_hi:+.3f}]"
         print(f"| {structure} | {split} | {mult:g} | {mean:.3f} [{lo:.3f}, {hi:.3f}] | {diff} "
               f"| {len(v)} |")
+    generalist = {split: values.get(("generalist", split, DEFAULT))
+                  for split in ("weak", "holdout")}
+    if not all(generalist.values()):
+        return
+    print()
+    print("| structure | split | lr multiplier | minus Generalist [95% CI] | pairs | verdict |")
+    print("|---|---|---|---|---|---|")
+    for (structure, split, mult), v in sorted(values.items()):
+        if structure == "generalist":
+            continue
+        shared = sorted(set(v) & set(generalist[split]))
+        d_mean, d_lo, d_hi = bootstrap_interval([v[k] - generalist[split][k] for k in shared])
+        print(f"| {structure} | {split} | {mult:g} | {d_mean:+.3f} [{d_lo:+.3f}, {d_hi:+.3f}] "
+              f"| {len(shared)} | {verdict(d_lo, d_hi)} |")
 
 
 if __name__ == "__main__":
