@@ -60,49 +60,52 @@ CURVES = {
 Values = dict[tuple[int, str], float]
 
 
-def run_values(rd: RunDir, key: str = "return") -> dict[str, Values]:
-    """Per metric, the run's value for each (seed, task); ``key`` is ``return`` or
-    ``oracle_fraction`` (pairs without an oracle are left out)."""
-    seed = int(yaml.safe_load(rd.config.read_text())["seed"])
-    out: dict[str, Values] = {m: {} for m in METRICS}
-    by_task: dict[str, list[float]] = defaultdict(list)
-    for m in rd.read_metrics():
-        if m["phase"] == "train" and m.get(key) is not None:
-            by_task[m["task"]].append(float(m[key]))
-    for task, values in by_task.items():
-        out["train_mean"][seed, task] = float(np.mean(values))
-        out["train_final"][seed, task] = values[-1]
-    for metric, split in (("weak_first", "eval_weak"), ("holdout_first", "eval_holdout")):
-        path = rd.path / "adapt" / split / "metrics.jsonl"
-        if path.exists():
-            for m in rd.read_metrics(path):
-                if m["episode"] == 0 and m.get(key) is not None:  # a task's first episode
-                    out[metric][seed, m["task"]] = float(m[key])
-    return out
+Series = dict[tuple[int, str], list[float | None]]
 
 
-def run_curves(rd: RunDir, key: str = "return") -> dict[str, dict[tuple[int, str], list[float]]]:
+def run_curves(rd: RunDir, key: str = "return") -> dict[str, Series]:
     """Per phase (``train``, ``eval_weak``, ``eval_holdout``), each (seed, task)'s values in
-    order: a training task's per round, a test task's per test episode."""
+    order: a training task's per round, a test task's per test episode; ``None`` where a line
+    has no value (no oracle)."""
     seed = int(yaml.safe_load(rd.config.read_text())["seed"])
-    out: dict[str, dict[tuple[int, str], list[float]]] = {p: defaultdict(list) for p in CURVES}
+    out: dict[str, Series] = {p: defaultdict(list) for p in CURVES}
+
+    def value(m: dict) -> float | None:
+        return None if m.get(key) is None else float(m[key])
+
     for m in rd.read_metrics():
-        if m["phase"] == "train" and m.get(key) is not None:
-            out["train"][seed, m["task"]].append(float(m[key]))
+        if m["phase"] == "train":
+            out["train"][seed, m["task"]].append(value(m))
     for split in ("eval_weak", "eval_holdout"):
         path = rd.path / "adapt" / split / "metrics.jsonl"
         if path.exists():
             for m in sorted(rd.read_metrics(path), key=lambda m: m["episode"]):
-                if m.get(key) is not None:
-                    out[split][seed, m["task"]].append(float(m[key]))
+                out[split][seed, m["task"]].append(value(m))
     return {p: dict(v) for p, v in out.items()}
+
+
+def run_values(rd: RunDir, key: str = "return") -> dict[str, Values]:
+    """Per metric, the run's value for each (seed, task); ``key`` is ``return`` or
+    ``oracle_fraction`` (pairs without an oracle are left out)."""
+    series = run_curves(rd, key)
+    out: dict[str, Values] = {m: {} for m in METRICS}
+    for pair, values in series["train"].items():
+        values = [v for v in values if v is not None]
+        if values:
+            out["train_mean"][pair] = float(np.mean(values))
+            out["train_final"][pair] = values[-1]
+    for metric, split in (("weak_first", "eval_weak"), ("holdout_first", "eval_holdout")):
+        for pair, values in series[split].items():
+            if values[0] is not None:  # a task's first episode
+                out[metric][pair] = values[0]
+    return out
 
 
 def curves(run_dirs: list[Path], key: str = "return") -> dict[str, dict[str, list[dict]]]:
     """Per phase and structure, the mean over (seed, task) pairs of each round (training
     tasks) or test episode (``eval_weak``, ``eval_holdout``), with the number of pairs; a
     pair without a value there (no oracle, a shorter run) is left out of that point."""
-    pooled: dict[str, dict[str, list[list[float]]]] = {p: defaultdict(list) for p in CURVES}
+    pooled: dict[str, dict[str, list[list]]] = {p: defaultdict(list) for p in CURVES}
     for d in run_dirs:
         rd = RunDir(d)
         for phase, per_pair in run_curves(rd, key).items():
@@ -112,8 +115,12 @@ def curves(run_dirs: list[Path], key: str = "return") -> dict[str, dict[str, lis
         out[phase] = {}
         for structure, series in sorted(per.items()):
             length = max(map(len, series), default=0)
-            points = [[s[i] for s in series if len(s) > i] for i in range(length)]
-            out[phase][structure] = [{"mean": float(np.mean(v)), "n": len(v)} for v in points]
+            points = [[s[i] for s in series if len(s) > i and s[i] is not None]
+                      for i in range(length)]
+            while points and not points[-1]:
+                points.pop()
+            out[phase][structure] = [{"mean": float(np.mean(v)) if v else None, "n": len(v)}
+                                     for v in points]
     return out
 
 
@@ -208,7 +215,8 @@ def _curve_tables(per_phase: dict, key: str, fmt: str) -> list[str]:
                  "| structure | " + " | ".join(str(i + 1) for i in range(length)) + " |",
                  "|---|" + "---|" * length]
         for structure, points in per.items():
-            cells = [format(p["mean"], fmt) for p in points] + ["-"] * (length - len(points))
+            cells = ["-" if p["mean"] is None else format(p["mean"], fmt) for p in points]
+            cells += ["-"] * (length - len(points))
             text.append(f"| {structure} | " + " | ".join(cells) + " |")
         text.append("")
     return text
