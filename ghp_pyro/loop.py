@@ -218,6 +218,7 @@ class Learner:
         t = cfg.train
         self.trainers = [Trainer(s, t.lr, t.weight_decay, t.num_particles)
                          for s in self.structures]
+        self._loaded_optim: list[dict[str, Any]] = [{} for _ in self.trainers]
 
     def structure_for(self, task: Task) -> Structure:
         return self.structures[self.tasks.index(task)] if self.specialist else self.structures[0]
@@ -244,16 +245,35 @@ class Learner:
         return {"train_loss": float(np.mean(losses))}
 
     def state_dict(self) -> dict[str, Any]:
+        # A loaded optimizer state waits in Pyro until the parameter's first step, and
+        # get_state() leaves it out: a checkpoint written before the next training round
+        # (a resumed fit's remaining episodes) would lose Adam's moments.
+        optimizers = [{**pending, **t.optim.get_state()}
+                      for pending, t in zip(self._loaded_optim, self.trainers, strict=True)]
         return {
             "structures": [s.state_dict() for s in self.structures],
-            "optimizers": [t.optim.get_state() for t in self.trainers],
+            "optimizers": optimizers,
+            "pyro_names": [s._pyro_name for s in self.structures],
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         for s, sd in zip(self.structures, state["structures"], strict=True):
             s.load_state_dict(sd)
-        for t, opt in zip(self.trainers, state["optimizers"], strict=True):
+        # The optimizer's state is keyed by Pyro parameter names, which carry the structure's
+        # name at save time; it may have another now (a name in use gets a suffix).
+        saved = state.get("pyro_names", [s.base_name for s in self.structures])
+        self._loaded_optim = [_renamed(opt, old, s._pyro_name) for s, opt, old
+                              in zip(self.structures, state["optimizers"], saved, strict=True)]
+        for t, opt in zip(self.trainers, self._loaded_optim, strict=True):
             t.optim.set_state(opt)
+
+
+def _renamed(optim_state: dict[str, Any], old: str, new: str) -> dict[str, Any]:
+    """``optim_state`` with the parameter-name prefix ``old.`` replaced by ``new.``."""
+    if old == new:
+        return optim_state
+    return {new + k[len(old):] if k.startswith(old + ".") else k: v
+            for k, v in optim_state.items()}
 
 
 def env_dims(env: gym.Env) -> tuple[int, int]:

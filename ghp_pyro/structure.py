@@ -22,6 +22,8 @@ prior), and :meth:`Structure.latents`, the per-particle samples the planner cons
 
 from __future__ import annotations
 
+import gc
+import weakref
 from abc import abstractmethod
 from dataclasses import dataclass
 
@@ -60,6 +62,20 @@ class ModelConfig:
     heteroscedastic_reward: bool = True
 
 
+_LIVE: weakref.WeakValueDictionary[str, Structure] = weakref.WeakValueDictionary()
+
+
+def _free_name(base: str) -> str:
+    """``base``, or ``base_2``, ``base_3``, ... if a live structure already has that name."""
+    if base in _LIVE:
+        gc.collect()  # a dropped structure lives on in its reference cycles until collected
+    name, k = base, 1
+    while name in _LIVE:
+        k += 1
+        name = f"{base}_{k}"
+    return name
+
+
 class StructureError(TypeError):
     """A structure (or a user's structure file) that does not follow the interface."""
 
@@ -88,9 +104,12 @@ class Structure(PyroModule):
         name: str | None = None,
     ) -> None:
         check_structure_class(type(self), type(self).__module__)
-        # The Pyro name prefixes every parameter in the global store; models that live side by
-        # side (the Specialist's per-task models) need distinct ones.
-        super().__init__(name=name or type(self).__name__.lower())
+        # The Pyro name prefixes every parameter in the global store, so two live modules with
+        # one name would read each other's weights (two runs loaded side by side, or the
+        # Specialist's per-task models): a name in use gets a suffix.
+        self.base_name = name or type(self).__name__.lower()
+        super().__init__(name=_free_name(self.base_name))
+        _LIVE[self._pyro_name] = self
         self.family = family
         self.tasks = list(tasks)
         self.obs_dim, self.act_dim = obs_dim, act_dim

@@ -246,3 +246,32 @@ def test_specialist_steps_set_each_per_task_models_training():
         learner = Learner(cfg, family, tasks, *env_dims(env))
         learner.train(buffer, seed=0)
         assert [adam_steps(t) for t in learner.trainers] == [{expected}] * len(tasks)
+
+
+def test_two_runs_loaded_side_by_side_keep_their_own_weights(tmp_path):
+    from ghp_pyro.loop import Run
+
+    for seed in (0, 1):
+        r = invoke("fit", "--preset", "smoke", "--seed", seed, "--run-dir", tmp_path / str(seed),
+                   "--quiet")
+        assert r.exit_code == 0, r.output
+    first = Run.load(tmp_path / "0")
+    before = first.learner.structures[0].posterior()
+    second = Run.load(tmp_path / "1")  # clears the global store, builds a same-named structure
+    a, b = first.learner.structures[0], second.learner.structures[0]
+    assert a._pyro_name != b._pyro_name
+    after = a.posterior()
+    for site, (loc, scale) in before.items():
+        assert torch.equal(after[site][0], loc) and torch.equal(after[site][1], scale)
+        assert not torch.equal(b.posterior()[site][0], loc)
+
+    # The optimizer's state follows the structure's name into a renamed twin, and a loaded
+    # state is saved again before any step has consumed it (a resumed fit's next checkpoint).
+    state = first.learner.state_dict()
+    second.learner.load_state_dict(state)
+    saved, loaded = state["optimizers"][0], second.learner.state_dict()["optimizers"][0]
+    assert len(loaded) == len(saved) > 0
+    assert all(k.startswith(b._pyro_name + ".") for k in loaded)
+    for key, value in saved.items():
+        twin = loaded[b._pyro_name + key[len(a._pyro_name):]]
+        assert torch.equal(twin["state"][0]["exp_avg"], value["state"][0]["exp_avg"])

@@ -209,3 +209,16 @@ def test_homoscedastic_reward_fits_rare_rewards_a_heteroscedastic_net_explains_a
             mean = structure.reward((obs, act, nxt))[0].squeeze(-1).mean(0)
         error[heteroscedastic] = float(((mean - reward)[bump] ** 2).mean().sqrt())
     assert error[False] < 0.6 * error[True], error
+
+
+def test_same_named_structures_side_by_side_keep_their_own_parameters():
+    first = STRUCTURES["structured"](FAMILY, TASKS, 27, 8, CONFIG)
+    Trainer(first).fit(random_buffer(), steps=5, batch_size=32)
+    before = first.posterior()
+    pyro.clear_param_store()  # as Run.load does before building its structure
+    second = STRUCTURES["structured"](FAMILY, TASKS, 27, 8, CONFIG)
+    Trainer(second).fit(random_buffer(seed=1), steps=5, batch_size=32)
+    assert (first._pyro_name, second._pyro_name) == ("structured", "structured_2")
+    for site, (loc, _) in first.posterior().items():
+        assert torch.equal(loc, before[site][0])
+        assert not torch.equal(second.posterior()[site][0], loc)
