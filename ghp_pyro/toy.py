@@ -234,9 +234,10 @@ def episode_model(
     :param data: ``obs [N, 5]``, ``act [N, 1]``, ``next_obs [N, 5]``, ``reward [N]``.
     """
     z = [pyro.sample(s, dist.Normal(prior.loc[i], prior.scale[i])) for i, s in enumerate(SITES)]
-    # Sites are scalars (vectorized ELBO particles add a dim at -2): eta [..., 1, 3] broadcasts
-    # against the N transitions.
-    eta = to_eta(torch.stack(torch.broadcast_tensors(*z), -1)).unsqueeze(-2)
+    # Sites are scalars, or [P, 1] under vectorized ELBO particles (dim -2): eta [..., 3]
+    # broadcasts against the N transitions at dim -1. One more dim would count every
+    # transition once per particle.
+    eta = to_eta(torch.stack(torch.broadcast_tensors(*z), -1))
     obs, act, next_obs = data["obs"], data["act"], data["next_obs"]
     with pyro.plate("transitions", obs.shape[0], dim=-1):
         pred = cartpole_dynamics(obs, act, eta)

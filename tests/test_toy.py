@@ -17,9 +17,14 @@ from __future__ import annotations
 
 import json
 
+import pyro
+import pyro.distributions as dist
 import pytest
+import torch
 from click.testing import CliRunner
+from pyro.infer import TraceMeanField_ELBO
 
+from ghp_pyro import toy as toy_module
 from ghp_pyro.cli.toy import toy
 from ghp_pyro.toy import FACTORS, ToyConfig, ToyError, run_toy
 
@@ -122,3 +127,22 @@ def test_config_validation():
         run_toy(bogus=1)
     with pytest.raises(ToyError, match="obs_noise"):
         ToyConfig(obs_noise=0.0)
+
+
+def test_episode_loss_does_not_grow_with_elbo_particles():
+    """Each transition counts once whatever the number of vectorized ELBO particles."""
+    g = torch.Generator().manual_seed(0)
+    data = {"obs": torch.randn(7, 5, generator=g), "act": torch.randn(7, 1, generator=g),
+            "next_obs": torch.randn(7, 5, generator=g), "reward": torch.randn(7, generator=g)}
+
+    def point_guide(*args):
+        for site in toy_module.SITES:
+            pyro.sample(site, dist.Delta(torch.tensor(0.3)))
+
+    prior = toy_module.Belief.standard_normal()
+    losses = [
+        TraceMeanField_ELBO(num_particles=p, vectorize_particles=True, max_plate_nesting=1)
+        .loss(toy_module.episode_model, point_guide, data, prior, 0.1, 0.1)
+        for p in (1, 4)
+    ]
+    assert losses[0] == pytest.approx(losses[1], rel=1e-5)
