@@ -10,6 +10,8 @@ import json
 
 import click
 
+COUNT = click.IntRange(min=1)
+
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 def bench() -> None:
@@ -28,17 +30,20 @@ def _check_device(device: str) -> None:
 
 
 @bench.command()
-@click.option("--obs-dim", default=4, show_default=True, help="Observation size.")
-@click.option("--act-dim", default=1, show_default=True, help="Action size.")
-@click.option("--latent-dim", default=4, show_default=True, help="Latent size of each net.")
-@click.option("--hidden", default=200, show_default=True, help="Dynamics hidden width.")
-@click.option("--layers", default=4, show_default=True, help="Dynamics hidden layers.")
-@click.option("--ensemble", default=5, show_default=True, help="Ensemble members.")
-@click.option("--population", default=350, show_default=True, help="CEM candidates.")
-@click.option("--particles", default=20, show_default=True, help="Particles per candidate.")
-@click.option("--horizon", default=15, show_default=True, help="Planning horizon.")
-@click.option("--iterations", default=5, show_default=True, help="CEM iterations.")
-@click.option("--repeats", default=3, show_default=True, help="Timed rounds (after a warm-up).")
+@click.option("--obs-dim", type=COUNT, default=4, show_default=True, help="Observation size.")
+@click.option("--act-dim", type=COUNT, default=1, show_default=True, help="Action size.")
+@click.option("--latent-dim", type=click.IntRange(min=0),
+              default=4, show_default=True, help="Latent size of each net.")
+@click.option("--hidden", type=COUNT, default=200, show_default=True, help="Dynamics hidden width.")
+@click.option("--layers", type=COUNT, default=4, show_default=True, help="Dynamics hidden layers.")
+@click.option("--ensemble", type=COUNT, default=5, show_default=True, help="Ensemble members.")
+@click.option("--population", type=COUNT, default=350, show_default=True, help="CEM candidates.")
+@click.option("--particles", type=COUNT, default=20, show_default=True,
+              help="Particles per candidate.")
+@click.option("--horizon", type=COUNT, default=15, show_default=True, help="Planning horizon.")
+@click.option("--iterations", type=COUNT, default=5, show_default=True, help="CEM iterations.")
+@click.option("--repeats", type=COUNT, default=3, show_default=True,
+              help="Timed rounds (after a warm-up).")
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda or cuda:N.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def planner(
@@ -113,9 +118,10 @@ def planner(
               help="Task family whose structured model is timed.")
 @click.option("--hidden", default="256,256,256", show_default=True,
               help="Dynamics hidden sizes, comma separated (the paper's 3x256).")
-@click.option("--ensemble", default=5, show_default=True, help="Ensemble members.")
-@click.option("--batch-size", default=256, show_default=True, help="Transitions per member.")
-@click.option("--repeats", default=30, show_default=True, help="Timed steps of each.")
+@click.option("--ensemble", type=COUNT, default=5, show_default=True, help="Ensemble members.")
+@click.option("--batch-size", type=COUNT, default=256, show_default=True,
+              help="Transitions per member.")
+@click.option("--repeats", type=COUNT, default=30, show_default=True, help="Timed steps of each.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def svi(env: str, hidden: str, ensemble: int, batch_size: int, repeats: int,
         as_json: bool) -> None:

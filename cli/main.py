@@ -124,8 +124,6 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
     from ghp_pyro.config import Config, resolve
 
     with user_errors():
-        if device == "cuda" and not torch.cuda.is_available():
-            fail("--device cuda: CUDA is not available here; valid: cpu")
         if structure and structure.endswith(".py"):
             from ghp_pyro.models import load_structure
 
@@ -143,13 +141,24 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
             cfg = Config.load(Path(run_dir) / "config.yaml")
             if env_name and get_family(env_name).name != cfg.env:
                 fail(f"{run_dir} holds a run of {cfg.env}, not {env_name}")
+            given = {"structure": structure, "seed": seed, "device": device}
+            for key, value in given.items():
+                if value is not None and value != getattr(cfg, key):
+                    fail(f"{run_dir} holds a run with {key} {getattr(cfg, key)}, not {value}; "
+                         f"--resume continues it as it was configured")
+            if config_file is not None:
+                fail("--resume continues a run with its own config.yaml; drop --config")
         else:
             cfg = resolve(env_name or "cartpole-swingup", preset_name, config_file,
                           structure=structure, seed=seed, device=device)
             run_dir = run_dir or str(loop.default_run_dir(cfg))
-            if (Path(run_dir) / "checkpoint.pt").exists():
-                fail(f"{run_dir} already holds a run; pass --resume to continue it, "
-                     "or --run-dir for a new one")
+            held = [n for n in ("checkpoint.pt", "metrics.jsonl", "summary.json",
+                                "evaluation.json") if (Path(run_dir) / n).exists()]
+            if held:
+                fail(f"{run_dir} already holds a run ({', '.join(held)}); pass --resume to "
+                     "continue it, or --run-dir for a new one")
+        if cfg.device == "cuda" and not torch.cuda.is_available():
+            fail("device cuda: CUDA is not available here; valid: cpu")
         click.echo(f"fit {cfg.structure} on {cfg.env} ({cfg.preset} preset, seed {cfg.seed}) "
                    f"-> {run_dir}", err=True)
         try:
@@ -170,16 +179,18 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
               help="A fit's (or pearl's) run directory (default: runs/latest).")
 @click.option("--task", "split", default="holdout", show_default=True,
               help="A split (holdout, weak, train) or one task as factor=value,...")
-@click.option("--episodes", type=int, default=None,
+@click.option("--episodes", type=click.IntRange(min=1), default=None,
               help="Episodes per task (default: the config's adapt.episodes).")
 @threads_option
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def adapt(run_dir, split, episodes, quiet):
     """Test-time inference on unseen tasks, with the nets frozen (the paper's protocol).
 
-    Fresh test-task latents start at the prior; every 10 steps, 100 SVI iterations at 5x the
-    training learning rate on the task's data so far; done penalty -100. Writes
-    adapt/<split>/metrics.jsonl and summary.json in the run directory.
+    Fresh test-task latents start at the prior; every adapt.every steps, adapt.iterations SVI
+    iterations at adapt.lr_multiplier times the training learning rate on the task's data so
+    far, planning with the done penalty adapt.done_penalty (the run's config; the paper's
+    values are the default: 10, 100, 5x and -100). Writes adapt/<split>/metrics.jsonl and
+    summary.json in the run directory.
     """
     from ghp_pyro import loop
     from ghp_pyro.baselines.pearl import PearlRun, adapt_pearl, is_pearl_run
@@ -201,8 +212,9 @@ def adapt(run_dir, split, episodes, quiet):
 @main.command()
 @click.option("--run-dir", default=None,
               help="A fit's (or pearl's) run directory (default: runs/latest).")
-@click.option("--episodes", type=int, default=None,
-              help="Episodes per task (default: the config's adapt.eval_episodes, 5).")
+@click.option("--episodes", type=click.IntRange(min=1), default=None,
+              help="Episodes per task (default: the config's adapt.eval_episodes: 5 for "
+                   "cartpole at the cpu preset).")
 @threads_option
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def evaluate(run_dir, episodes, quiet):

@@ -17,10 +17,25 @@ from ghp_pyro.planner import CEMConfig
 from ghp_pyro.structure import ModelConfig
 
 PRESETS = ("smoke", "cpu", "paper")
+DEVICES = ("cpu", "cuda")
 
 
 class ConfigError(ValueError):
     """A bad configuration value or file; one line naming the problem."""
+
+
+def _at_least(section: Any, low: int, *names: str) -> None:
+    for name in names:
+        value = getattr(section, name)
+        if not isinstance(value, int) or isinstance(value, bool) or value < low:
+            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+
+
+def _positive(section: Any, *names: str) -> None:
+    for name in names:
+        value = getattr(section, name)
+        if not isinstance(value, (int, float)) or isinstance(value, bool) or not value > 0:
+            raise ValueError(f"{name} must be a number > 0, got {value!r}")
 
 
 @dataclass
@@ -43,6 +58,14 @@ class TrainConfig:
     num_particles: int = 2
     specialist_steps: int | None = None
 
+    def __post_init__(self) -> None:
+        _at_least(self, 1, "steps", "batch_size", "num_particles")
+        if self.specialist_steps is not None:
+            _at_least(self, 1, "specialist_steps")
+        _positive(self, "lr")
+        if self.weight_decay < 0:
+            raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay}")
+
 
 @dataclass
 class LoopConfig:
@@ -56,6 +79,10 @@ class LoopConfig:
     random_episodes: int = 1
     rounds: int = 8
     episode_steps: int = 100
+
+    def __post_init__(self) -> None:
+        _at_least(self, 1, "random_episodes", "episode_steps")  # no training on no data
+        _at_least(self, 0, "rounds")
 
 
 @dataclass
@@ -77,6 +104,10 @@ class AdaptConfig:
     eval_episodes: int = 5
     done_penalty: float = -100.0
 
+    def __post_init__(self) -> None:
+        _at_least(self, 1, "every", "iterations", "episodes", "eval_episodes")
+        _positive(self, "lr_multiplier")
+
 
 @dataclass
 class Config:
@@ -93,6 +124,14 @@ class Config:
     planner: CEMConfig = field(default_factory=CEMConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)
     adapt: AdaptConfig = field(default_factory=AdaptConfig)
+
+    def __post_init__(self) -> None:
+        if self.device not in DEVICES:
+            raise ValueError(f"device {self.device!r}; valid: {', '.join(DEVICES)}")
+        e, p = self.model.ensemble_size, self.planner.particles
+        if p % e:
+            raise ValueError(f"planner.particles ({p}) must be a multiple of "
+                             f"model.ensemble_size ({e})")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -148,6 +187,12 @@ def _build(cls: type, data: dict[str, Any], where: str) -> Any:
             kwargs[name] = _build(sub, value, f"{where}.{name}")
         elif isinstance(value, list):
             kwargs[name] = tuple(value)
+        elif ftype == "float" and isinstance(value, str):
+            # YAML 1.1 reads 1e-3 (no dot) as a string
+            try:
+                kwargs[name] = float(value)
+            except ValueError:
+                raise ConfigError(f"{where}.{name} must be a number, got {value!r}") from None
         else:
             kwargs[name] = value
     try:

@@ -61,6 +61,15 @@ class ModelConfig:
     guide_init_scale: float = 0.1
     heteroscedastic_reward: bool = True
 
+    def __post_init__(self) -> None:
+        if int(self.ensemble_size) < 1 or int(self.latent_dim) < 1:
+            raise ValueError(f"ensemble_size and latent_dim must be at least 1, got "
+                             f"{self.ensemble_size} and {self.latent_dim}")
+        if not all(int(h) >= 1 for h in (*self.dynamics_hidden, *self.reward_hidden)):
+            raise ValueError("hidden layer sizes must be at least 1")
+        if not self.guide_init_scale > 0:
+            raise ValueError(f"guide_init_scale must be > 0, got {self.guide_init_scale}")
+
 
 _LIVE: weakref.WeakValueDictionary[str, Structure] = weakref.WeakValueDictionary()
 

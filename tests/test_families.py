@@ -57,6 +57,9 @@ def test_bad_task_strings_name_valid_choices():
         family.parse_task("leg=1")
     with pytest.raises(TaskError, match="cartpole-swingup"):
         get_family("hopper")
+    # one factor: no unseen combinations
+    with pytest.raises(TaskError, match="direction-ant has no weak tasks; valid: train, holdout"):
+        get_family("direction-ant").resolve_tasks("weak")
 
 
 @pytest.mark.parametrize("name", list(FAMILIES))

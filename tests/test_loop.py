@@ -139,6 +139,11 @@ def test_bad_inputs_are_one_line_exit_2_and_overwrite_nothing(tmp_path):
     run = tmp_path / "run"
     assert invoke("fit", "--preset", "smoke", "--run-dir", run, "--quiet").exit_code == 0
     before = (run / "metrics.jsonl").read_text()
+    particles = tmp_path / "particles.yaml"
+    particles.write_text("planner:\n  particles: 3\n")
+    evaluated = tmp_path / "evaluated"  # a committed run: results, no checkpoint
+    evaluated.mkdir()
+    (evaluated / "summary.json").write_text("{}")
     for args, message in [
         (("fit", "--preset", "smoke", "--run-dir", run), "already holds a run"),
         (("fit", "--structure", "hierarchical"), "valid: joint, structured"),
@@ -148,12 +153,19 @@ def test_bad_inputs_are_one_line_exit_2_and_overwrite_nothing(tmp_path):
          "valid: 0.5, 0.7, 0.9"),
         (("adapt", "--run-dir", tmp_path / "nowhere"), "not a run directory"),
         (("adapt", "--run-dir", run, "--threads", 0), "'--threads': 0 is not in the range x>=1"),
+        (("adapt", "--run-dir", run, "--episodes", 0), "0 is not in the range x>=1"),
+        (("fit", "--resume", "--run-dir", run, "--seed", 3), "with seed 0, not 3"),
+        (("fit", "--preset", "smoke", "--config", particles, "--run-dir", tmp_path / "p"),
+         "planner.particles (3) must be a multiple of model.ensemble_size (2)"),
+        (("fit", "--preset", "smoke", "--run-dir", evaluated), "already holds a run (summary"),
     ]:
         r = CliRunner().invoke(main, [str(a) for a in args])
         assert r.exit_code == 2, (args, r.output)
         assert message in r.output, (args, r.output)
         assert "Traceback" not in r.output
     assert (run / "metrics.jsonl").read_text() == before
+    assert not (tmp_path / "p").exists()
+    assert sorted(p.name for p in evaluated.iterdir()) == ["summary.json"]
 
     broken = tmp_path / "broken.py"
     broken.write_text("import pyro\nSTRUCTURE = 3\n")
@@ -184,6 +196,28 @@ def test_nan_loss_stops_naming_the_step_and_keeps_the_checkpoint(tmp_path):
     assert "at SVI step" in r.output
     state = torch.load(run / "checkpoint.pt", weights_only=True)
     assert state["episode"] == len(get_family("cartpole-swingup").split("train"))
+
+
+@pytest.mark.parametrize(("override", "message"), [
+    ("device: gpu", "device 'gpu'; valid: cpu, cuda"),
+    ("adapt:\n  every: 0", "every must be an integer >= 1, got 0"),
+    ("loop:\n  rounds: -2", "rounds must be an integer >= 0, got -2"),
+    ("train:\n  lr: fast", "config.train.lr must be a number, got 'fast'"),
+    ("model:\n  ensemble_size: 0", "ensemble_size and latent_dim must be at least 1"),
+])
+def test_bad_config_values_are_one_line_exit_2(tmp_path, override, message):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(override + "\n")
+    r = CliRunner().invoke(main, ["config", "--config", str(bad)])
+    assert r.exit_code == 2, r.output
+    assert message in r.output and "Traceback" not in r.output
+
+
+def test_yaml_exponent_without_a_dot_is_a_number(tmp_path):
+    config = tmp_path / "lr.yaml"
+    config.write_text("train:\n  lr: 3e-3\n")  # YAML 1.1 reads this as a string
+    r = invoke("config", "--config", config)
+    assert r.exit_code == 0 and "  lr: 0.003\n" in r.output
 
 
 def test_config_prints_resolved_yaml(tmp_path):

@@ -212,7 +212,12 @@ class TaskFamily:
     def resolve_tasks(self, spec: str, split_seed: int = 0) -> list[Task]:
         """A split name, or one task in canonical form."""
         if spec in SPLITS:
-            return self.split(spec, split_seed)
+            tasks = self.split(spec, split_seed)
+            if not tasks:
+                held = [s for s in SPLITS if self.split(s, split_seed)]
+                raise TaskError(f"{self.name} has no {spec} tasks; valid: {', '.join(held)} "
+                                "or one task as factor=value,...")
+            return tasks
         return [self.parse_task(spec)]
 
     def _combo(self, vals: Sequence[Any]) -> Task:
