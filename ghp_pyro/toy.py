@@ -71,9 +71,11 @@ import pyro
 import pyro.distributions as dist
 import torch
 import torch.nn.functional as F
+from pyro import poutine
 from pyro.infer import SVI, TraceMeanField_ELBO
 from pyro.optim import LambdaLR
 from pyro.optim.clipped_adam import ClippedAdam as TorchClippedAdam
+from pyro.poutine.util import site_is_subsample
 
 from ghp_pyro.envs.cartpole import (
     CartPoleSwingUpEnv,
@@ -133,6 +135,11 @@ class ToyConfig:
     :param warm_fraction: fraction of the SVI steps at the initial learning rates; the rest
         decays geometrically.
     :param guide_init_scale: largest initial guide scale (the guide starts at the prior).
+    :param restarts: SVI runs from different starting locs, side by side in one vectorized
+        SVI; the one with the best ELBO is the posterior. They start at the prior's loc, then
+        at ``+offset``, ``-offset``, ``+2 offset``, ... from it in every latent.
+    :param restart_offset: spacing of the starting locs (latent units; a goal move of 1 m is
+        1).
     :param elbo_particles: vectorized ELBO particles.
     :param mc_samples: guide samples for the natural-unit mean and std.
     :param population: CEM candidates per iteration.
@@ -159,6 +166,8 @@ class ToyConfig:
     lr_decay: float = 2e-5
     warm_fraction: float = 0.3
     guide_init_scale: float = 1e-2
+    restarts: int = 3
+    restart_offset: float = 1.0
     elbo_particles: int = 4
     mc_samples: int = 4000
     population: int = 100
@@ -168,7 +177,8 @@ class ToyConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("episodes", "steps", "random_steps", "svi_steps", "elbo_particles",
+        for name in ("episodes", "steps", "random_steps", "svi_steps", "restarts",
+                     "elbo_particles",
                      "mc_samples", "population", "horizon", "iterations", "particles"):
             if int(getattr(self, name)) < 1:
                 raise ToyError(f"{name} must be at least 1, got {getattr(self, name)}")
@@ -180,6 +190,8 @@ class ToyConfig:
                 raise ToyError(f"{name} must be positive, got {getattr(self, name)}")
         if not 0.0 <= self.warm_fraction < 1.0:
             raise ToyError(f"warm_fraction must be in [0, 1), got {self.warm_fraction}")
+        if self.restart_offset < 0:
+            raise ToyError(f"restart_offset must be non-negative, got {self.restart_offset}")
         if self.diffusion < 0:
             raise ToyError(f"diffusion must be non-negative, got {self.diffusion}")
         if not self.pole_lengths or min(self.pole_lengths) <= 0 or self.action_scale <= 0:
@@ -227,43 +239,75 @@ class Belief:
 
 
 def episode_model(
-    data: dict[str, Tensor], prior: Belief, obs_noise: float, reward_noise: float
+    data: dict[str, Tensor], prior: Belief, obs_noise: float, reward_noise: float,
+    restarts: int = 1,
 ) -> None:
     """Pyro model of one episode's transitions given the prior ``prior`` of the latents.
 
     :param data: ``obs [N, 5]``, ``act [N, 1]``, ``next_obs [N, 5]``, ``reward [N]``.
+    :param restarts: independent copies of the model (a ``restarts`` plate), one per SVI
+        restart.
     """
-    z = [pyro.sample(s, dist.Normal(prior.loc[i], prior.scale[i])) for i, s in enumerate(SITES)]
-    # Sites are scalars, or [P, 1] under vectorized ELBO particles (dim -2): eta [..., 3]
-    # broadcasts against the N transitions at dim -1. One more dim would count every
-    # transition once per particle.
+    restart_plate = pyro.plate("restarts", restarts, dim=-2)
+    with restart_plate:
+        z = [pyro.sample(s, dist.Normal(prior.loc[i], prior.scale[i]))
+             for i, s in enumerate(SITES)]
+    # Sites are [R, 1] (R restarts at dim -2), [P, R, 1] under vectorized ELBO particles
+    # (dim -3): eta [..., R, 1, 3] broadcasts against the N transitions at dim -1. One more
+    # dim would count every transition once per particle.
     eta = to_eta(torch.stack(torch.broadcast_tensors(*z), -1))
     obs, act, next_obs = data["obs"], data["act"], data["next_obs"]
-    with pyro.plate("transitions", obs.shape[0], dim=-1):
+    with restart_plate, pyro.plate("transitions", obs.shape[0], dim=-1):
         pred = cartpole_dynamics(obs, act, eta)
         pyro.sample("next_obs", dist.Normal(pred, obs_noise).to_event(1), obs=next_obs)
         r = cartpole_reward(obs, act, next_obs, eta, mode="squared")
         pyro.sample("reward", dist.Normal(r, reward_noise), obs=data["reward"])
 
 
-def _guide(prefix: str, prior: Belief, init_scale: float) -> Callable[..., None]:
-    """Mean-field Normal guide; parameters ``{prefix}.{site}.loc`` / ``.scale``.
+def restart_offsets(restarts: int, offset: float) -> Tensor:
+    """``[R]`` offsets of the restarts' starting locs: 0, +offset, -offset, +2 offset, ..."""
+    k = torch.arange(restarts)
+    return offset * ((k + 1) // 2) * torch.where(k % 2 == 1, 1.0, -1.0)
 
-    It starts at the prior's loc with scale ``min(prior scale, init_scale)``: a small initial
-    scale gives low-variance gradients while the loc travels, as ``AutoNormal``'s
-    ``init_scale`` does for the structures.
+
+def _guide(prefix: str, prior: Belief, init_scale: float, offsets: Tensor) -> Callable[..., None]:
+    """Mean-field Normal guide, one per restart; parameters ``{prefix}.{site}.loc`` / ``.scale``
+    of shape ``[R, 1]``.
+
+    Restart ``r`` starts at the prior's loc plus ``offsets[r]`` with scale ``min(prior scale,
+    init_scale)``: a small initial scale gives low-variance gradients while the loc travels,
+    as ``AutoNormal``'s ``init_scale`` does for the structures.
     """
+    starts = offsets[:, None]
 
     def guide(*args, **kwargs) -> None:
-        for i, s in enumerate(SITES):
-            loc = pyro.param(f"{prefix}.{s}.loc", prior.loc[i].clone())
-            scale = pyro.param(
-                f"{prefix}.{s}.scale", prior.scale[i].clamp(max=init_scale).clone(),
-                constraint=dist.constraints.positive,
-            )
-            pyro.sample(s, dist.Normal(loc, scale))
+        with pyro.plate("restarts", len(offsets), dim=-2):
+            for i, s in enumerate(SITES):
+                loc = pyro.param(f"{prefix}.{s}.loc", prior.loc[i] + starts)
+                scale = pyro.param(
+                    f"{prefix}.{s}.scale",
+                    prior.scale[i].clamp(max=init_scale).expand_as(starts).clone(),
+                    constraint=dist.constraints.positive,
+                )
+                pyro.sample(s, dist.Normal(loc, scale))
 
     return guide
+
+
+@torch.no_grad()
+def restart_elbos(model: Callable, guide: Callable, args: tuple, restarts: int,
+                  particles: int) -> Tensor:
+    """``[R]`` Monte-Carlo ELBO of each restart's guide (``particles`` samples)."""
+    with pyro.plate("elbo_particles", particles, dim=-3):
+        guide_tr = poutine.trace(guide).get_trace(*args)
+        model_tr = poutine.trace(poutine.replay(model, trace=guide_tr)).get_trace(*args)
+    elbo = torch.zeros(particles, restarts)
+    for tr, sign in ((model_tr, 1.0), (guide_tr, -1.0)):
+        for site in tr.nodes.values():
+            if site["type"] == "sample" and not site_is_subsample(site):
+                lp = site["fn"].log_prob(site["value"])
+                elbo = elbo + sign * lp.expand(particles, restarts, lp.shape[-1]).sum(-1)
+    return elbo.mean(0)
 
 
 def infer_episode(
@@ -274,14 +318,21 @@ def infer_episode(
     SVI with ``TraceMeanField_ELBO`` (the Normal-Normal KL in closed form) and
     ``ClippedAdam`` under a ``LambdaLR`` schedule: constant for ``warm_fraction`` of the
     steps, then a geometric decay by ``lr_decay``; locs and scales have their own base
-    learning rates. The
-    guide's parameters live in the global param store under ``prefix``; any left from an
+    learning rates. ``config.restarts`` guides start from different locs in one vectorized
+    SVI (elementwise Adam keeps them independent); the posterior is the one with the best
+    ELBO, and the loss its negative ELBO. One start is not enough: while the tip waits at the
+    old goal, ``-d^2`` is nearly as well explained by the goal mirrored through the tip, and
+    SVI from the prior's loc falls into either.
+
+    The guide's parameters live in the global param store under ``prefix``; any left from an
     earlier call with the same prefix are replaced.
     """
     store = pyro.get_param_store()
     for name in [n for n in store.keys() if n.startswith(prefix + ".")]:
         del store[name]
-    guide = _guide(prefix, prior, config.guide_init_scale)
+    restarts = config.restarts
+    guide = _guide(prefix, prior, config.guide_init_scale,
+                   restart_offsets(restarts, config.restart_offset))
     n = config.svi_steps
     warm = int(config.warm_fraction * n)
 
@@ -301,19 +352,20 @@ def infer_episode(
         {"optimizer": TorchClippedAdam, "optim_args": optim_args, "lr_lambda": schedule}
     )
     elbo = TraceMeanField_ELBO(
-        num_particles=config.elbo_particles, vectorize_particles=True, max_plate_nesting=1
+        num_particles=config.elbo_particles, vectorize_particles=True, max_plate_nesting=2
     )
     svi = SVI(episode_model, guide, scheduler, elbo)
-    args = (data, prior, config.obs_noise, config.reward_noise)
-    losses = []
+    args = (data, prior, config.obs_noise, config.reward_noise, restarts)
     for _ in range(n):
-        losses.append(svi.step(*args))
+        svi.step(*args)
         scheduler.step()
-    loss = float(np.mean(losses[-20:]))
+    elbos = restart_elbos(episode_model, guide, args, restarts, particles=64)
+    best = int(torch.argmax(torch.nan_to_num(elbos, nan=-math.inf)))
+    loss = -float(elbos[best])
     if not math.isfinite(loss):
         raise ToyError(f"SVI diverged (loss {loss}); lower lr or raise the noise scales")
-    loc = torch.stack([store[f"{prefix}.{s}.loc"].detach() for s in SITES])
-    scale = torch.stack([store[f"{prefix}.{s}.scale"].detach() for s in SITES])
+    loc = torch.stack([store[f"{prefix}.{s}.loc"].detach()[best, 0] for s in SITES])
+    scale = torch.stack([store[f"{prefix}.{s}.scale"].detach()[best, 0] for s in SITES])
     return Belief(loc.clone(), scale.clone()), loss
 
 

@@ -129,20 +129,53 @@ def test_config_validation():
         ToyConfig(obs_noise=0.0)
 
 
-def test_episode_loss_does_not_grow_with_elbo_particles():
-    """Each transition counts once whatever the number of vectorized ELBO particles."""
+def test_episode_loss_counts_each_transition_once_per_restart():
+    """Each transition counts once per restart, whatever the number of ELBO particles."""
     g = torch.Generator().manual_seed(0)
     data = {"obs": torch.randn(7, 5, generator=g), "act": torch.randn(7, 1, generator=g),
             "next_obs": torch.randn(7, 5, generator=g), "reward": torch.randn(7, generator=g)}
 
-    def point_guide(*args):
-        for site in toy_module.SITES:
-            pyro.sample(site, dist.Delta(torch.tensor(0.3)))
+    def point_guide(data, prior, obs_noise, reward_noise, restarts):
+        with pyro.plate("restarts", restarts, dim=-2):
+            for site in toy_module.SITES:
+                pyro.sample(site, dist.Delta(torch.tensor(0.3)))
 
     prior = toy_module.Belief.standard_normal()
-    losses = [
-        TraceMeanField_ELBO(num_particles=p, vectorize_particles=True, max_plate_nesting=1)
-        .loss(toy_module.episode_model, point_guide, data, prior, 0.1, 0.1)
-        for p in (1, 4)
-    ]
-    assert losses[0] == pytest.approx(losses[1], rel=1e-5)
+    losses = {
+        (p, r): TraceMeanField_ELBO(num_particles=p, vectorize_particles=True,
+                                    max_plate_nesting=2)
+        .loss(toy_module.episode_model, point_guide, data, prior, 0.1, 0.1, r)
+        for p in (1, 4) for r in (1, 3)
+    }
+    for (p, r), loss in losses.items():
+        assert loss == pytest.approx(r * losses[1, 1], rel=1e-5), (p, r)
+
+
+def test_restarts_find_the_moved_goal_that_one_start_mirrors():
+    """The tip waits near x = 0.05 while the goal has moved to 1: ``-d^2`` is explained almost
+    as well by the goal mirrored through the tip (about -0.9). SVI from the prior's loc finds
+    the mirror; with restarts, the best ELBO is the true goal's."""
+    from ghp_pyro.envs.cartpole import cartpole_dynamics, cartpole_reward
+
+    g = torch.Generator().manual_seed(0)
+    n = 100
+    theta = 0.01 * torch.randn(n, generator=g)  # balanced upright
+    obs = torch.stack([0.05 + 0.01 * torch.randn(n, generator=g),
+                       0.01 * torch.randn(n, generator=g), theta.cos(), theta.sin(),
+                       0.01 * torch.randn(n, generator=g)], -1)
+    act = 0.1 * torch.randn(n, 1, generator=g)
+    eta = torch.tensor([1.0, 0.5, 1.0])
+    next_obs = cartpole_dynamics(obs, act, eta)
+    data = {"obs": obs, "act": act, "next_obs": next_obs,
+            "reward": cartpole_reward(obs, act, next_obs, eta, mode="squared")}
+    # the belief of the old goal, x = 0; action scale and pole length known (latent units)
+    prior = toy_module.Belief(torch.tensor([0.5413, -0.4328, 0.0]), torch.full((3,), 0.1))
+    goal = {}
+    for restarts in (1, 3):
+        pyro.clear_param_store()
+        pyro.set_rng_seed(0)
+        config = ToyConfig(svi_steps=300, restarts=restarts)
+        belief, _ = toy_module.infer_episode(data, prior, config, "restart_test")
+        goal[restarts] = float(belief.loc[2])
+    assert goal[1] < -0.5, goal
+    assert abs(goal[3] - 1.0) < 0.01, goal
