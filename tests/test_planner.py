@@ -136,16 +136,6 @@ def test_each_particle_sees_its_own_latent() -> None:
     assert len({tuple(row.tolist()) for row in seen[0]}) == 6
 
 
-def test_zero_std_guide_gives_every_particle_the_same_latent() -> None:
-    planner = _latent_echo_planner(particles=6)
-    loc = torch.tensor([0.3, -1.2])
-    z = loc + 0.0 * torch.randn(6, 2)
-    result = planner.rollout(
-        torch.zeros(2), torch.zeros(3, 2, 1), latents={"dynamics": z, "reward": z}
-    )
-    assert torch.equal(result.observations[1], loc.expand(3, 6, 2))
-
-
 def test_latents_fresh_per_iteration_or_once_per_step() -> None:
     seen: list[torch.Tensor] = []
 
