@@ -140,9 +140,31 @@ def _stat(x: np.ndarray) -> dict:
     return {"mean": mean, "lo": lo, "hi": hi, "n": int(len(x))}
 
 
-def verdict(lo: float, hi: float) -> str:
+def seed_interval(diff: Values, n_boot: int = 1000, level: float = 0.95,
+                  seed: int = 0) -> tuple[float, float, int]:
+    """The ``level`` interval of the mean paired difference when whole seeds are resampled
+    (a cluster bootstrap): ``(lo, hi, number of seeds)``.
+
+    The tasks of one seed share one trained model, so they are not independent draws; this
+    interval is the wider, more conservative one where they are correlated.
+    """
+    seeds = sorted({s for s, _ in diff})
+    if not seeds:
+        return np.nan, np.nan, 0
+    sums = np.array([sum(v for (s, _), v in diff.items() if s == k) for k in seeds])
+    counts = np.array([sum(1 for s, _ in diff if s == k) for k in seeds])
+    pick = np.random.default_rng(seed).integers(0, len(seeds), size=(n_boot, len(seeds)))
+    means = sums[pick].sum(1) / counts[pick].sum(1)
+    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi), len(seeds)
+
+
+def verdict(lo: float, hi: float, n: int = 2) -> str:
+    """``holds`` when the interval lies above 0; ``too few`` with fewer than 2 values."""
     if not np.isfinite(lo):
         return "missing"
+    if n < 2:
+        return "too few"
     return "holds" if lo > 0 else "reversed" if hi < 0 else "inconclusive"
 
 
@@ -154,12 +176,15 @@ def evaluate_claims(run_dirs: list[Path], key: str = "return") -> dict:
     comparisons = []
     for claim, metric, a, b in COMPARISONS:
         va, vb = values[metric].get(a, {}), values[metric].get(b, {})
-        shared = sorted(set(va) & set(vb))
-        diff = np.array([va[k] - vb[k] for k in shared])
-        stat = _stat(diff)
+        diff = {k: va[k] - vb[k] for k in sorted(set(va) & set(vb))}
+        stat = _stat(np.array(list(diff.values())))
+        seed_lo, seed_hi, seeds = seed_interval(diff)
         comparisons.append({"claim": claim, "metric": metric, "a": a, "b": b, **stat,
-                            "verdict": verdict(stat["lo"], stat["hi"])})
+                            "verdict": verdict(stat["lo"], stat["hi"], stat["n"]),
+                            "seed_lo": seed_lo, "seed_hi": seed_hi, "seeds": seeds,
+                            "seed_verdict": verdict(seed_lo, seed_hi, seeds)})
     return {"key": key, "unit": "(seed, task) pairs", "interval": "95% bootstrap",
+            "seed_interval": "95% bootstrap over whole seeds (cluster)",
             "metrics": METRICS, "table": table, "comparisons": comparisons,
             "curves": curves(run_dirs, key)}
 
@@ -193,12 +218,17 @@ def markdown(claims: dict) -> str:
             cells = [_fmt(per[s], fmt) if s in per else "-" for s in structures]
             text.append(f"| {metric} | " + " | ".join(cells) + " |")
         text += ["", f"### Claims ({key.replace('_', ' ')}; paired difference a - b)", "",
-                 "| claim | metric | a - b | difference [95% CI] | pairs | verdict |",
-                 "|---|---|---|---|---|---|"]
+                 "| claim | metric | a - b | difference [95% CI] | pairs | verdict "
+                 "| CI resampling seeds | seeds | verdict |",
+                 "|---|---|---|---|---|---|---|---|---|"]
         for c in part["comparisons"]:
+            by_seed = ("-" if not c.get("seeds") else
+                       f"[{c['seed_lo']:{fmt}}, {c['seed_hi']:{fmt}}]")
             text.append(f"| {c['claim']} | {c['metric']} | {c['a']} - {c['b']} | "
-                        f"{_fmt(c, fmt)} | {c['n']} | {c['verdict']} |")
-        text.append("")
+                        f"{_fmt(c, fmt)} | {c['n']} | {c['verdict']} | {by_seed} | "
+                        f"{c.get('seeds', 0)} | {c.get('seed_verdict', '-')} |")
+        text += ["", "The first interval resamples (seed, task) pairs; the second whole seeds "
+                 "(the tasks of a seed share its model), the more conservative of the two.", ""]
         text += _curve_tables(part.get("curves", {}), key, fmt)
     return "\n".join(text)
 

@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from ghp_pyro import claims
@@ -102,3 +103,21 @@ def test_curves_are_per_round_and_test_episode_means_over_seeds_and_tasks(runs):
     assert "| structured | 31.00 | 32.00 | 33.00 |" in text
     assert "| structured | 21.00 | 71.00 |" in text
     assert "Oracle fraction per test episode" not in text  # no oracle fractions to tabulate
+
+
+def test_resampling_whole_seeds_is_the_conservative_interval(runs):
+    # 40 tasks per seed; one seed helps, the other hurts: the pairs' interval clears 0 but
+    # two seeds cannot tell
+    diff = {(s, f"t{i}"): 1.0 if s == 0 else -0.5 for s in (0, 1) for i in range(40)}
+    pairs = claims._stat(np.array(list(diff.values())))
+    assert claims.verdict(pairs["lo"], pairs["hi"], pairs["n"]) == "holds"
+    lo, hi, seeds = claims.seed_interval(diff)
+    assert (lo, hi, seeds) == (-0.5, 1.0, 2)
+    assert claims.verdict(lo, hi, seeds) == "inconclusive"
+    assert claims.verdict(3.0, 3.0, 1) == "too few"
+    # in the report: structured 15 against joint 5 + seed on the holdout task
+    got = {(c["metric"], c["a"], c["b"]): c for c in claims.report(runs)["return"]["comparisons"]}
+    c = got["holdout_first", "structured", "joint"]
+    assert c["seeds"] == 3 and 8.0 <= c["seed_lo"] <= c["seed_hi"] <= 10.0
+    assert c["seed_verdict"] == "holds"
+    assert "| CI resampling seeds | seeds | verdict |" in claims.markdown(claims.report(runs))
