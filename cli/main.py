@@ -261,7 +261,7 @@ def plot(run_dirs, out):
     Curves are means with 95% bootstrap intervals over seeds and tasks, one line per structure.
     With runs of several structures, also the paper's three claims tested on them (claims.md,
     claims.json, claims.png: paired differences per seed and task with 95% bootstrap
-    intervals and a verdict each).
+    intervals and a verdict each, and a second interval that resamples whole seeds).
     With PEARL runs beside structured or joint ones, also sample_efficiency.json: the steps
     PEARL needs to reach the model's final training return, over the model's steps.
     """
@@ -275,7 +275,9 @@ def plot(run_dirs, out):
             for c in json.loads(path.read_text()).get("return", {}).get("comparisons", []):
                 if c["n"]:
                     click.echo(f"  {c['claim']}: {c['metric']} {c['a']} - {c['b']} = "
-                               f"{c['mean']:.2f} [{c['lo']:.2f}, {c['hi']:.2f}]: {c['verdict']}")
+                               f"{c['mean']:.2f} [{c['lo']:.2f}, {c['hi']:.2f}]: {c['verdict']}"
+                               f"; resampling seeds [{c['seed_lo']:.2f}, {c['seed_hi']:.2f}]: "
+                               f"{c['seed_verdict']}")
         if path.name == "sample_efficiency.json":
             for r in json.loads(path.read_text()):
                 bound = "" if r["reached"] else " (lower bound: PEARL never reached it)"

@@ -23,6 +23,8 @@ def write_run(root, structure, seed, train, weak, holdout, rounds=3):
     for r in range(rounds):
         lines += [{"episode": len(lines), "phase": "train", "task": t, "return": train[t] + r,
                    "oracle_fraction": (train[t] + r) / 100} for t in TRAIN]
+    for i, m in enumerate(lines):
+        m["total_steps"] = 10 * (i + 1)
     (d / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in lines))
     for split, values in (("eval_weak", weak), ("eval_holdout", holdout)):
         (d / "adapt" / split).mkdir()
@@ -121,3 +123,14 @@ def test_resampling_whole_seeds_is_the_conservative_interval(runs):
     assert c["seeds"] == 3 and 8.0 <= c["seed_lo"] <= c["seed_hi"] <= 10.0
     assert c["seed_verdict"] == "holds"
     assert "| CI resampling seeds | seeds | verdict |" in claims.markdown(claims.report(runs))
+
+
+def test_plot_prints_both_verdicts(runs, tmp_path):
+    from click.testing import CliRunner
+
+    from ghp_pyro.cli.main import main
+
+    r = CliRunner().invoke(main, ["plot", *map(str, runs), "--out", str(tmp_path / "plots")])
+    assert r.exit_code == 0, r.output
+    line = next(x for x in r.output.splitlines() if "holdout_first structured - joint" in x)
+    assert line.endswith(": holds") and "resampling seeds [" in line
