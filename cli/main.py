@@ -142,6 +142,10 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
             if env_name and get_family(env_name).name != cfg.env:
                 fail(f"{run_dir} holds a run of {cfg.env}, not {env_name}")
             given = {"structure": structure, "seed": seed, "device": device}
+            if structure and structure.endswith(".py"):  # a path: as typed, or absolute
+                same = (Path(structure).expanduser().resolve()
+                        == Path(cfg.structure).expanduser().resolve())
+                given["structure"] = cfg.structure if same else structure
             for key, value in given.items():
                 if value is not None and value != getattr(cfg, key):
                     fail(f"{run_dir} holds a run with {key} {getattr(cfg, key)}, not {value}; "

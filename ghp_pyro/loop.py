@@ -250,6 +250,11 @@ class Learner:
         # (a resumed fit's remaining episodes) would lose Adam's moments.
         optimizers = [{**pending, **t.optim.get_state()}
                       for pending, t in zip(self._loaded_optim, self.trainers, strict=True)]
+        if any(None in opt for opt in optimizers):
+            # Pyro names the state by the global store, which another run's load cleared.
+            raise RunError("the global param store was cleared since this run last trained "
+                           "(another run was loaded or fitted): its optimizer state has no "
+                           "names to save; save a run before loading another")
         return {
             "structures": [s.state_dict() for s in self.structures],
             "optimizers": optimizers,
@@ -272,7 +277,7 @@ def _renamed(optim_state: dict[str, Any], old: str, new: str) -> dict[str, Any]:
     """``optim_state`` with the parameter-name prefix ``old.`` replaced by ``new.``."""
     if old == new:
         return optim_state
-    return {new + k[len(old):] if k.startswith(old + ".") else k: v
+    return {new + k[len(old):] if isinstance(k, str) and k.startswith(old + ".") else k: v
             for k, v in optim_state.items()}
 
 

@@ -356,9 +356,13 @@ def infer_episode(
     )
     svi = SVI(episode_model, guide, scheduler, elbo)
     args = (data, prior, config.obs_noise, config.reward_noise, restarts)
-    for _ in range(n):
-        svi.step(*args)
-        scheduler.step()
+    try:
+        for _ in range(n):
+            svi.step(*args)
+            scheduler.step()
+    except ValueError as e:  # a NaN loc or scale fails the guide's argument checks
+        raise ToyError(f"SVI diverged ({str(e).splitlines()[0]}); lower lr or raise the "
+                       "noise scales") from e
     elbos = restart_elbos(episode_model, guide, args, restarts, particles=64)
     best = int(torch.argmax(torch.nan_to_num(elbos, nan=-math.inf)))
     loss = -float(elbos[best])

@@ -309,3 +309,33 @@ def test_two_runs_loaded_side_by_side_keep_their_own_weights(tmp_path):
     for key, value in saved.items():
         twin = loaded[b._pyro_name + key[len(a._pyro_name):]]
         assert torch.equal(twin["state"][0]["exp_avg"], value["state"][0]["exp_avg"])
+
+
+def test_resume_takes_the_structure_file_by_any_path_to_it(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    Path("three_factor.py").write_text(readme_structure())
+    common = ("--preset", "smoke", "--run-dir", "run", "--quiet")
+    assert invoke("fit", "--structure", "three_factor.py", *common).exit_code == 0
+    same = invoke("fit", "--resume", "--structure", str(tmp_path / "three_factor.py"), *common)
+    assert same.exit_code == 0, same.output
+    Path("other.py").write_text(readme_structure())
+    r = CliRunner().invoke(main, ["fit", "--resume", "--structure", "other.py", *common])
+    assert r.exit_code == 2 and "holds a run with structure three_factor.py" in r.output
+
+
+def test_saving_a_run_after_another_cleared_the_store_is_a_clear_error(tmp_path):
+    import pyro
+
+    from ghp_pyro.buffer import ReplayBuffer
+    from ghp_pyro.checkpoint import load_checkpoint
+    from ghp_pyro.loop import Run, RunError
+
+    assert invoke("fit", "--preset", "smoke", "--run-dir", tmp_path, "--quiet").exit_code == 0
+    run = Run.load(tmp_path)
+    state = load_checkpoint(tmp_path / "checkpoint.pt")
+    buffer = ReplayBuffer.from_state_dict(run.family, state["buffer"])
+    run.learner.train(buffer, seed=0)
+    assert None not in run.learner.state_dict()["optimizers"][0]
+    pyro.clear_param_store()  # what loading another run does
+    with pytest.raises(RunError, match="save a run before loading another"):
+        run.learner.state_dict()
