@@ -130,7 +130,9 @@ def svi(env: str, hidden: str, ensemble: int, batch_size: int, repeats: int,
     try:
         sizes = tuple(int(h) for h in hidden.split(","))
     except ValueError:
-        raise click.UsageError(f"--hidden {hidden!r}: expected sizes like 256,256,256") from None
+        sizes = ()
+    if not sizes or min(sizes) < 1:
+        raise click.UsageError(f"--hidden {hidden!r}: expected sizes >= 1 like 256,256,256")
     from ghp_pyro.bench_svi import bench_svi
     from ghp_pyro.envs.families import FAMILIES
 

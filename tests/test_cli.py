@@ -1,5 +1,6 @@
 import json
 
+import pytest
 from click.testing import CliRunner
 
 from ghp_pyro.cli.main import main
@@ -29,3 +30,13 @@ def test_unknown_env_is_one_line_exit_2():
     assert result.exit_code == 2
     assert "unknown env 'hopper'" in result.output
     assert "Traceback" not in result.output
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["bench", "svi", "--hidden", "0"], "expected sizes >= 1"),
+    (["bench", "svi", "--hidden", "wide"], "expected sizes >= 1"),
+    (["bench", "planner", "--ensemble", "0"], "0 is not in the range x>=1"),
+])
+def test_bad_bench_sizes_are_one_line_exit_2(args, message):
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 2 and message in result.output, result.output
