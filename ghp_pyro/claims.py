@@ -222,11 +222,11 @@ def markdown(claims: dict) -> str:
                  "| CI resampling seeds | seeds | verdict |",
                  "|---|---|---|---|---|---|---|---|---|"]
         for c in part["comparisons"]:
-            by_seed = ("-" if not c.get("seeds") else
+            by_seed = ("-" if not c["seeds"] else
                        f"[{c['seed_lo']:{fmt}}, {c['seed_hi']:{fmt}}]")
             text.append(f"| {c['claim']} | {c['metric']} | {c['a']} - {c['b']} | "
                         f"{_fmt(c, fmt)} | {c['n']} | {c['verdict']} | {by_seed} | "
-                        f"{c.get('seeds', 0)} | {c.get('seed_verdict', '-')} |")
+                        f"{c['seeds']} | {c['seed_verdict']} |")
         text += ["", "The first interval resamples (seed, task) pairs; the second whole seeds "
                  "(the tasks of a seed share its model), the more conservative of the two.", ""]
         text += _curve_tables(part.get("curves", {}), key, fmt)
