@@ -129,19 +129,26 @@ class ReplayBuffer:
             self.reward = torch.zeros(0)
             self.task_index = torch.zeros(0, dtype=torch.long)
         table = [[i] + list(self.family.indices(t)) for i, t in enumerate(self.tasks)]
-        self._context_table = torch.tensor(table, dtype=torch.long).reshape(len(self.tasks), -1)
+        self._context_table = torch.tensor(
+            table, dtype=torch.long, device=self.device
+        ).reshape(len(self.tasks), -1)
         self._context_names = [TASK_CONTEXT] + [f.name for f in self.family.factors]
 
     def __len__(self) -> int:
         return int(self.task_index.shape[0])
 
+    @property
+    def device(self) -> torch.device:
+        return self.task_index.device
+
     def add(self, task: Task, obs, act, next_obs, reward) -> None:
         """Append transitions of ``task`` (array-likes ``[n, ...]``)."""
         def as2d(x):
-            return torch.as_tensor(x, dtype=torch.float32).reshape(len(reward), -1)
+            return torch.as_tensor(x, dtype=torch.float32, device=self.device).reshape(
+                len(reward), -1)
 
         obs, act, next_obs = as2d(obs), as2d(act), as2d(next_obs)
-        reward = torch.as_tensor(reward, dtype=torch.float32).reshape(-1)
+        reward = torch.as_tensor(reward, dtype=torch.float32, device=self.device).reshape(-1)
         if len(self) == 0:
             self.obs, self.act, self.next_obs = obs, act, next_obs
             self.reward = reward
@@ -150,13 +157,14 @@ class ReplayBuffer:
             self.act = torch.cat([self.act, act])
             self.next_obs = torch.cat([self.next_obs, next_obs])
             self.reward = torch.cat([self.reward, reward])
-        idx = torch.full((len(reward),), self.tasks.index(task), dtype=torch.long)
+        idx = torch.full((len(reward),), self.tasks.index(task), dtype=torch.long,
+                         device=self.device)
         self.task_index = torch.cat([self.task_index, idx])
 
     def of_task(self, task: Task) -> ReplayBuffer:
         """The transitions of one task, as a buffer of its own."""
         keep = self.task_index == self.tasks.index(task)
-        out = ReplayBuffer(self.family, [task])
+        out = ReplayBuffer(self.family, [task]).to(self.device)
         if keep.any():
             out.add(task, self.obs[keep], self.act[keep], self.next_obs[keep], self.reward[keep])
         return out
@@ -177,7 +185,8 @@ class ReplayBuffer:
         :param context: when given (adaptation), every row is put in that single context
             instead of its task's training contexts.
         """
-        idx = boot[:, positions]
+        positions = positions.to(self.device)
+        idx = boot.to(self.device)[:, positions]
         if context is None:
             table = self._context_table[self.task_index[idx]]  # [E, B, plates]
             contexts = {n: table[..., i] for i, n in enumerate(self._context_names)}
@@ -197,7 +206,8 @@ class ReplayBuffer:
                             self.reward, self.task_index)
 
     def to(self, device: torch.device | str) -> ReplayBuffer:
-        """The buffer's tensors on ``device``."""
+        """The buffer on ``device``: its batches are gathered there and what it adds goes
+        there."""
         return ReplayBuffer(self.family, self.tasks, self.obs.to(device), self.act.to(device),
                             self.next_obs.to(device), self.reward.to(device),
                             self.task_index.to(device))

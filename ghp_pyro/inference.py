@@ -95,14 +95,15 @@ class Trainer:
         :returns: the loss (negative ELBO, per transition) of every step.
         :raises NonFiniteLossError: naming the step, when the loss is NaN or infinite.
         """
-        device = self.structure.dynamics.input_loc.device
-        fit_normalizers(self.structure, buffer.to(device))
-        boot = buffer.bootstrap(self.structure.config.ensemble_size, generator)
+        # The data go to the nets' device once a round; minibatches are gathered there.
+        data = buffer.to(self.structure.dynamics.input_loc.device)
+        fit_normalizers(self.structure, data)
+        boot = buffer.bootstrap(self.structure.config.ensemble_size, generator).to(data.device)
         svi = self.svi_for(len(buffer))
         losses = []
         for step, positions in enumerate(_minibatches(len(buffer), batch_size, steps, generator)):
             try:
-                loss = svi.step(buffer.batch(boot, positions).to(device))
+                loss = svi.step(data.batch(boot, positions))
             except ValueError as e:
                 # The distributions' argument checks are the first to see NaN predictions.
                 if "Expected parameter" not in str(e):
@@ -183,16 +184,16 @@ class Adapter:
         """One adaptation round on the test task's transitions ``buffer``."""
         if not self.structure.has_latents or len(buffer) == 0:
             return []
-        device = self.structure.dynamics.input_loc.device
+        data = buffer.to(self.structure.dynamics.input_loc.device)
         members = self.structure.config.ensemble_size
         # Every member sees all of the test task's data: it is the evidence about z.
-        everything = torch.arange(len(buffer)).expand(members, -1)
+        everything = torch.arange(len(buffer), device=data.device).expand(members, -1)
         losses = []
         with frozen_nets(self.structure):
             for step, positions in enumerate(
                 _minibatches(len(buffer), batch_size, iterations, generator)
             ):
-                batch = buffer.batch(everything, positions, context=self.context).to(device)
+                batch = data.batch(everything, positions, context=self.context)
                 loss = self.svi.step(batch) / len(buffer)
                 if not math.isfinite(loss):
                     raise NonFiniteLossError(f"adaptation loss is {loss} at SVI step {step}")
@@ -220,9 +221,8 @@ def member_nll(
     """
     n = len(buffer)
     members = structure.config.ensemble_size
-    device = structure.dynamics.input_loc.device
-    batch = buffer.batch(torch.arange(n).expand(members, -1), torch.arange(n), context)
-    batch = batch.to(device)
+    batch = buffer.to(structure.dynamics.input_loc.device).batch(
+        torch.arange(n).expand(members, -1), torch.arange(n), context)
     if latents == "posterior":
         guide = structure.test_guide if context is not None and context.is_test else structure.guide
         values = guide.median(batch)

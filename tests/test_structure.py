@@ -28,6 +28,21 @@ def random_buffer(n=40, seed=0):
     return buf
 
 
+def test_a_moved_buffer_gathers_and_adds_on_its_device():
+    """Training gathers minibatches where the nets are. PyTorch's ``meta`` device stands in
+    for a GPU: any CPU tensor left in the gathering would be a device mismatch there."""
+    moved = random_buffer(n=5).to("meta")
+    moved.add(TASKS[1], torch.randn(2, 27), torch.rand(2, 8), torch.randn(2, 27), torch.randn(2))
+    assert len(moved) == 5 * len(TASKS) + 2
+    boot = moved.bootstrap(3)  # drawn on the CPU, from a CPU generator
+    for context in (None, Context.test(FAMILY)):
+        batch = moved.batch(boot, torch.arange(4), context=context)
+        tensors = [batch.obs, batch.act, batch.next_obs, batch.reward, batch.positions,
+                   *batch.contexts.values()]
+        assert {t.device.type for t in tensors} == {"meta"}
+        assert batch.obs.shape == (3, 4, 27)
+
+
 @pytest.mark.parametrize("name", ["joint", "structured"])
 def test_trace_shapes_with_vectorized_particles(name):
     structure = STRUCTURES[name](FAMILY, TASKS, 27, 8, CONFIG)
