@@ -6,12 +6,14 @@ Every run directory keeps its fully resolved ``config.yaml``, from which the run
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import yaml
 
+from ghp_pyro import validation
 from ghp_pyro.envs.families import get_family
 from ghp_pyro.planner import CEMConfig
 from ghp_pyro.structure import ModelConfig
@@ -22,20 +24,6 @@ DEVICES = ("cpu", "cuda")
 
 class ConfigError(ValueError):
     """A bad configuration value or file; one line naming the problem."""
-
-
-def _at_least(section: Any, low: int, *names: str) -> None:
-    for name in names:
-        value = getattr(section, name)
-        if not isinstance(value, int) or isinstance(value, bool) or value < low:
-            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-
-
-def _positive(section: Any, *names: str) -> None:
-    for name in names:
-        value = getattr(section, name)
-        if not isinstance(value, (int, float)) or isinstance(value, bool) or not value > 0:
-            raise ValueError(f"{name} must be a number > 0, got {value!r}")
 
 
 @dataclass
@@ -59,12 +47,11 @@ class TrainConfig:
     specialist_steps: int | None = None
 
     def __post_init__(self) -> None:
-        _at_least(self, 1, "steps", "batch_size", "num_particles")
+        validation.at_least(self, 1, "steps", "batch_size", "num_particles")
         if self.specialist_steps is not None:
-            _at_least(self, 1, "specialist_steps")
-        _positive(self, "lr")
-        if self.weight_decay < 0:
-            raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay}")
+            validation.at_least(self, 1, "specialist_steps")
+        validation.positive(self, "lr")
+        validation.within(self, "weight_decay", 0.0, math.inf, "[0, inf)")
 
 
 @dataclass
@@ -81,8 +68,8 @@ class LoopConfig:
     episode_steps: int = 100
 
     def __post_init__(self) -> None:
-        _at_least(self, 1, "random_episodes", "episode_steps")  # no training on no data
-        _at_least(self, 0, "rounds")
+        validation.at_least(self, 1, "random_episodes", "episode_steps")  # no training on no data
+        validation.at_least(self, 0, "rounds")
 
 
 @dataclass
@@ -105,8 +92,9 @@ class AdaptConfig:
     done_penalty: float = -100.0
 
     def __post_init__(self) -> None:
-        _at_least(self, 1, "every", "iterations", "episodes", "eval_episodes")
-        _positive(self, "lr_multiplier")
+        validation.at_least(self, 1, "every", "iterations", "episodes", "eval_episodes")
+        validation.positive(self, "lr_multiplier")
+        validation.number(self, "done_penalty")
 
 
 @dataclass
@@ -126,8 +114,8 @@ class Config:
     adapt: AdaptConfig = field(default_factory=AdaptConfig)
 
     def __post_init__(self) -> None:
-        if self.device not in DEVICES:
-            raise ValueError(f"device {self.device!r}; valid: {', '.join(DEVICES)}")
+        validation.one_of(self, "device", DEVICES)
+        validation.at_least(self, 0, "seed", "split_seed")
         e, p = self.model.ensemble_size, self.planner.particles
         if p % e:
             raise ValueError(f"planner.particles ({p}) must be a multiple of "
@@ -257,10 +245,7 @@ def preset(env: str = "cartpole-swingup", name: str = "cpu", **top: Any) -> Conf
             loop=LoopConfig(random_episodes=1, rounds=30 if ant else 15,
                             episode_steps=1000 if ant else 200),
         )
-    cfg.env, cfg.preset = family.name, name
-    for k, v in top.items():
-        setattr(cfg, k, v)
-    return cfg
+    return dataclasses.replace(cfg, env=family.name, preset=name, **top)
 
 
 def resolve(
@@ -273,8 +258,9 @@ def resolve(
     cfg = preset(env, preset_name)
     if config_file is not None:
         cfg = Config.from_dict(merge(cfg.to_dict(), read_yaml(config_file)))
-    for k, v in top.items():
-        if v is not None:
-            setattr(cfg, k, v)
+    try:  # replace() checks the new values as the constructor does
+        cfg = dataclasses.replace(cfg, **{k: v for k, v in top.items() if v is not None})
+    except ValueError as e:
+        raise ConfigError(f"config: {e}") from e
     get_family(cfg.env)
     return cfg

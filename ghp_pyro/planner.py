@@ -62,6 +62,7 @@ from typing import Literal, Protocol
 import torch
 import torch.nn.functional as F
 
+from ghp_pyro import validation
 from ghp_pyro.nets import GaussianEnsemble
 
 Tensor = torch.Tensor
@@ -129,24 +130,16 @@ class CEMConfig:
     warm_start: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("horizon", "population", "iterations", "particles"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
-        if not 0.0 < self.elite_fraction <= 1.0:
-            raise ValueError(f"elite_fraction must be in (0, 1], got {self.elite_fraction}")
-        if not 0.0 <= self.alpha < 1.0:
-            raise ValueError(f"alpha must be in [0, 1), got {self.alpha}")
-        choices = {
-            "termination_rule": ("particle", "candidate"),
-            "reward": ("mean", "sample"),
-            "latents": ("iteration", "step"),
-            "sampling": ("clip", "truncated"),
-        }
-        for name, valid in choices.items():
-            if getattr(self, name) not in valid:
-                raise ValueError(
-                    f"{name} must be one of {', '.join(valid)}, got {getattr(self, name)!r}"
-                )
+        validation.at_least(self, 1, "horizon", "population", "iterations", "particles")
+        validation.within(self, "elite_fraction", 0.0, 1.0, "(0, 1]")
+        validation.within(self, "alpha", 0.0, 1.0, "[0, 1)")
+        validation.number(self, "done_penalty")
+        validation.positive(self, "init_std")
+        validation.flag(self, "warm_start")
+        validation.one_of(self, "termination_rule", ("particle", "candidate"))
+        validation.one_of(self, "reward", ("mean", "sample"))
+        validation.one_of(self, "latents", ("iteration", "step"))
+        validation.one_of(self, "sampling", ("clip", "truncated"))
 
     @property
     def num_elites(self) -> int:

@@ -35,6 +35,7 @@ from pyro.infer.autoguide import AutoNormal
 from pyro.infer.autoguide.initialization import init_to_mean
 from pyro.nn import PyroModule
 
+from ghp_pyro import validation
 from ghp_pyro.buffer import Context, TransitionBatch, context_sizes
 from ghp_pyro.envs.families import Task, TaskFamily
 from ghp_pyro.nets import GaussianEnsemble
@@ -62,13 +63,10 @@ class ModelConfig:
     heteroscedastic_reward: bool = True
 
     def __post_init__(self) -> None:
-        if int(self.ensemble_size) < 1 or int(self.latent_dim) < 1:
-            raise ValueError(f"ensemble_size and latent_dim must be at least 1, got "
-                             f"{self.ensemble_size} and {self.latent_dim}")
-        if not all(int(h) >= 1 for h in (*self.dynamics_hidden, *self.reward_hidden)):
-            raise ValueError("hidden layer sizes must be at least 1")
-        if not self.guide_init_scale > 0:
-            raise ValueError(f"guide_init_scale must be > 0, got {self.guide_init_scale}")
+        validation.at_least(self, 1, "ensemble_size", "latent_dim")
+        validation.layer_sizes(self, "dynamics_hidden", "reward_hidden")
+        validation.positive(self, "guide_init_scale")
+        validation.flag(self, "heteroscedastic_reward")
 
 
 _LIVE: weakref.WeakValueDictionary[str, Structure] = weakref.WeakValueDictionary()

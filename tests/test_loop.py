@@ -199,11 +199,20 @@ def test_nan_loss_stops_naming_the_step_and_keeps_the_checkpoint(tmp_path):
 
 
 @pytest.mark.parametrize(("override", "message"), [
-    ("device: gpu", "device 'gpu'; valid: cpu, cuda"),
+    ("device: gpu", "device must be one of cpu, cuda, got 'gpu'"),
+    ("seed: 1.5", "seed must be an integer >= 0, got 1.5"),
     ("adapt:\n  every: 0", "every must be an integer >= 1, got 0"),
     ("loop:\n  rounds: -2", "rounds must be an integer >= 0, got -2"),
     ("train:\n  lr: fast", "config.train.lr must be a number, got 'fast'"),
-    ("model:\n  ensemble_size: 0", "ensemble_size and latent_dim must be at least 1"),
+    ("model:\n  ensemble_size: 0", "ensemble_size must be an integer >= 1, got 0"),
+    # sizes that are not integers failed deep inside torch before
+    ("model:\n  ensemble_size: 2.5", "ensemble_size must be an integer >= 1, got 2.5"),
+    ("model:\n  reward_hidden: [32, 0]", "reward_hidden must be a list of integers >= 1"),
+    ("planner:\n  horizon: 10.5", "horizon must be an integer >= 1, got 10.5"),
+    ("planner:\n  population: '100'", "population must be an integer >= 1, got '100'"),
+    ("planner:\n  init_std: 0", "init_std must be a number > 0, got 0"),
+    ("planner:\n  alpha: 1", "alpha must be a number in [0, 1), got 1"),
+    ("planner:\n  sampling: gauss", "sampling must be one of clip, truncated, got 'gauss'"),
 ])
 def test_bad_config_values_are_one_line_exit_2(tmp_path, override, message):
     bad = tmp_path / "bad.yaml"

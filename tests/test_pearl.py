@@ -1,6 +1,7 @@
 """The PEARL baseline: encoder, SAC, task inference, resume, the command line (tiny budgets)."""
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +24,7 @@ from ghp_pyro.baselines.pearl import (
 from ghp_pyro.checkpoint import CheckpointError, save_checkpoint
 from ghp_pyro.cli.pearl import ENV_NAMES, PRESETS, TASK_SETS, pearl
 from ghp_pyro.config import PRESETS as GHP_PRESETS
+from ghp_pyro.config import ConfigError
 from ghp_pyro.envs.families import FAMILIES, get_family
 from ghp_pyro.loop import Progress, reseed
 
@@ -350,3 +352,14 @@ def test_sample_efficiency_ratio_from_real_metric_files(tmp_path):
     low = write_run(tmp_path / "q", "pearl", [dict(m, **{"return": 10}) for m in pearl_lines])
     (result,) = sample_efficiency([model, low])
     assert not result["reached"] and result["ratio"] == 2500 / 400
+
+
+@pytest.mark.parametrize(("override", "message"), [
+    ({"hidden": (300, 0)}, "hidden must be a list of integers >= 1"),
+    ({"meta_batch": 2.5}, "meta_batch must be an integer >= 1, got 2.5"),
+    ({"tau": 1.5}, "tau must be a number in [0, 1], got 1.5"),
+    ({"lr": 0}, "lr must be a number > 0, got 0"),
+])
+def test_bad_pearl_settings_name_the_field(override, message):
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        tiny(**override)

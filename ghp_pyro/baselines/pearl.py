@@ -65,6 +65,7 @@ import yaml
 from torch import Tensor, nn
 
 from ghp_pyro import config as ghp_config
+from ghp_pyro import validation
 from ghp_pyro.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from ghp_pyro.config import ConfigError
 from ghp_pyro.envs.families import Task, TaskFamily, get_family
@@ -211,14 +212,15 @@ class PearlConfig:
         non_negative = ("train_steps", "iterations", "tasks_per_iteration", "prior_episodes",
                         "posterior_episodes", "extra_posterior_episodes",
                         "exploration_episodes")
-        for name in positive:
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name} must be at least 1, not {getattr(self, name)}")
-        for name in non_negative:
-            if getattr(self, name) < 0:
-                raise ConfigError(f"{name} must be at least 0, not {getattr(self, name)}")
-        if not 0.0 <= self.tau <= 1.0 or not 0.0 <= self.discount <= 1.0:
-            raise ConfigError("tau and discount must lie in [0, 1]")
+        try:
+            validation.at_least(self, 1, *positive)
+            validation.at_least(self, 0, *non_negative)
+            validation.within(self, "tau", 0.0, 1.0, "[0, 1]")
+            validation.within(self, "discount", 0.0, 1.0, "[0, 1]")
+            validation.layer_sizes(self, "hidden", "encoder_hidden")
+            validation.positive(self, "lr", "reward_scale")
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
 
     def to_dict(self) -> dict[str, Any]:
         """The fields as a plain dict."""

@@ -1,0 +1,140 @@
+"""The toy's SVI posteriors against a Laplace approximation (``ghp-pyro toy``'s inference).
+
+For a mean-field Gaussian guide on a near-Gaussian posterior, the optimum of the ELBO has the
+posterior's mode as its mean and ``1 / sqrt(diag H)`` as its stds, ``H`` the Hessian of the
+negative log joint at the mode. Here the mode comes from L-BFGS in float64 and ``H`` from
+autograd, and the SVI posterior of :func:`ghp_pyro.toy.infer_episode` is compared with them:
+
+1. on every episode of the default run (seed 0), by wrapping ``infer_episode``;
+2. on six random episodes (both poles, env seeds 1 to 3) at 400 (the default), 1,000 and 3,000
+   SVI steps.
+
+Run from the repository root (about 7 minutes on one core)::
+
+    python docs/results/toy_laplace/laplace.py
+
+It writes ``laplace.json`` and prints the tables of ``docs/RESULTS.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import pyro
+import torch
+from torch.distributions import Normal
+
+from ghp_pyro import toy
+from ghp_pyro.envs.cartpole import CartPoleSwingUpEnv, cartpole_dynamics, cartpole_reward
+from ghp_pyro.loop import play
+
+OUT = Path(__file__).with_name("laplace.json")
+BUDGETS = (400, 1000, 3000)
+ENV_SEEDS = (1, 2, 3)
+
+
+def neg_log_joint(z: torch.Tensor, data: dict, prior: toy.Belief, cfg: toy.ToyConfig):
+    eta = toy.to_eta(z)
+    pred = cartpole_dynamics(data["obs"], data["act"], eta)
+    r = cartpole_reward(data["obs"], data["act"], data["next_obs"], eta, mode="squared")
+    return -(Normal(pred, cfg.obs_noise).log_prob(data["next_obs"]).sum()
+             + Normal(r, cfg.reward_noise).log_prob(data["reward"]).sum()
+             + Normal(prior.loc, prior.scale).log_prob(z).sum())
+
+
+def laplace(data: dict, prior: toy.Belief, cfg: toy.ToyConfig, start: torch.Tensor):
+    """``(mode, mean-field std)`` in latent units, float64."""
+    data = {k: v.double() for k, v in data.items()}
+    prior = toy.Belief(prior.loc.double(), prior.scale.double())
+    z = start.double().clone().requires_grad_(True)
+    opt = torch.optim.LBFGS([z], max_iter=500, tolerance_grad=1e-12, tolerance_change=1e-15,
+                            line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        loss = neg_log_joint(z, data, prior, cfg)
+        loss.backward()
+        return loss
+
+    for _ in range(5):
+        opt.step(closure)
+    hessian = torch.autograd.functional.hessian(
+        lambda x: neg_log_joint(x, data, prior, cfg), z.detach())
+    return z.detach(), 1.0 / hessian.diagonal().sqrt()
+
+
+def compare(q: toy.Belief, data: dict, prior: toy.Belief, cfg: toy.ToyConfig) -> dict:
+    # started at the SVI posterior: the mode it should have found, not the mirrored goal
+    mode, std = laplace(data, prior, cfg, q.loc)
+    return {"mean_error_in_std": ((q.loc.double() - mode) / std).tolist(),
+            "std_ratio": (q.scale.double() / std).tolist(), "laplace_std": std.tolist()}
+
+
+def default_run() -> list[dict]:
+    rows, inner = [], toy.infer_episode
+
+    def checked(data, prior, cfg, prefix):
+        q, loss = inner(data, prior, cfg, prefix)
+        rows.append({"prefix": prefix, **compare(q, data, prior, cfg)})
+        return q, loss
+
+    toy.infer_episode = checked
+    try:
+        result = toy.run_toy()
+    finally:
+        toy.infer_episode = inner
+    per_task = len(rows) // len(result["tasks"])
+    for i, row in enumerate(rows):
+        row["pole_length"] = result["tasks"][i // per_task]["pole_length"]
+        row["episode"] = i % per_task + 1
+    return rows
+
+
+def random_episodes() -> list[dict]:
+    rows = []
+    for length in (0.5, 0.7):
+        env = CartPoleSwingUpEnv(pole_length=length, action_scale=1.0, goal_x=0.0,
+                                 reward_mode="squared", track_limit=False)
+        for seed in ENV_SEEDS:
+            data = play(env, None, 200, seed).tensors()
+            prior = toy.Belief.standard_normal()
+            for steps in BUDGETS:
+                cfg = toy.ToyConfig(svi_steps=steps)
+                pyro.clear_param_store()
+                pyro.set_rng_seed(0)
+                start = time.perf_counter()
+                q, _ = toy.infer_episode(data, prior, cfg, "laplace")
+                rows.append({"pole_length": length, "env_seed": seed, "svi_steps": steps,
+                             "svi_s": time.perf_counter() - start,
+                             **compare(q, data, prior, cfg)})
+    return rows
+
+
+def worst(rows: list[dict]) -> tuple[float, float, float]:
+    """Largest |mean error| (stds), and the smallest and largest std ratio."""
+    err = max(abs(e) for r in rows for e in r["mean_error_in_std"])
+    ratios = [x for r in rows for x in r["std_ratio"]]
+    return err, min(ratios), max(ratios)
+
+
+def main() -> None:
+    torch.set_num_threads(1)
+    result = {"default_run": default_run(), "random_episodes": random_episodes()}
+    OUT.write_text(json.dumps(result, indent=1) + "\n")
+    print("| | episodes | largest mean error (Laplace stds) | std ratio SVI / Laplace |")
+    print("|---|---|---|---|")
+    err, low, high = worst(result["default_run"])
+    print(f"| default run, 400 steps | {len(result['default_run'])} | {err:.2f} | "
+          f"{low:.2f} to {high:.2f} |")
+    for steps in BUDGETS:
+        rows = [r for r in result["random_episodes"] if r["svi_steps"] == steps]
+        err, low, high = worst(rows)
+        secs = sum(r["svi_s"] for r in rows) / len(rows)
+        print(f"| random episodes, {steps} steps ({secs:.0f} s each) | {len(rows)} | {err:.2f} | "
+              f"{low:.2f} to {high:.2f} |")
+
+
+if __name__ == "__main__":
+    main()
