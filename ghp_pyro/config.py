@@ -33,7 +33,8 @@ class TrainConfig:
     :param steps: SVI steps per round.
     :param batch_size: transitions per member per step.
     :param lr: Adam learning rate.
-    :param weight_decay: L2 decay on net weights, against the per-transition loss (PETS').
+    :param weight_decay: L2 decay on net parameters, against the per-transition loss (in
+        which each member's data weigh 1/E: see :meth:`~ghp_pyro.inference.Trainer.svi_for`).
     :param num_particles: latent samples per step (the paper's M = 2).
     :param specialist_steps: SVI steps per round for each of the Specialist's per-task models;
         ``None`` gives each ``steps`` (ten tasks then cost ten times one model's training).

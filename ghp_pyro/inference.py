@@ -51,7 +51,8 @@ class Trainer:
 
     :param structure: the structure to train.
     :param lr: Adam learning rate.
-    :param weight_decay: L2 decay on the nets' weights (not on the guide).
+    :param weight_decay: L2 decay on the nets' parameters (not on the guide's), against the
+        per-transition loss; see :meth:`svi_for` for its weight against each member's data.
     :param num_particles: latent samples per step (the paper's M = 2).
     """
 
@@ -75,8 +76,13 @@ class Trainer:
     def svi_for(self, num_data: int) -> SVI:
         """SVI on the ELBO per transition (the full-data ELBO over ``num_data``).
 
-        The optimum is the same; the scale makes the weight decay mean what it means in PETS
-        (a decay against a mean loss), whatever the amount of data.
+        The optimum is the same; the scale makes the weight decay a decay against a mean loss,
+        whatever the amount of data. In that loss each member's data weigh ``1/E`` (so that the
+        data count once against the KL of the latents), while the decay and the log-variance
+        bound penalty act on each member's own parameters at full weight: against a member's
+        data they weigh ``E`` times what they do in a PETS member's loss (at ``E = 5``, PETS
+        would call them a decay of 2.5e-4 and a penalty of 0.05). Dividing both by ``E``
+        changed the held-out NLL by less than the seed-to-seed spread (``docs/RESULTS.md``).
         """
         scale = 1.0 / max(1, num_data)
         return SVI(poutine.scale(self.structure.model, scale),

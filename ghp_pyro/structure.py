@@ -155,7 +155,8 @@ class Structure(PyroModule):
 
         Each member sees its own bootstrap rows; the ``members`` plate is scaled by ``1/E`` so
         the data count once against the KL, and the subsampled ``transitions`` plate scales a
-        minibatch up to the full data.
+        minibatch up to the full data. PETS' log-variance bound penalty is summed over the
+        members, once per transition of the full data.
 
         :param z_dynamics: ``[..., E, B, d_dyn]`` latents of the dynamics net, or ``None``.
         :param z_reward: ``[..., E, B, d_rew]`` latents of the reward net, or ``None``.

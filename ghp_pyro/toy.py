@@ -77,6 +77,7 @@ from pyro.optim import LambdaLR
 from pyro.optim.clipped_adam import ClippedAdam as TorchClippedAdam
 from pyro.poutine.util import site_is_subsample
 
+from ghp_pyro import validation
 from ghp_pyro.envs.cartpole import (
     CartPoleSwingUpEnv,
     cartpole_dynamics,
@@ -177,25 +178,21 @@ class ToyConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("episodes", "steps", "random_steps", "svi_steps", "restarts",
-                     "elbo_particles",
-                     "mc_samples", "population", "horizon", "iterations", "particles"):
-            if int(getattr(self, name)) < 1:
-                raise ToyError(f"{name} must be at least 1, got {getattr(self, name)}")
-        if self.move_episode < 0:
-            raise ToyError(f"move_episode must be 0 (never) or positive, got {self.move_episode}")
-        for name in ("obs_noise", "reward_noise", "lr", "scale_lr", "lr_decay",
-                     "guide_init_scale"):
-            if not getattr(self, name) > 0:
-                raise ToyError(f"{name} must be positive, got {getattr(self, name)}")
-        if not 0.0 <= self.warm_fraction < 1.0:
-            raise ToyError(f"warm_fraction must be in [0, 1), got {self.warm_fraction}")
-        if self.restart_offset < 0:
-            raise ToyError(f"restart_offset must be non-negative, got {self.restart_offset}")
-        if self.diffusion < 0:
-            raise ToyError(f"diffusion must be non-negative, got {self.diffusion}")
-        if not self.pole_lengths or min(self.pole_lengths) <= 0 or self.action_scale <= 0:
-            raise ToyError("pole lengths and the action scale must be positive")
+        try:
+            validation.at_least(self, 1, "episodes", "steps", "random_steps", "svi_steps",
+                                "restarts", "elbo_particles", "mc_samples", "population",
+                                "horizon", "iterations", "particles")
+            validation.at_least(self, 0, "move_episode", "seed")  # move_episode 0: never
+            validation.positive(self, "obs_noise", "reward_noise", "lr", "scale_lr", "lr_decay",
+                                "guide_init_scale", "action_scale")
+            validation.within(self, "warm_fraction", 0.0, 1.0, "[0, 1)")
+            validation.within(self, "restart_offset", 0.0, math.inf, "[0, inf)")
+            validation.within(self, "diffusion", 0.0, math.inf, "[0, inf)")
+            validation.number(self, "goal_x", "moved_goal_x")
+        except ValueError as e:
+            raise ToyError(str(e)) from None
+        if not self.pole_lengths or min(self.pole_lengths) <= 0:
+            raise ToyError("pole_lengths must be one or more positive lengths")
 
     def goal_in(self, episode: int) -> float:
         """The true goal during ``episode`` (1-based; 0 is the prior)."""

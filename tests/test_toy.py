@@ -118,7 +118,7 @@ def test_cli_tiny_run(tmp_path):
 def test_cli_bad_values_are_usage_errors(tmp_path, args):
     res = CliRunner().invoke(toy, ["--out", str(tmp_path / "x"), "--quiet", *args])
     assert res.exit_code == 2
-    assert "must be at least 1" in res.output
+    assert "must be an integer >= 1" in res.output
     assert not (tmp_path / "x").exists()
 
 
