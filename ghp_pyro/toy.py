@@ -93,6 +93,7 @@ __all__ = [
     "ToyError",
     "episode_model",
     "infer_episode",
+    "laplace_approximation",
     "natural_posterior",
     "plot_toy",
     "run_toy",
@@ -368,6 +369,46 @@ def infer_episode(
     loc = torch.stack([store[f"{prefix}.{s}.loc"].detach()[best, 0] for s in SITES])
     scale = torch.stack([store[f"{prefix}.{s}.scale"].detach()[best, 0] for s in SITES])
     return Belief(loc.clone(), scale.clone()), loss
+
+
+def laplace_approximation(data: dict[str, Tensor], prior: Belief, config: ToyConfig,
+                          start: Tensor) -> Belief:
+    """The mean-field Laplace approximation of one episode's posterior, in latent units.
+
+    An independent check of :func:`infer_episode`: the log joint is written out here in plain
+    torch (not traced from :func:`episode_model`), its mode found by L-BFGS in float64 from
+    ``start``, and the stds are ``1 / sqrt(diag H)`` with ``H`` the Hessian of the negative
+    log joint there: the optimum of a mean-field Gaussian guide's ELBO on a Gaussian
+    posterior.
+
+    :param start: where L-BFGS starts (e.g. SVI's loc: the mode SVI should have found).
+    """
+    data = {k: v.double() for k, v in data.items()}
+    loc, scale = prior.loc.double(), prior.scale.double()
+    obs, act, next_obs = data["obs"], data["act"], data["next_obs"]
+
+    def neg_log_joint(z: Tensor) -> Tensor:
+        eta = to_eta(z)
+        pred = cartpole_dynamics(obs, act, eta)
+        r = cartpole_reward(obs, act, next_obs, eta, mode="squared")
+        return -(dist.Normal(pred, config.obs_noise).log_prob(next_obs).sum()
+                 + dist.Normal(r, config.reward_noise).log_prob(data["reward"]).sum()
+                 + dist.Normal(loc, scale).log_prob(z).sum())
+
+    z = start.detach().double().clone().requires_grad_(True)
+    opt = torch.optim.LBFGS([z], max_iter=500, tolerance_grad=1e-12, tolerance_change=1e-15,
+                            line_search_fn="strong_wolfe")
+
+    def closure() -> Tensor:
+        opt.zero_grad()
+        loss = neg_log_joint(z)
+        loss.backward()
+        return loss
+
+    for _ in range(5):
+        opt.step(closure)
+    hessian = torch.autograd.functional.hessian(neg_log_joint, z.detach())
+    return Belief(z.detach(), hessian.diagonal().rsqrt())
 
 
 def natural_posterior(

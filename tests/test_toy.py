@@ -28,6 +28,13 @@ from ghp_pyro import toy as toy_module
 from ghp_pyro.cli.toy import toy
 from ghp_pyro.toy import FACTORS, ToyConfig, ToyError, run_toy
 
+@pytest.fixture(autouse=True)
+def single_thread(fresh_pyro):
+    """After conftest's fixture: one thread, as run_toy takes (its tensors are tiny, and a
+    second thread only waits for a busy core)."""
+    torch.set_num_threads(1)
+
+
 REDUCED = dict(episodes=3, move_episode=3, steps=45, population=50, particles=2,
                svi_steps=300, mc_samples=2000)
 
@@ -179,3 +186,25 @@ def test_restarts_find_the_moved_goal_that_one_start_mirrors():
         goal[restarts] = float(belief.loc[2])
     assert goal[1] < -0.5, goal
     assert abs(goal[3] - 1.0) < 0.01, goal
+
+
+def test_svi_matches_the_laplace_approximation_of_a_short_random_episode():
+    """SVI's posterior against an independent one (the log joint in plain torch, its mode and
+    curvature): on 20 random steps with noise 0.1 the posterior is wide enough for the default
+    400 steps to converge. A likelihood counted 4 times (as the bug that counted it once per
+    ELBO particle did) gives std ratios of 0.49 here."""
+    from ghp_pyro.envs.cartpole import CartPoleSwingUpEnv
+    from ghp_pyro.loop import play
+
+    env = CartPoleSwingUpEnv(pole_length=0.5, action_scale=1.0, goal_x=0.0,
+                             reward_mode="squared", track_limit=False)
+    data = play(env, None, 20, 2).tensors()
+    prior = toy_module.Belief.standard_normal()
+    config = ToyConfig(obs_noise=0.1, reward_noise=0.1)
+    pyro.set_rng_seed(0)
+    svi, _ = toy_module.infer_episode(data, prior, config, "laplace_test")
+    laplace = toy_module.laplace_approximation(data, prior, config, svi.loc)
+    mean_error = (svi.loc.double() - laplace.loc) / laplace.scale
+    ratio = svi.scale.double() / laplace.scale
+    assert mean_error.abs().max() < 0.35, mean_error  # measured: 0.02
+    assert 0.8 < ratio.min() and ratio.max() < 1.25, ratio  # measured: 0.93 to 0.99

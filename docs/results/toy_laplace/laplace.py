@@ -2,8 +2,8 @@
 
 For a mean-field Gaussian guide on a near-Gaussian posterior, the optimum of the ELBO has the
 posterior's mode as its mean and ``1 / sqrt(diag H)`` as its stds, ``H`` the Hessian of the
-negative log joint at the mode. Here the mode comes from L-BFGS in float64 and ``H`` from
-autograd, and the SVI posterior of :func:`ghp_pyro.toy.infer_episode` is compared with them:
+negative log joint at the mode (:func:`ghp_pyro.toy.laplace_approximation`: L-BFGS in float64,
+autograd). The SVI posterior of :func:`ghp_pyro.toy.infer_episode` is compared with it:
 
 1. on every episode of the default run (seed 0), by wrapping ``infer_episode``;
 2. on six random episodes (both poles, env seeds 1 to 3) at 400 (the default), 1,000 and 3,000
@@ -24,10 +24,9 @@ from pathlib import Path
 
 import pyro
 import torch
-from torch.distributions import Normal
 
 from ghp_pyro import toy
-from ghp_pyro.envs.cartpole import CartPoleSwingUpEnv, cartpole_dynamics, cartpole_reward
+from ghp_pyro.envs.cartpole import CartPoleSwingUpEnv
 from ghp_pyro.loop import play
 
 OUT = Path(__file__).with_name("laplace.json")
@@ -35,39 +34,10 @@ BUDGETS = (400, 1000, 3000)
 ENV_SEEDS = (1, 2, 3)
 
 
-def neg_log_joint(z: torch.Tensor, data: dict, prior: toy.Belief, cfg: toy.ToyConfig):
-    eta = toy.to_eta(z)
-    pred = cartpole_dynamics(data["obs"], data["act"], eta)
-    r = cartpole_reward(data["obs"], data["act"], data["next_obs"], eta, mode="squared")
-    return -(Normal(pred, cfg.obs_noise).log_prob(data["next_obs"]).sum()
-             + Normal(r, cfg.reward_noise).log_prob(data["reward"]).sum()
-             + Normal(prior.loc, prior.scale).log_prob(z).sum())
-
-
-def laplace(data: dict, prior: toy.Belief, cfg: toy.ToyConfig, start: torch.Tensor):
-    """``(mode, mean-field std)`` in latent units, float64."""
-    data = {k: v.double() for k, v in data.items()}
-    prior = toy.Belief(prior.loc.double(), prior.scale.double())
-    z = start.double().clone().requires_grad_(True)
-    opt = torch.optim.LBFGS([z], max_iter=500, tolerance_grad=1e-12, tolerance_change=1e-15,
-                            line_search_fn="strong_wolfe")
-
-    def closure():
-        opt.zero_grad()
-        loss = neg_log_joint(z, data, prior, cfg)
-        loss.backward()
-        return loss
-
-    for _ in range(5):
-        opt.step(closure)
-    hessian = torch.autograd.functional.hessian(
-        lambda x: neg_log_joint(x, data, prior, cfg), z.detach())
-    return z.detach(), 1.0 / hessian.diagonal().sqrt()
-
-
 def compare(q: toy.Belief, data: dict, prior: toy.Belief, cfg: toy.ToyConfig) -> dict:
     # started at the SVI posterior: the mode it should have found, not the mirrored goal
-    mode, std = laplace(data, prior, cfg, q.loc)
+    laplace = toy.laplace_approximation(data, prior, cfg, q.loc)
+    mode, std = laplace.loc, laplace.scale
     return {"mean_error_in_std": ((q.loc.double() - mode) / std).tolist(),
             "std_ratio": (q.scale.double() / std).tolist(), "laplace_std": std.tolist()}
 
