@@ -28,6 +28,7 @@ from ghp_pyro import toy as toy_module
 from ghp_pyro.cli.toy import toy
 from ghp_pyro.toy import FACTORS, ToyConfig, ToyError, run_toy
 
+
 @pytest.fixture(autouse=True)
 def single_thread(fresh_pyro):
     """After conftest's fixture: one thread, as run_toy takes (its tensors are tiny, and a
