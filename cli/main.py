@@ -280,7 +280,7 @@ def plot(run_dirs, out):
                 if c["n"]:
                     click.echo(f"  {c['claim']}: {c['metric']} {c['a']} - {c['b']} = "
                                f"{c['mean']:.2f} [{c['lo']:.2f}, {c['hi']:.2f}]: {c['verdict']}"
-                               f"; resampling seeds [{c['seed_lo']:.2f}, {c['seed_hi']:.2f}]: "
+                               f"; over seeds [{c['seed_lo']:.2f}, {c['seed_hi']:.2f}]: "
                                f"{c['seed_verdict']}")
         if path.name == "sample_efficiency.json":
             for r in json.loads(path.read_text()):

@@ -14,8 +14,10 @@ on each task alone) for:
 Every value here is per (seed, task) pair: a training task's return in a fit, or a test task's
 first-episode return in ``evaluate``. Intervals are 95% bootstrap intervals over those pairs
 (seeds and tasks resampled together); a comparison ``a - b`` resamples the pairs both
-structures share, so it is paired by seed and task. A claim *holds* when its interval lies
-above 0, is *reversed* when it lies below, and is *inconclusive* otherwise.
+structures share, so it is paired by seed and task. Because the tasks of a seed share one
+model, each comparison also has an interval with whole seeds as the units
+(:func:`seed_interval`). A claim *holds* when its interval lies above 0, is *reversed* when it
+lies below, and is *inconclusive* otherwise.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from ghp_pyro.loop import RunDir
+from ghp_pyro.loop import RunDir, RunError
 from ghp_pyro.plots import bootstrap_interval, structure_of
 
 #: (metric, what it is): every metric in return and, where an oracle exists, oracle fraction.
@@ -127,9 +129,15 @@ def curves(run_dirs: list[Path], key: str = "return") -> dict[str, dict[str, lis
 def collect(run_dirs: list[Path], key: str = "return") -> dict[str, dict[str, Values]]:
     """Per metric and structure, the values of all runs (one entry per (seed, task))."""
     out: dict[str, dict[str, Values]] = {m: defaultdict(dict) for m in METRICS}
+    origin: dict[tuple[str, int], Path] = {}
     for d in run_dirs:
         rd = RunDir(d)
         structure = structure_of(rd)
+        seed = int(yaml.safe_load(rd.config.read_text())["seed"])
+        if (structure, seed) in origin:  # its pairs would silently replace the other's
+            raise RunError(f"two {structure} runs with seed {seed}: {origin[structure, seed]} "
+                           f"and {rd.path}; pass one run per structure and seed")
+        origin[structure, seed] = rd.path
         for metric, values in run_values(rd, key).items():
             out[metric][structure].update(values)
     return {m: dict(v) for m, v in out.items()}
@@ -140,28 +148,47 @@ def _stat(x: np.ndarray) -> dict:
     return {"mean": mean, "lo": lo, "hi": hi, "n": int(len(x))}
 
 
-def seed_interval(diff: Values, n_boot: int = 1000, level: float = 0.95,
-                  seed: int = 0) -> tuple[float, float, int]:
-    """The ``level`` interval of the mean paired difference when whole seeds are resampled
-    (a cluster bootstrap): ``(lo, hi, number of seeds)``.
+#: two-sided 95% quantiles of Student's t for 1 to 30 degrees of freedom
+_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179,
+         2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064,
+         2.060, 2.056, 2.052, 2.048, 2.045, 2.042)
 
-    The tasks of one seed share one trained model, so they are not independent draws; this
-    interval is the wider, more conservative one where they are correlated.
+
+def t_quantile_975(df: int) -> float:
+    """Student's t 97.5% quantile (table to 30 degrees of freedom, Cornish-Fisher beyond)."""
+    if df <= len(_T975):
+        return _T975[df - 1]
+    z = 1.959964
+    return z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+
+
+def seed_interval(diff: Values) -> tuple[float, float, int]:
+    """The 95% interval of the mean paired difference with whole seeds as the units:
+    ``(lo, hi, number of seeds)``.
+
+    The tasks of one seed share one trained model, so they are not independent draws. The
+    interval is the pooled mean plus or minus Student's t quantile (seeds - 1 degrees of
+    freedom) times the cluster-robust standard error (CR1, clusters = seeds), which with
+    equally many tasks per seed is the t-interval of the per-seed means. With 4 or 5 seeds a
+    percentile bootstrap over seeds would be too narrow (it has 35 or 126 distinct resamples
+    and ignores the t quantile's width: about 0.6 of this interval's).
     """
     seeds = sorted({s for s, _ in diff})
-    if not seeds:
-        return np.nan, np.nan, 0
-    sums = np.array([sum(v for (s, _), v in diff.items() if s == k) for k in seeds])
-    counts = np.array([sum(1 for s, _ in diff if s == k) for k in seeds])
-    pick = np.random.default_rng(seed).integers(0, len(seeds), size=(n_boot, len(seeds)))
-    means = sums[pick].sum(1) / counts[pick].sum(1)
-    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
-    return float(lo), float(hi), len(seeds)
+    if len(seeds) < 2:
+        return (np.nan, np.nan, 0) if not seeds else (-np.inf, np.inf, 1)
+    values = np.array(list(diff.values()))
+    mean = values.mean()
+    residual_sums = np.array([sum(v - mean for (s, _), v in diff.items() if s == k)
+                              for k in seeds])
+    g = len(seeds)
+    se = np.sqrt(g / (g - 1) * np.sum(residual_sums**2)) / len(values)
+    half = t_quantile_975(g - 1) * se
+    return float(mean - half), float(mean + half), g
 
 
 def verdict(lo: float, hi: float, n: int = 2) -> str:
     """``holds`` when the interval lies above 0; ``too few`` with fewer than 2 values."""
-    if not np.isfinite(lo):
+    if n < 1 or np.isnan(lo):
         return "missing"
     if n < 2:
         return "too few"
@@ -184,7 +211,7 @@ def evaluate_claims(run_dirs: list[Path], key: str = "return") -> dict:
                             "seed_lo": seed_lo, "seed_hi": seed_hi, "seeds": seeds,
                             "seed_verdict": verdict(seed_lo, seed_hi, seeds)})
     return {"key": key, "unit": "(seed, task) pairs", "interval": "95% bootstrap",
-            "seed_interval": "95% bootstrap over whole seeds (cluster)",
+            "seed_interval": "95% t-interval over whole seeds (cluster-robust)",
             "metrics": METRICS, "table": table, "comparisons": comparisons,
             "curves": curves(run_dirs, key)}
 
@@ -219,7 +246,7 @@ def markdown(claims: dict) -> str:
             text.append(f"| {metric} | " + " | ".join(cells) + " |")
         text += ["", f"### Claims ({key.replace('_', ' ')}; paired difference a - b)", "",
                  "| claim | metric | a - b | difference [95% CI] | pairs | verdict "
-                 "| CI resampling seeds | seeds | verdict |",
+                 "| CI over seeds | seeds | verdict |",
                  "|---|---|---|---|---|---|---|---|---|"]
         for c in part["comparisons"]:
             by_seed = ("-" if not c["seeds"] else
@@ -227,8 +254,9 @@ def markdown(claims: dict) -> str:
             text.append(f"| {c['claim']} | {c['metric']} | {c['a']} - {c['b']} | "
                         f"{_fmt(c, fmt)} | {c['n']} | {c['verdict']} | {by_seed} | "
                         f"{c['seeds']} | {c['seed_verdict']} |")
-        text += ["", "The first interval resamples (seed, task) pairs; the second whole seeds "
-                 "(the tasks of a seed share its model), the more conservative of the two.", ""]
+        text += ["", "The first interval resamples (seed, task) pairs; the second has whole seeds "
+                 "as its units (the tasks of a seed share its model): a t-interval with "
+                 "seeds - 1 degrees of freedom around the same mean, cluster-robust.", ""]
         text += _curve_tables(part.get("curves", {}), key, fmt)
     return "\n".join(text)
 

@@ -107,22 +107,43 @@ def test_curves_are_per_round_and_test_episode_means_over_seeds_and_tasks(runs):
     assert "Oracle fraction per test episode" not in text  # no oracle fractions to tabulate
 
 
-def test_resampling_whole_seeds_is_the_conservative_interval(runs):
+def test_whole_seeds_as_units_is_the_conservative_interval(runs):
     # 40 tasks per seed; one seed helps, the other hurts: the pairs' interval clears 0 but
     # two seeds cannot tell
     diff = {(s, f"t{i}"): 1.0 if s == 0 else -0.5 for s in (0, 1) for i in range(40)}
     pairs = claims._stat(np.array(list(diff.values())))
     assert claims.verdict(pairs["lo"], pairs["hi"], pairs["n"]) == "holds"
     lo, hi, seeds = claims.seed_interval(diff)
-    assert (lo, hi, seeds) == (-0.5, 1.0, 2)
+    # seed means 1 and -0.5: 0.25 +- t(1 df) 12.706 x standard error 0.75
+    assert seeds == 2 and (lo, hi) == pytest.approx((0.25 - 9.5295, 0.25 + 9.5295))
     assert claims.verdict(lo, hi, seeds) == "inconclusive"
-    assert claims.verdict(3.0, 3.0, 1) == "too few"
+    assert claims.verdict(*claims.seed_interval({(0, "t"): 2.0, (0, "u"): 3.0})) == "too few"
+    assert claims.verdict(*claims.seed_interval({})) == "missing"
+
     # in the report: structured 15 against joint 5 + seed on the holdout task
     got = {(c["metric"], c["a"], c["b"]): c for c in claims.report(runs)["return"]["comparisons"]}
     c = got["holdout_first", "structured", "joint"]
-    assert c["seeds"] == 3 and 8.0 <= c["seed_lo"] <= c["seed_hi"] <= 10.0
+    # differences 10, 9, 8 (seeds 0-2): 9 +- t(2 df) 4.303 x 1 / sqrt(3)
+    half = 4.303 / np.sqrt(3)
+    assert c["seeds"] == 3 and (c["seed_lo"], c["seed_hi"]) == pytest.approx((9 - half, 9 + half))
     assert c["seed_verdict"] == "holds"
-    assert "| CI resampling seeds | seeds | verdict |" in claims.markdown(claims.report(runs))
+    assert "| CI over seeds | seeds | verdict |" in claims.markdown(claims.report(runs))
+
+
+def test_seed_interval_is_the_t_interval_of_the_seed_means():
+    """With equally many tasks per seed, the cluster-robust interval is the t-interval of the
+    per-seed means: what a bootstrap over 5 seeds (126 distinct resamples) is too narrow for."""
+    g = np.random.default_rng(1)
+    seed_means = np.array([0.9, 0.1, 0.6, -0.3, 0.7])
+    diff = {(s, f"t{i}"): seed_means[s] + x for s in range(5)
+            for i, x in enumerate(g.normal(0, 0.2, 10))}
+    per_seed = np.array([np.mean([v for (s, _), v in diff.items() if s == k]) for k in range(5)])
+    half = 2.776 * per_seed.std(ddof=1) / np.sqrt(5)
+    lo, hi, seeds = claims.seed_interval(diff)
+    assert seeds == 5 and (lo, hi) == pytest.approx((per_seed.mean() - half,
+                                                     per_seed.mean() + half))
+    assert claims.verdict(lo, hi, seeds) == "inconclusive"  # one seed of five reverses it
+    assert claims.t_quantile_975(40) == pytest.approx(2.021, abs=1e-3)
 
 
 def test_plot_prints_both_verdicts(runs, tmp_path):
@@ -133,4 +154,12 @@ def test_plot_prints_both_verdicts(runs, tmp_path):
     r = CliRunner().invoke(main, ["plot", *map(str, runs), "--out", str(tmp_path / "plots")])
     assert r.exit_code == 0, r.output
     line = next(x for x in r.output.splitlines() if "holdout_first structured - joint" in x)
-    assert line.endswith(": holds") and "resampling seeds [" in line
+    assert line.endswith(": holds") and "over seeds [" in line
+
+
+def test_two_runs_of_one_structure_and_seed_are_refused(runs):
+    from ghp_pyro.loop import RunError
+
+    # their (seed, task) pairs would replace one another in the comparisons
+    with pytest.raises(RunError, match=r"two \w+ runs with seed \d+: .*; pass one run per"):
+        claims.report([*runs, runs[0]])
