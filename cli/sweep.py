@@ -48,7 +48,7 @@ def sweep(env_name, structures, seeds, preset_name, config_file, root, address, 
     Each run is `ghp-pyro fit` then `ghp-pyro evaluate` in its own run directory under --root.
     Run the same command again to continue a stopped sweep: finished runs are kept, a run
     with a checkpoint resumes from it, a fitted run is only evaluated. Ends with learning and
-    adaptation plots and a table (mean and 95% bootstrap interval over seeds) printed and
+    adaptation plots and a table (mean and 95% t-interval over seeds) printed and
     written to sweep.json and sweep.md. A failed run stops no other; the exit code is 1 when
     any failed.
     """

@@ -162,6 +162,17 @@ def t_quantile_975(df: int) -> float:
     return z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
 
 
+def t_interval(values) -> tuple[float, float, float]:
+    """Mean and 95% Student-t interval of the mean of a few independent values (e.g. one per
+    seed); a single value is its own interval."""
+    x = np.asarray(values, dtype=float)
+    mean = float(x.mean())
+    if len(x) < 2:
+        return mean, mean, mean
+    half = t_quantile_975(len(x) - 1) * float(x.std(ddof=1)) / np.sqrt(len(x))
+    return mean, mean - half, mean + half
+
+
 def seed_interval(diff: Values) -> tuple[float, float, int]:
     """The 95% interval of the mean paired difference with whole seeds as the units:
     ``(lo, hi, number of seeds)``.

@@ -350,7 +350,7 @@ def _get(summary: dict, path: tuple[str, str]) -> float | None:
 def summarize_sweep(plan: list[PlannedRun], results: list[RunResult],
                     root: str | Path = "runs/sweep") -> dict:
     """The sweep's report: per run its status and values, per structure the table."""
-    from ghp_pyro.plots import bootstrap_interval
+    from ghp_pyro import claims
 
     by_dir = {r.run.run_dir: r for r in results}
     runs = []
@@ -375,7 +375,7 @@ def summarize_sweep(plan: list[PlannedRun], results: list[RunResult],
         row: dict[str, Any] = {"n": len(mine), "seeds": [x["seed"] for x in mine]}
         for key, _, _ in METRICS:
             values = [x["values"][key] for x in mine if x["values"].get(key) is not None]
-            mean, lo, hi = bootstrap_interval(values) if values else (None, None, None)
+            mean, lo, hi = claims.t_interval(values) if values else (None, None, None)
             row[key] = {"mean": mean, "lo": lo, "hi": hi, "n": len(values)}
         table[label] = row
     first = plan[0].cfg if plan else Config()
@@ -383,7 +383,7 @@ def summarize_sweep(plan: list[PlannedRun], results: list[RunResult],
         "env": first.env, "preset": first.preset, "root": str(root),
         "overrides": overrides(first),
         "structures": list(table), "seeds": list(dict.fromkeys(p.seed for p in plan)),
-        "interval": "95% bootstrap interval of the mean over seeds",
+        "interval": "95% t-interval of the mean over seeds",
         "metrics": {key: header for key, header, _ in METRICS},
         "table": table, "runs": runs,
         "failed": [x["run_dir"] for x in runs if x["status"] == "failed"],
@@ -408,7 +408,7 @@ def _cell(stat: dict, fmt: str) -> str:
 
 
 def markdown_table(report: dict) -> str:
-    """The table of a report as Markdown: mean [95% bootstrap interval] over seeds."""
+    """The table of a report as Markdown: mean [95% t-interval] over seeds."""
     headers = ["structure", "runs"] + [h for _, h, _ in METRICS]
     lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
     for label, row in report["table"].items():

@@ -163,3 +163,10 @@ def test_two_runs_of_one_structure_and_seed_are_refused(runs):
     # their (seed, task) pairs would replace one another in the comparisons
     with pytest.raises(RunError, match=r"two \w+ runs with seed \d+: .*; pass one run per"):
         claims.report([*runs, runs[0]])
+
+
+def test_t_interval_of_a_few_seeds():
+    # the sweep table's interval over seeds: mean 3, sd 1.581, t(4 df) 2.776
+    mean, lo, hi = claims.t_interval([1.0, 2.0, 3.0, 4.0, 5.0])
+    assert (mean, lo, hi) == pytest.approx((3.0, 3.0 - 1.963, 3.0 + 1.963), abs=1e-3)
+    assert claims.t_interval([7.0]) == (7.0, 7.0, 7.0)  # a single run: its value
