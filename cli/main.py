@@ -265,7 +265,8 @@ def plot(run_dirs, out):
     Curves are means with 95% bootstrap intervals over seeds and tasks, one line per structure.
     With runs of several structures, also the paper's three claims tested on them (claims.md,
     claims.json, claims.png: paired differences per seed and task with 95% bootstrap
-    intervals and a verdict each, and a second interval that resamples whole seeds).
+    intervals and a verdict each, and a second interval with whole seeds as the units, a
+    t-interval). One run per structure and seed.
     With PEARL runs beside structured or joint ones, also sample_efficiency.json: the steps
     PEARL needs to reach the model's final training return, over the model's steps.
     """

@@ -185,10 +185,12 @@ def seed_interval(diff: Values) -> tuple[float, float, int]:
     and ignores the t quantile's width: about 0.6 of this interval's).
     """
     seeds = sorted({s for s, _ in diff})
-    if len(seeds) < 2:
-        return (np.nan, np.nan, 0) if not seeds else (-np.inf, np.inf, 1)
+    if not seeds:
+        return np.nan, np.nan, 0
     values = np.array(list(diff.values()))
     mean = values.mean()
+    if len(seeds) == 1:  # no spread to estimate: its verdict is "too few"
+        return float(mean), float(mean), 1
     residual_sums = np.array([sum(v - mean for (s, _), v in diff.items() if s == k)
                               for k in seeds])
     g = len(seeds)

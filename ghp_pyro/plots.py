@@ -68,6 +68,11 @@ def plot_runs(run_dirs: list[Path], out: Path | None = None, tested: dict | None
         if not rd.config.exists():
             raise RunError(f"{rd.path} is not a run directory (no config.yaml)")
     out = out or runs[0].path
+    several = len({structure_of(rd) for rd in runs}) > 1
+    if several:  # first: it refuses two runs of one structure and seed before anything is written
+        from ghp_pyro import claims
+
+        tested = tested or claims.report([rd.path for rd in runs])
     out.mkdir(parents=True, exist_ok=True)
     written = [_plot_learning(runs, out / "learning_curves.png")]
     adapt_png = _plot_adaptation(runs, out / "adaptation.png")
@@ -76,10 +81,7 @@ def plot_runs(run_dirs: list[Path], out: Path | None = None, tested: dict | None
     post_png = _plot_posteriors(runs, out / "posteriors.png")
     if post_png:
         written.append(post_png)
-    if len({structure_of(rd) for rd in runs}) > 1:
-        from ghp_pyro import claims
-
-        tested = tested or claims.report([rd.path for rd in runs])
+    if several:
         (out / "claims.json").write_text(json.dumps(tested, indent=2))
         (out / "claims.md").write_text(claims.markdown(tested))
         written += [plot_claims(tested, out / "claims.png"), out / "claims.json",

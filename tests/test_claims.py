@@ -157,12 +157,19 @@ def test_plot_prints_both_verdicts(runs, tmp_path):
     assert line.endswith(": holds") and "over seeds [" in line
 
 
-def test_two_runs_of_one_structure_and_seed_are_refused(runs):
+def test_two_runs_of_one_structure_and_seed_are_refused(runs, tmp_path):
+    from click.testing import CliRunner
+
+    from ghp_pyro.cli.main import main
     from ghp_pyro.loop import RunError
 
     # their (seed, task) pairs would replace one another in the comparisons
     with pytest.raises(RunError, match=r"two \w+ runs with seed \d+: .*; pass one run per"):
         claims.report([*runs, runs[0]])
+    out = tmp_path / "plots"
+    r = CliRunner().invoke(main, ["plot", *map(str, [*runs, runs[0]]), "--out", str(out)])
+    assert r.exit_code == 2 and "pass one run per structure and seed" in r.output
+    assert not out.exists()  # refused before any plot is written
 
 
 def test_t_interval_of_a_few_seeds():
