@@ -81,8 +81,8 @@ class Trainer:
         data count once against the KL of the latents), while the decay and the log-variance
         bound penalty act on each member's own parameters at full weight: against a member's
         data they weigh ``E`` times what they do in a PETS member's loss (at ``E = 5``, PETS
-        would call them a decay of 2.5e-4 and a penalty of 0.05). Dividing both by ``E``
-        changed the held-out NLL by less than the seed-to-seed spread (``docs/RESULTS.md``).
+        would call them a decay of 2.5e-4 and a penalty of 0.05). Dividing both by ``E`` fitted
+        held-out transitions worse, not better, on both seeds tried (``docs/RESULTS.md``).
         """
         scale = 1.0 / max(1, num_data)
         return SVI(poutine.scale(self.structure.model, scale),
