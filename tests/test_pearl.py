@@ -359,6 +359,9 @@ def test_sample_efficiency_ratio_from_real_metric_files(tmp_path):
     ({"meta_batch": 2.5}, "meta_batch must be an integer >= 1, got 2.5"),
     ({"tau": 1.5}, "tau must be a number in [0, 1], got 1.5"),
     ({"lr": 0}, "lr must be a number > 0, got 0"),
+    # training would sample from an emptied encoder buffer
+    ({"prior_episodes": 0, "posterior_episodes": 0},
+     "prior_episodes + posterior_episodes must be at least 1"),
 ])
 def test_bad_pearl_settings_name_the_field(override, message):
     with pytest.raises(ConfigError, match=re.escape(message)):

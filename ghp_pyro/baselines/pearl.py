@@ -221,6 +221,10 @@ class PearlConfig:
             validation.positive(self, "lr", "reward_scale")
         except ValueError as e:
             raise ConfigError(str(e)) from None
+        if self.prior_episodes + self.posterior_episodes == 0:
+            # the drawn task's encoder buffer is emptied each iteration and must be refilled
+            raise ConfigError("prior_episodes + posterior_episodes must be at least 1: they "
+                              "refill each drawn task's encoder buffer")
 
     def to_dict(self) -> dict[str, Any]:
         """The fields as a plain dict."""
