@@ -277,17 +277,24 @@ def summary_table(run_dirs: list[Path]) -> str:
 
 
 def plot_claims(claims: dict, path: Path) -> Path:
-    """One panel per claim's metric: each structure's mean and 95% interval over (seed, task)
-    pairs, in oracle fractions where there are any (``claims`` from
-    :func:`ghp_pyro.claims.report`)."""
+    """The claims at a glance, in oracle fractions where there are any (``claims`` from
+    :func:`ghp_pyro.claims.report`).
+
+    Top row, one panel per claim's metric: each structure's mean and 95% interval over
+    (seed, task) pairs. Bottom row, one panel per claim: each comparison's paired difference
+    ``a - b`` with its interval over pairs (thick) and over whole seeds (thin), coloured by
+    the verdict over seeds (green holds, grey inconclusive, red reversed).
+    """
     key = "oracle_fraction" if "oracle_fraction" in claims else "return"
-    table = claims[key]["table"]
-    panels = [("train_mean", "transfer: training tasks,\nmean over rounds"),
-              ("weak_first", "weak generalization:\nfirst episode, unseen combinations"),
-              ("holdout_first", "strong generalization:\nfirst episode, holdout goal")]
+    part = claims[key]
+    table = part["table"]
+    panels = [("train_mean", "transfer", "transfer: training tasks,\nmean over rounds"),
+              ("weak_first", "weak", "weak generalization:\nfirst episode, unseen combinations"),
+              ("holdout_first", "strong", "strong generalization:\nfirst episode, holdout goal")]
     everyone = sorted({s for per in table.values() for s, v in per.items() if v["n"]})
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), squeeze=False)
-    for ax, (metric, title) in zip(axes[0], panels):
+    fig, axes = plt.subplots(2, len(panels), figsize=(4.2 * len(panels), 6.6), squeeze=False,
+                             gridspec_kw={"height_ratios": [1.1, 1]})
+    for ax, (metric, _, title) in zip(axes[0], panels):
         per = {s: v for s, v in table[metric].items() if v["n"]}
         names = list(per)
         means = np.array([per[s]["mean"] for s in names])
@@ -298,7 +305,24 @@ def plot_claims(claims: dict, path: Path) -> Path:
         ax.set_xticks(range(len(names)), names, rotation=20)
         ax.set_title(title, fontsize=9)
         ax.set_ylabel(key.replace("_", " "))
-    fig.suptitle("Mean and 95% bootstrap interval over (seed, task) pairs", fontsize=9)
+    colour = {"holds": "tab:green", "reversed": "tab:red"}
+    for ax, (_, claim, _) in zip(axes[1], panels):
+        rows = [c for c in part["comparisons"] if c["claim"] == claim and c["n"]]
+        for y, c in enumerate(rows):
+            col = colour.get(c["seed_verdict"], "tab:gray")
+            if c["seeds"] >= 2:
+                ax.plot([c["seed_lo"], c["seed_hi"]], [y, y], color=col, lw=1.2)
+            ax.plot([c["lo"], c["hi"]], [y, y], color=col, lw=5, alpha=0.6,
+                    solid_capstyle="butt")
+            ax.plot(c["mean"], y, "o", color="black", ms=4)
+        ax.axvline(0.0, color="black", lw=0.8)
+        ax.set_yticks(range(len(rows)), [f"{c['a']} - {c['b']}" for c in rows], fontsize=8)
+        ax.set_ylim(-0.6, max(len(rows), 1) - 0.4)
+        ax.invert_yaxis()
+        ax.set_xlabel(f"paired difference ({key.replace('_', ' ')})", fontsize=8)
+        ax.set_title(f"{claim}: thick over pairs, thin over seeds", fontsize=9)
+    fig.suptitle("Top: mean and 95% bootstrap interval over (seed, task) pairs. Bottom: the "
+                 "claims' paired differences, coloured by the verdict over seeds", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -177,3 +177,14 @@ def test_t_interval_of_a_few_seeds():
     mean, lo, hi = claims.t_interval([1.0, 2.0, 3.0, 4.0, 5.0])
     assert (mean, lo, hi) == pytest.approx((3.0, 3.0 - 1.963, 3.0 + 1.963), abs=1e-3)
     assert claims.t_interval([7.0]) == (7.0, 7.0, 7.0)  # a single run: its value
+
+
+def test_claims_plot_draws_a_comparison_row_with_one_seed_or_many(runs, tmp_path):
+    from ghp_pyro.plots import plot_claims
+
+    one_seed = [d for d in runs if d.name.endswith("_seed0")]
+    for name, dirs in (("all", runs), ("one", one_seed)):
+        report = claims.report(dirs)
+        assert {c["seeds"] for c in report["return"]["comparisons"]} == {3 if name == "all" else 1}
+        png = plot_claims(report, tmp_path / f"{name}.png").read_bytes()
+        assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
