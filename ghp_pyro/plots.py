@@ -154,7 +154,7 @@ def _plot_learning(runs: list[RunDir], path: Path) -> Path:
     ax.set_xscale("log")
     ax.set_xlabel("total environment steps")
     ax.set_ylabel("episode return (training tasks)")
-    ax.set_title("Learning curves (mean, 95% bootstrap CI)")
+    ax.set_title("Learning curves (mean, 95% bootstrap CI over (seed, task) pairs)", fontsize=10)
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -194,7 +194,8 @@ def _plot_adaptation(runs: list[RunDir], path: Path) -> Path | None:
                         marker="o", capsize=3, label=structure)
             ax.fill_between(x, stats[:, 1], stats[:, 2], alpha=0.15)
         ax.set_xticks(range(1, 1 + max(len(e) for e in per_structure.values())))
-        ax.set_title(f"adaptation: {split}")
+        ax.set_title(f"test episodes, {split.removeprefix('eval_')} split\n(mean, 95% "
+                     "bootstrap CI over (seed, task) pairs)", fontsize=9)
         ax.set_xlabel("test episode")
         ax.set_ylabel("return")
         ax.legend()
