@@ -65,11 +65,16 @@ Values = dict[tuple[int, str], float]
 Series = dict[tuple[int, str], list[float | None]]
 
 
+def seed_of(rd: RunDir) -> int:
+    """The run's seed, from its ``config.yaml``."""
+    return int(yaml.safe_load(rd.config.read_text())["seed"])
+
+
 def run_curves(rd: RunDir, key: str = "return") -> dict[str, Series]:
     """Per phase (``train``, ``eval_weak``, ``eval_holdout``), each (seed, task)'s values in
     order: a training task's per round, a test task's per test episode; ``None`` where a line
     has no value (no oracle)."""
-    seed = int(yaml.safe_load(rd.config.read_text())["seed"])
+    seed = seed_of(rd)
     out: dict[str, Series] = {p: defaultdict(list) for p in CURVES}
 
     def value(m: dict) -> float | None:
@@ -133,7 +138,7 @@ def collect(run_dirs: list[Path], key: str = "return") -> dict[str, dict[str, Va
     for d in run_dirs:
         rd = RunDir(d)
         structure = structure_of(rd)
-        seed = int(yaml.safe_load(rd.config.read_text())["seed"])
+        seed = seed_of(rd)
         if (structure, seed) in origin:  # its pairs would silently replace the other's
             raise RunError(f"two {structure} runs with seed {seed}: {origin[structure, seed]} "
                            f"and {rd.path}; pass one run per structure and seed")
