@@ -1,4 +1,4 @@
-"""What every command shares: the one-line usage failure, the progress bar, ``--threads``."""
+"""What every command shares: one-line usage errors, the progress bar, ``--threads``."""
 
 from __future__ import annotations
 
@@ -16,6 +16,35 @@ class UsageFailure(click.ClickException):
     """A bad input: printed as one line (``Error: ...``), exit code 2."""
 
     exit_code = 2
+
+
+class OneLineErrorGroup(click.Group):
+    """A command group whose usage errors (an unknown option or command, a value outside its
+    type or range) are one line naming the command, like every other bad input here, instead
+    of click's usage block. Asking for no subcommand still prints the help."""
+
+    def make_context(self, *args, **kwargs) -> click.Context:
+        try:
+            return super().make_context(*args, **kwargs)
+        except click.exceptions.NoArgsIsHelpError:
+            raise
+        except click.UsageError as e:
+            raise _one_line(e) from None
+
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except click.exceptions.NoArgsIsHelpError:
+            raise
+        except click.UsageError as e:
+            raise _one_line(e) from None
+
+
+def _one_line(e: click.UsageError) -> UsageFailure:
+    where = f"{e.ctx.command_path}: " if e.ctx is not None else ""
+    hint = f" (see '{e.ctx.command_path} --help')" if e.ctx is not None else ""
+    message = " ".join(e.format_message().split())
+    return UsageFailure(f"{where}{message}{hint}")
 
 
 def _phase_and_return(line: dict) -> str:

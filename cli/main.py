@@ -10,7 +10,7 @@ from pathlib import Path
 import click
 
 from ghp_pyro.cli.bench import bench
-from ghp_pyro.cli.common import UsageFailure, progress_bar, threads_option
+from ghp_pyro.cli.common import OneLineErrorGroup, UsageFailure, progress_bar, threads_option
 from ghp_pyro.cli.pearl import pearl
 from ghp_pyro.cli.sweep import sweep
 from ghp_pyro.cli.toy import toy
@@ -38,7 +38,7 @@ def user_errors():
         raise click.ClickException(f"{e}; the last good checkpoint is kept") from e
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=OneLineErrorGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="ghp-pyro")
 def main() -> None:
     """Generalized Hidden Parameter MDPs in Pyro (Perez, Such, Karaletsos, AAAI 2020).

@@ -9,7 +9,9 @@ from ghp_pyro.cli.main import main
 def test_help_lists_commands():
     result = CliRunner().invoke(main, ["--help"])
     assert result.exit_code == 0
-    assert "tasks" in result.output
+    for command in ("fit", "adapt", "evaluate", "plot", "config", "tasks", "bench", "pearl",
+                    "sweep", "toy"):
+        assert f"  {command} " in result.output, command
 
 
 def test_tasks_json_lists_three_families():
@@ -29,7 +31,7 @@ def test_unknown_env_is_one_line_exit_2():
     result = CliRunner().invoke(main, ["tasks", "--env", "hopper"])
     assert result.exit_code == 2
     assert "unknown env 'hopper'" in result.output
-    assert "Traceback" not in result.output
+    assert len(result.output.strip().splitlines()) == 1, result.output
 
 
 @pytest.mark.parametrize(("args", "message"), [
@@ -40,3 +42,22 @@ def test_unknown_env_is_one_line_exit_2():
 def test_bad_bench_sizes_are_one_line_exit_2(args, message):
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 2 and message in result.output, result.output
+    assert len(result.output.strip().splitlines()) == 1, result.output
+
+
+@pytest.mark.parametrize(("args", "message", "command"), [
+    (["fit", "--preset", "laptop"], "'laptop' is not one of 'smoke', 'cpu', 'paper'", "fit"),
+    (["fit", "--no-such-flag"], "No such option '--no-such-flag'", "fit"),
+    (["fitt"], "No such command 'fitt'. Did you mean 'fit'?", ""),
+    (["bench", "planner", "--device", "tpu"], "invalid --device 'tpu'", "bench planner"),
+])
+def test_click_usage_errors_are_one_line_naming_the_command(args, message, command):
+    result = CliRunner().invoke(main, args, prog_name="ghp-pyro")
+    assert result.exit_code == 2 and message in result.output, result.output
+    assert len(result.output.strip().splitlines()) == 1, result.output
+    assert f"(see '{' '.join(['ghp-pyro', command]).strip()} --help')" in result.output
+
+
+def test_no_subcommand_still_prints_the_help():
+    result = CliRunner().invoke(main, ["bench"])
+    assert "Commands:" in result.output and "planner" in result.output

@@ -162,7 +162,7 @@ def test_bad_inputs_are_one_line_exit_2_and_overwrite_nothing(tmp_path):
         r = CliRunner().invoke(main, [str(a) for a in args])
         assert r.exit_code == 2, (args, r.output)
         assert message in r.output, (args, r.output)
-        assert "Traceback" not in r.output
+        assert len(r.output.strip().splitlines()) == 1, (args, r.output)
     assert (run / "metrics.jsonl").read_text() == before
     assert not (tmp_path / "p").exists()
     assert sorted(p.name for p in evaluated.iterdir()) == ["summary.json"]
