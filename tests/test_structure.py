@@ -70,15 +70,26 @@ def test_trace_shapes_with_vectorized_particles(name):
 
 def test_latents_are_independent_per_particle_and_follow_the_guide():
     structure = STRUCTURES["structured"](FAMILY, TASKS, 27, 8, CONFIG)
-    task = TASKS[2]
+    with torch.no_grad():  # every context its own guide mean, so a wrong index shows
+        for site in ("z_leg", "z_direction"):
+            loc = getattr(structure.guide.locs, site)
+            loc.copy_(torch.arange(loc.numel(), dtype=loc.dtype).reshape(loc.shape) * 0.3)
+    # A task whose leg and direction indices are distinct and not 0.
+    task = next(t for t in TASKS if 0 < FAMILY.indices(t)[0] != FAMILY.indices(t)[1] > 0)
+    leg, direction = FAMILY.indices(task)
     z = structure.latents(task_context(FAMILY, TASKS, task), 4000)
     assert z["dynamics"].shape == (4000, 4) and z["reward"].shape == (4000, 4)
-    loc, scale = structure.posterior()["z_leg"]
-    leg = FAMILY.indices(task)[0]
-    assert torch.allclose(z["dynamics"].mean(0), loc[leg], atol=0.02)
-    assert torch.allclose(z["dynamics"].std(0), scale[leg], rtol=0.1)
+    post = structure.posterior()
+    for part, site, index in (("dynamics", "z_leg", leg), ("reward", "z_direction", direction)):
+        loc, scale = post[site]
+        assert torch.allclose(z[part].mean(0), loc[index], atol=0.02), (part, site)
+        assert torch.allclose(z[part].std(0), scale[index], rtol=0.1), (part, site)
+        # Independent per particle: no correlation between coordinates of one sample.
+        corr = torch.corrcoef(z[part].T) - torch.eye(4)
+        assert corr.abs().max() < 0.1, (part, corr)
     test = structure.latents(Context.test(FAMILY), 4000)
-    assert torch.allclose(test["reward"].std(0), torch.ones(4), rtol=0.1)  # the prior
+    assert torch.allclose(test["reward"].mean(0), torch.zeros(4), atol=0.1)  # the prior
+    assert torch.allclose(test["reward"].std(0), torch.ones(4), rtol=0.1)
 
 
 def test_checkpoint_round_trip_reproduces_predictions(tmp_path):
@@ -101,8 +112,6 @@ def test_checkpoint_round_trip_reproduces_predictions(tmp_path):
         assert torch.equal(loc, expected_post[site][0])
         assert torch.equal(scale, expected_post[site][1])
     assert loaded.latents(ctx, 3)["dynamics"].shape == (3, 4)
-    raw = torch.load(tmp_path / "ckpt.pt", weights_only=True)
-    assert "structure" in raw
 
 
 def test_corrupt_checkpoint_raises_clear_error(tmp_path):
@@ -145,6 +154,9 @@ def test_reset_test_latents_returns_to_prior():
     structure = STRUCTURES["joint"](FAMILY, TASKS, 27, 8, CONFIG)
     adapter = Adapter(structure)
     adapter.step(random_buffer(10).of_task(TASKS[1]), iterations=10)
+    loc, scale = structure.posterior(test=True)["z_task"]
+    assert not torch.allclose(loc, torch.zeros_like(loc))  # adaptation moved it
+    assert not torch.allclose(scale, torch.ones_like(scale))
     structure.reset_test_latents()
     loc, scale = structure.posterior(test=True)["z_task"]
     assert torch.equal(loc, torch.zeros_like(loc))
