@@ -217,6 +217,7 @@ def member_nll(
     buffer: ReplayBuffer,
     context: Context | None = None,
     latents: dict[str, torch.Tensor] | str = "posterior",
+    sites: tuple[str, ...] = ("delta", "reward"),
 ) -> torch.Tensor:
     """Negative log-likelihood per transition of ``buffer`` under each member: ``[E]``.
 
@@ -224,6 +225,8 @@ def member_nll(
         contexts of an unseen combination); default: each row's own training contexts.
     :param latents: ``"posterior"`` (the guide's means; the test guide's when
         ``context.is_test``), ``"prior"`` (the prior mean, zeros), or explicit site values.
+    :param sites: the observed sites to score: ``("delta",)`` for the dynamics alone,
+        ``("reward",)`` for the reward alone; default both, summed.
     """
     n = len(buffer)
     members = structure.config.ensemble_size
@@ -239,5 +242,5 @@ def member_nll(
         values = dict(latents)
     trace = poutine.trace(poutine.condition(structure.model, data=values)).get_trace(batch)
     log_p = sum(trace.nodes[site]["fn"].log_prob(trace.nodes[site]["value"])
-                for site in ("delta", "reward"))
+                for site in sites)
     return -log_p.mean(-1)

@@ -78,9 +78,17 @@ def test_structured_posterior_separates_factor_values(trained):
 def test_heldout_nll_orders_latent_models_below_generalist(trained):
     train = SYNTHETIC.splits()["train"]
     heldout = buffer_of(train, 100, seed=100)
-    nll = {name: member_nll(use(trained, name), heldout).mean().item() for name in trained}
-    assert nll["joint"] < nll["generalist"] - 0.1, nll
-    assert nll["structured"] < nll["generalist"] - 0.1, nll
+    # Dynamics and reward apart, so a latent that one of the nets ignores shows. Measured
+    # gaps below the Generalist: 2.1-2.5 nats (dynamics), 2.5 (reward).
+    for sites in (("delta",), ("reward",)):
+        nll = {name: member_nll(use(trained, name), heldout, sites=sites).mean().item()
+               for name in trained}
+        assert nll["joint"] < nll["generalist"] - 1.0, (sites, nll)
+        assert nll["structured"] < nll["generalist"] - 1.0, (sites, nll)
+    parts = [member_nll(use(trained, "joint"), heldout, sites=(site,)) for site in ("delta",
+                                                                                 "reward")]
+    assert torch.allclose(parts[0] + parts[1], member_nll(use(trained, "joint"), heldout))
+    assert not torch.allclose(parts[0], parts[1])
 
 
 def test_adaptation_closes_most_of_the_gap_on_an_unseen_combination(trained):
