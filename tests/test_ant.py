@@ -25,16 +25,6 @@ DIRECTION_ID = "ghp_pyro/DirectionAnt-v0"
 CRIPPLED_ID = "ghp_pyro/CrippledLegDirectionAnt-v0"
 
 
-def _register_if_missing() -> None:
-    # The package registers these ids itself; register here only if that hasn't happened (yet).
-    for env_id, entry in (
-        (DIRECTION_ID, "ghp_pyro.envs.ant:DirectionAntEnv"),
-        (CRIPPLED_ID, "ghp_pyro.envs.ant:CrippledLegDirectionAntEnv"),
-    ):
-        if env_id not in gymnasium.registry:
-            gymnasium.register(id=env_id, entry_point=entry, max_episode_steps=1000)
-
-
 def _actions(n: int, seed: int = 0) -> np.ndarray:
     return np.random.default_rng(seed).uniform(-1.0, 1.0, size=(n, 8)).astype(np.float32)
 
@@ -56,7 +46,6 @@ def test_legs_tied_to_xml() -> None:
     assert sorted(i for pair in LEG_ACTUATORS for i in pair) == list(range(model.nu))
     for leg, (name, (hip, ankle)) in enumerate(zip(LEG_NAMES, LEG_ACTUATORS, strict=True)):
         k = leg + 1
-        assert LEG_ACTUATORS[leg] == (hip, ankle)
         # ant.xml's motors are unnamed: the leg is identified through the driven joints.
         joint_names = []
         for act in (hip, ankle):
@@ -96,7 +85,9 @@ def test_check_env_crippled(leg: int, direction: str) -> None:
 
 
 def test_gymnasium_make() -> None:
-    _register_if_missing()
+    # Importing ghp_pyro registers the ids (the family's gym_id is made by name elsewhere).
+    for env_id in (DIRECTION_ID, CRIPPLED_ID):
+        assert gymnasium.registry[env_id].max_episode_steps == 1000, env_id
     env = gymnasium.make(DIRECTION_ID, direction="NE")
     check_env(env.unwrapped, skip_render_check=True)
     assert env.unwrapped.task == {"direction": "NE"}

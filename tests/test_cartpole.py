@@ -54,19 +54,22 @@ def test_friction_dissipates_energy():
 
 
 @pytest.mark.parametrize("mode", ["exp", "squared"])
-def test_torch_functions_match_env_step(mode):
+@pytest.mark.parametrize("path", ["numpy", "torch"])
+def test_torch_functions_match_env_step(mode, path):
     env = CartPoleSwingUpEnv(pole_length=0.7, action_scale=1.2, goal_x=1.0, reward_mode=mode,
                              track_limit=False)
     obs, _ = env.reset(seed=3)
-    eta = torch.tensor(env.eta, dtype=torch.float32)
+    # Without gradients on the CPU the dynamics run in numpy; with them (the toy's inference)
+    # in torch: both must be the env's equations.
+    eta = torch.tensor(env.eta, dtype=torch.float32, requires_grad=path == "torch")
     rng = np.random.default_rng(0)
     worst_obs, worst_rew = 0.0, 0.0
     for _ in range(100):
         action = rng.uniform(-1, 1, size=1).astype(np.float32)
         next_obs, reward, *_ = env.step(action)
         o, a = torch.from_numpy(obs)[None], torch.from_numpy(action)[None]
-        pred = cartpole_dynamics(o, a, eta)
-        pred_r = cartpole_reward(o, a, torch.from_numpy(next_obs)[None], eta, mode=mode)
+        pred = cartpole_dynamics(o, a, eta).detach()
+        pred_r = cartpole_reward(o, a, torch.from_numpy(next_obs)[None], eta, mode=mode).detach()
         worst_obs = max(worst_obs, (pred[0] - torch.from_numpy(next_obs)).abs().max().item())
         worst_rew = max(worst_rew, abs(pred_r.item() - reward))
         obs = next_obs

@@ -1,6 +1,7 @@
 """The claims' analysis on run directories written as a fit and ``evaluate`` write them."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -154,7 +155,8 @@ def test_plot_prints_both_verdicts(runs, tmp_path):
     r = CliRunner().invoke(main, ["plot", *map(str, runs), "--out", str(tmp_path / "plots")])
     assert r.exit_code == 0, r.output
     line = next(x for x in r.output.splitlines() if "holdout_first structured - joint" in x)
-    assert line.endswith(": holds") and "over seeds [" in line
+    # the verdict over (seed, task) pairs, then the interval and verdict over seeds
+    assert re.search(r": holds; over seeds \[-?[\d.]+, -?[\d.]+\]: holds$", line), line
 
 
 def test_two_runs_of_one_structure_and_seed_are_refused(runs, tmp_path):

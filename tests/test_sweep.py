@@ -97,6 +97,7 @@ def test_smoke_sweep_writes_runs_table_and_plots(swept):
                 if c["metric"] == "weak_first" and c["a"] == "joint")
     assert weak["n"] == 2 * len(get_family(ENV).split("weak")) and weak["verdict"] in (
         "holds", "reversed", "inconclusive")
+    assert weak["seeds"] == 2 and weak["seed_verdict"] != "too few"  # both seeds counted
     md = (root / "sweep.md").read_text()
     assert "## The paper's claims" in md
     assert "![claims](claims.png)" in md and "[claims.json](claims.json)" in md

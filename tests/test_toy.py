@@ -117,8 +117,12 @@ def test_cli_tiny_run(tmp_path):
         "--quiet",
     ])
     assert res.exit_code == 0, res.output
-    assert (out / "toy.json").exists() and (out / "toy.png").exists()
+    assert (out / "toy.png").exists()
     assert "pole 0.5" in res.output and "pole 0.7" in res.output
+    result = json.loads((out / "toy.json").read_text())
+    expected = {"episodes": 2, "steps": 3, "random_steps": 20, "population": 10,
+                "particles": 1, "horizon": 3, "svi_steps": 5}
+    assert {k: result["config"][k] for k in expected} == expected
 
 
 @pytest.mark.parametrize("args", [["--episodes", "0"], ["--population", "0"],
@@ -207,5 +211,5 @@ def test_svi_matches_the_laplace_approximation_of_a_short_random_episode():
     laplace = toy_module.laplace_approximation(data, prior, config, svi.loc)
     mean_error = (svi.loc.double() - laplace.loc) / laplace.scale
     ratio = svi.scale.double() / laplace.scale
-    assert mean_error.abs().max() < 0.35, mean_error  # measured: 0.02
+    assert mean_error.abs().max() < 0.1, mean_error  # measured: 0.02
     assert 0.8 < ratio.min() and ratio.max() < 1.25, ratio  # measured: 0.93 to 0.99
