@@ -206,9 +206,9 @@ def preset(env: str = "cartpole-swingup", name: str = "cpu", **top: Any) -> Conf
     """The preset ``name`` for family ``env``.
 
     - ``smoke``: seconds on any family (tests).
-    - ``cpu``: the default. Cartpole: about 15 minutes on 2 cores (REFERENCE.md's sizing).
-      Ant families: a reduced budget of about 30 minutes, a smoke test of the method rather
-      than a reproduction.
+    - ``cpu``: the default. Cartpole: a fit of 7 to 15 minutes on 2 cores. Ant families: a
+      reduced budget, a fit and a one-episode evaluation in about 7 minutes of one core, a
+      smoke test of the method rather than a reproduction (docs/RESULTS.md).
     - ``paper``: the paper's sizes (GPU scale).
     """
     family = get_family(env)

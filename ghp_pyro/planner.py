@@ -33,7 +33,7 @@ Model interface (:class:`PlanningModel`)
 
 Latents
     ``plan(obs, latents)`` takes ``latents = {"dynamics": Tensor[N, d_dyn], "reward":
-    Tensor[N, d_rew]}``: independent guide samples (e.g. ``structure.latents(task, n)``), with
+    Tensor[N, d_rew]}``: independent guide samples (e.g. ``structure.latents(context, n)``), with
     either ``N = iterations * P`` (fresh latents in every CEM iteration, as in Algorithm 1:
     iteration ``i`` uses rows ``i * P ... (i + 1) * P - 1``) or ``N = P`` (drawn once per
     planning step and reused by every iteration). Within one iteration sample ``p`` goes to

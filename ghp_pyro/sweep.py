@@ -447,7 +447,8 @@ def markdown_report(report: dict) -> str:
 
 
 def plot_sweep(report: dict, out: str | Path) -> list[Path]:
-    """Learning curves, adaptation curves and posteriors of the finished runs, into ``out``."""
+    """Learning curves, adaptation curves, posteriors and the claims (``claims.png``,
+    ``claims.json``, ``claims.md``) of the finished runs, into ``out``."""
     from ghp_pyro.plots import plot_runs, structure_of
 
     finished = finished_runs(report)
