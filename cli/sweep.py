@@ -52,14 +52,8 @@ def sweep(env_name, structures, seeds, preset_name, config_file, root, address, 
     written to sweep.json and sweep.md. A failed run stops no other; the exit code is 1 when
     any failed.
     """
-    from ghp_pyro.cli.main import fail, user_errors
-
-    try:
-        import ray  # noqa: F401
-    except ImportError:
-        fail("sweep runs on Ray, which is not installed: pip install 'ghp-pyro[sweep]'")
-
     from ghp_pyro import sweep as sw
+    from ghp_pyro.cli.main import fail, user_errors
 
     if num_cpus is not None and num_cpus < 1:
         fail(f"--num-cpus {num_cpus}: must be at least 1")
@@ -74,6 +68,11 @@ def sweep(env_name, structures, seeds, preset_name, config_file, root, address, 
         except sw.SweepError as e:
             fail(str(e))
     todo = [p for p in plan if p.action != sw.SKIP]
+    if todo:  # a finished sweep's report is rebuilt without Ray
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            fail("sweep runs on Ray, which is not installed: pip install 'ghp-pyro[sweep]'")
     counts = [(sum(p.action == a for p in plan), label) for a, label in (
         (sw.SKIP, "finished"), (sw.FIT, "to fit"), (sw.RESUME, "to resume"),
         (sw.EVALUATE, "to evaluate"))]

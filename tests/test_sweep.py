@@ -219,11 +219,14 @@ def test_without_ray_exits_2_naming_the_extra(monkeypatch, tmp_path):
 
 
 @needs_ray
-def test_committed_run_files_without_checkpoints_are_kept_and_reported(swept, tmp_path):
+def test_committed_run_files_without_checkpoints_are_kept_and_reported(swept, tmp_path,
+                                                                       monkeypatch):
     root = tmp_path / "committed"
     for d in (p for p in swept[0].iterdir() if p.is_dir() and not p.is_symlink()):
         shutil.copytree(d, root / d.name, ignore=shutil.ignore_patterns("checkpoint.pt"))
-    r = invoke(*ARGS, "--root", root)
+    with monkeypatch.context() as m:  # nothing to run: the report is rebuilt without Ray
+        m.setitem(sys.modules, "ray", None)
+        r = invoke(*ARGS, "--root", root)
     assert r.exit_code == 0, r.output
     report = json.loads((root / "sweep.json").read_text())
     assert {x["action"] for x in report["runs"]} == {"skip"}
