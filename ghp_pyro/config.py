@@ -207,7 +207,7 @@ def preset(env: str = "cartpole-swingup", name: str = "cpu", **top: Any) -> Conf
 
     - ``smoke``: seconds on any family (tests).
     - ``cpu``: the default. Cartpole: a fit of 7 to 15 minutes on 2 cores. Ant families: a
-      reduced budget, a fit and a one-episode evaluation in about 7 minutes of one core, a
+      reduced budget, a fit and a one-episode evaluation in 4 to 7 minutes of one core, a
       smoke test of the method rather than a reproduction (docs/RESULTS.md).
     - ``paper``: the paper's sizes (GPU scale).
     """

@@ -291,7 +291,7 @@ def plot_claims(claims: dict, path: Path) -> Path:
     table = part["table"]
     panels = [("train_mean", "transfer", "transfer: training tasks,\nmean over rounds"),
               ("weak_first", "weak", "weak generalization:\nfirst episode, unseen combinations"),
-              ("holdout_first", "strong", "strong generalization:\nfirst episode, holdout goal")]
+              ("holdout_first", "strong", "strong generalization:\nfirst episode, held-out value")]
     everyone = sorted({s for per in table.values() for s, v in per.items() if v["n"]})
     fig, axes = plt.subplots(2, len(panels), figsize=(4.2 * len(panels), 6.6), squeeze=False,
                              gridspec_kw={"height_ratios": [1.1, 1]})
