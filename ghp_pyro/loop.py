@@ -83,6 +83,14 @@ class Episode:
     def __len__(self) -> int:
         return len(self.reward)
 
+    def reward_parts(self) -> dict[str, float]:
+        """The return split into the parts the env reports in ``info`` as ``reward_<part>``
+        (the Ant envs: ``forward``, the velocity along the task's direction; ``ctrl``;
+        ``survive``), summed over the episode; empty for an env that reports none."""
+        names = [k for k in (self.info[0] if self.info else {}) if k.startswith("reward_")]
+        return {k.removeprefix("reward_"): round(float(sum(i[k] for i in self.info)), 4)
+                for k in names}
+
     def add_to(self, buffer: ReplayBuffer, task: Task) -> None:
         if len(self):
             buffer.add(task, np.stack(self.obs), np.stack(self.act), np.stack(self.next_obs),
@@ -517,11 +525,14 @@ def _episode_line(cfg: Config, env: gym.Env, rd: RunDir, index: int, phase: str,
                   episode: Episode, total_before: int, wall: float, done_penalty: float
                   ) -> dict:
     oracle = oracle_return(cfg, env, task, done_penalty, rd.oracle)
-    return {
+    line = {
         "episode": index, "phase": phase, "task": str(task), "return": round(episode.ret, 4),
         "oracle_fraction": _round(fraction(episode.ret, oracle)), "steps": len(episode),
         "total_steps": total_before + len(episode), "wall_s": round(wall, 3),
     }
+    if parts := episode.reward_parts():
+        line["reward_parts"] = parts  # e.g. how much of an Ant's return is walking
+    return line
 
 
 def _round(x: float | None, digits: int = 4) -> float | None:

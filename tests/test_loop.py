@@ -87,6 +87,13 @@ def test_smoke_fit_adapt_evaluate_plot(tmp_path, env, structure):
     assert (run / "adaptation.png").exists()
     if env == "cartpole-swingup":
         assert all("oracle_fraction" in m for m in metrics)
+        assert not any("reward_parts" in m for m in metrics + adapt_lines)
+    else:  # the return, split into the parts the Ant env reports
+        for m in metrics + adapt_lines:
+            assert set(m["reward_parts"]) == {"forward", "ctrl", "survive"}, m
+            assert sum(m["reward_parts"].values()) == pytest.approx(m["return"], abs=1e-3)
+            # 1 per healthy step: all of them, or all but a last one that fell
+            assert m["steps"] - 1 <= m["reward_parts"]["survive"] <= m["steps"], m
 
 
 def test_same_seed_same_metrics(tmp_path):
