@@ -10,12 +10,10 @@ import json
 
 import click
 
-from ghp_pyro.cli.common import OneLineErrorGroup
-
 COUNT = click.IntRange(min=1)
 
 
-@click.group(cls=OneLineErrorGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
 def bench() -> None:
     """Benchmarks, measured in one process (timings interleaved with their baselines)."""
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Callable
+from contextlib import contextmanager
 from typing import TYPE_CHECKING
 
 import click
@@ -20,31 +21,29 @@ class UsageFailure(click.ClickException):
 
 class OneLineErrorGroup(click.Group):
     """A command group whose usage errors (an unknown option or command, a value outside its
-    type or range) are one line naming the command, like every other bad input here, instead
-    of click's usage block. Asking for no subcommand still prints the help."""
+    type or range), its own or any nested command's, are one line naming the command, like
+    every other bad input here, instead of click's usage block. Asking for no subcommand still
+    prints the help."""
 
     def make_context(self, *args, **kwargs) -> click.Context:
-        try:
+        with _one_line_usage_errors():
             return super().make_context(*args, **kwargs)
-        except click.exceptions.NoArgsIsHelpError:
-            raise
-        except click.UsageError as e:
-            raise _one_line(e) from None
 
     def invoke(self, ctx: click.Context):
-        try:
+        with _one_line_usage_errors():
             return super().invoke(ctx)
-        except click.exceptions.NoArgsIsHelpError:
-            raise
-        except click.UsageError as e:
-            raise _one_line(e) from None
 
 
-def _one_line(e: click.UsageError) -> UsageFailure:
-    where = f"{e.ctx.command_path}: " if e.ctx is not None else ""
-    hint = f" (see '{e.ctx.command_path} --help')" if e.ctx is not None else ""
-    message = " ".join(e.format_message().split())
-    return UsageFailure(f"{where}{message}{hint}")
+@contextmanager
+def _one_line_usage_errors():
+    try:
+        yield
+    except click.exceptions.NoArgsIsHelpError:
+        raise
+    except click.UsageError as e:
+        where = f"{e.ctx.command_path}: " if e.ctx is not None else ""
+        hint = f" (see '{e.ctx.command_path} --help')" if e.ctx is not None else ""
+        raise UsageFailure(f"{where}{' '.join(e.format_message().split())}{hint}") from None
 
 
 def _phase_and_return(line: dict) -> str:

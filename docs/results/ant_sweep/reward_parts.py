@@ -10,16 +10,14 @@ Prints a markdown table (seconds; reads only the committed per-run files).
 
 from __future__ import annotations
 
-import json
 import sys
 from collections import defaultdict
 from pathlib import Path
 
+from ghp_pyro.loop import RunDir
+from ghp_pyro.plots import structure_of
+
 PARTS = ("forward", "ctrl", "survive")
-
-
-def lines(path: Path) -> list[dict]:
-    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
 
 
 def main(root: Path) -> None:
@@ -30,16 +28,15 @@ def main(root: Path) -> None:
         if not (run / "evaluation.json").exists():
             print(f"skipped {run.name}: not evaluated yet", file=sys.stderr)
             continue
-        config = (run / "config.yaml").read_text()
-        structure = next(x.split(":", 1)[1].strip() for x in config.splitlines()
-                         if x.startswith("structure:"))
+        rd = RunDir(run)
+        structure = structure_of(rd)
         structures.add(structure)
-        train = [m for m in lines(run / "metrics.jsonl") if m["phase"] == "train"]
+        train = [m for m in rd.read_metrics() if m["phase"] == "train"]
         tasks = len({m["task"] for m in train})
         rows = [(f"training round {i // tasks + 1}", m) for i, m in enumerate(train)]
         for split in ("weak", "holdout"):
             seen = set()
-            for m in lines(run / "adapt" / f"eval_{split}" / "metrics.jsonl"):
+            for m in rd.read_metrics(run / "adapt" / f"eval_{split}" / "metrics.jsonl"):
                 if m["task"] not in seen:  # each task's first test episode
                     seen.add(m["task"])
                     rows.append((f"{split}, first episode", m))
