@@ -37,6 +37,15 @@ class EnsembleLinear(PyroModule):
         return torch.matmul(x, self.weight) + self.bias
 
 
+def _spread(x: torch.Tensor) -> torch.Tensor | float:
+    """Per-column std for standardizing; 1 where a column (nearly) never varies, as in PETS,
+    since dividing by a tiny std would blow any later deviation up a millionfold."""
+    if len(x) < 2:
+        return 1.0
+    std = x.std(0)
+    return torch.where(std < 1e-6, torch.ones_like(std), std)
+
+
 class GaussianEnsemble(PyroModule):
     """An ensemble of MLPs predicting a diagonal Gaussian over a target.
 
@@ -89,9 +98,9 @@ class GaussianEnsemble(PyroModule):
     def fit_normalizer(self, inputs: torch.Tensor, targets: torch.Tensor) -> None:
         """Set the standardization from data: ``inputs [N, input_dim]``, ``targets [N, out]``."""
         self.input_loc.copy_(inputs.mean(0))
-        self.input_scale.copy_(inputs.std(0).clamp_min(1e-6) if len(inputs) > 1 else 1.0)
+        self.input_scale.copy_(_spread(inputs))
         self.target_loc.copy_(targets.mean(0))
-        self.target_scale.copy_(targets.std(0).clamp_min(1e-6) if len(targets) > 1 else 1.0)
+        self.target_scale.copy_(_spread(targets))
 
     # Forward ------------------------------------------------------------------------------
     def first_layer(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -727,7 +727,7 @@ class CEMPlanner:
             x = x.reshape(e, pop, k, *x.shape[2:]).transpose(0, 1)
             return x.reshape(pop, e * k, *x.shape[3:])
 
-        penalty = torch.tensor(cfg.done_penalty, device=self.device)
+        penalty = cfg.done_penalty  # a Python scalar: no host-to-device copy per iteration
         # torch.where, not arithmetic: a terminated particle's rewards may be inf or NaN.
         particle_returns = per_candidate(torch.where(done, penalty, total))
         terminated = per_candidate(done)
