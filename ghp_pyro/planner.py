@@ -98,6 +98,11 @@ class CEMConfig:
     :param elite_fraction: fraction of the population that refits the sampling distribution.
     :param iterations: CEM iterations per planning step.
     :param alpha: smoothing: new = alpha * old + (1 - alpha) * elite statistic (PETS' 0.1).
+    :param smoothing: which spread statistic ``alpha`` smooths: ``"std"`` (the default, with
+        which every committed result was made) or ``"variance"`` (PETS). The std rule narrows
+        the search a little faster (a mean of stds is at most the root of the mean of
+        variances); on the cartpole's true model the two give the same returns
+        (docs/RESULTS.md, ``docs/results/cem_smoothing``).
     :param particles: particles ``P`` per candidate, a multiple of the ensemble size.
     :param done_penalty: return of a terminated particle (or candidate, see
         ``termination_rule``): 0 while training, -100 at test time in the paper.
@@ -120,6 +125,7 @@ class CEMConfig:
     elite_fraction: float = 0.1
     iterations: int = 3
     alpha: float = 0.1
+    smoothing: Literal["std", "variance"] = "std"
     particles: int = 10
     done_penalty: float = 0.0
     termination_rule: Literal["particle", "candidate"] = "particle"
@@ -140,6 +146,7 @@ class CEMConfig:
         validation.one_of(self, "reward", ("mean", "sample"))
         validation.one_of(self, "latents", ("iteration", "step"))
         validation.one_of(self, "sampling", ("clip", "truncated"))
+        validation.one_of(self, "smoothing", ("std", "variance"))
 
     @property
     def num_elites(self) -> int:
@@ -778,6 +785,17 @@ class CEMPlanner:
             eps = torch.randn(shape, device=self.device, generator=self.generator)
         return torch.clamp(mean + std * eps, low, high)
 
+    def refit(self, mean: Tensor, std: Tensor, elites: Tensor) -> tuple[Tensor, Tensor]:
+        """One CEM update of the sampling distribution ``(mean, std) [H, da]`` towards the
+        ``elites [num_elites, H, da]``, smoothed by ``alpha`` (see :class:`CEMConfig`)."""
+        a = self.config.alpha
+        mean = a * mean + (1 - a) * elites.mean(0)
+        if self.config.smoothing == "variance":
+            std = (a * std.square() + (1 - a) * elites.var(0, unbiased=False)).sqrt()
+        else:
+            std = a * std + (1 - a) * elites.std(0, unbiased=False)
+        return mean, std
+
     @torch.inference_mode()
     def plan(self, obs: Tensor, latents: LatentSamples | None = None) -> Tensor:
         """Plan from ``obs [ds]`` and return the first action ``[da]`` (on ``device``).
@@ -798,8 +816,7 @@ class CEMPlanner:
                 obs, candidates, z_dyn[i % len(z_dyn)], z_rew[i % len(z_rew)], record=False
             ).returns
             elites = candidates[torch.topk(returns, cfg.num_elites).indices]
-            mean = cfg.alpha * mean + (1 - cfg.alpha) * elites.mean(0)
-            std = cfg.alpha * std + (1 - cfg.alpha) * elites.std(0, unbiased=False)
+            mean, std = self.refit(mean, std, elites)
         self._previous_plan = mean
         self.last_plan = mean
         return mean[0].clone()

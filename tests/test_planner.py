@@ -253,6 +253,24 @@ def test_warm_start_shifts_the_previous_plan() -> None:
     assert torch.equal(planner.initial_mean(), middle.expand(5, 1))
 
 
+@pytest.mark.parametrize("smoothing", ["std", "variance"])
+def test_refit_smooths_the_chosen_spread_statistic(smoothing: str) -> None:
+    config = CEMConfig(horizon=2, population=30, iterations=2, particles=1, alpha=0.25,
+                       smoothing=smoothing)
+    planner = CEMPlanner(_line_model(lambda o, a, o2, z: -(a[..., 0] - 0.3).square()),
+                         [-1.0], [1.0], config)
+    mean, std = torch.zeros(2, 1), torch.ones(2, 1)
+    elites = torch.tensor([[[0.2], [0.0]], [[0.4], [0.0]], [[0.6], [0.6]]])
+    new_mean, new_std = planner.refit(mean, std, elites)
+    torch.testing.assert_close(new_mean, torch.tensor([[0.3], [0.15]]))
+    elite_var = torch.tensor([[0.08 / 3], [0.08]])  # population variances of the two steps
+    expected = (0.25 + 0.75 * elite_var).sqrt() if smoothing == "variance" else (
+        0.25 + 0.75 * elite_var.sqrt())
+    torch.testing.assert_close(new_std, expected)
+    action = planner.plan(torch.zeros(1)).item()  # and it plans with it
+    assert abs(action - 0.3) < 0.3
+
+
 def test_actions_stay_within_bounds_and_config_is_checked() -> None:
     model = _line_model(lambda o, a, o2, z: a[..., 0] * 100)  # wants to push past the bound
     for sampling in ("clip", "truncated"):
@@ -270,5 +288,7 @@ def test_actions_stay_within_bounds_and_config_is_checked() -> None:
         )
     with pytest.raises(ValueError, match="termination_rule"):
         CEMConfig(termination_rule="any")
+    with pytest.raises(ValueError, match="smoothing must be one of std, variance"):
+        CEMConfig(smoothing="var")
     assert CEMConfig.paper().population == 512
     assert np.isclose(CEMConfig().num_elites, 10)
