@@ -50,6 +50,12 @@ def _phase_and_return(line: dict) -> str:
     return f"{line['phase']} return {line['return']:.2f}"
 
 
+def oracle_part(fraction: float | None) -> str:
+    """``", oracle fraction F"`` for a summary line, or nothing where there is no oracle (the
+    Ant families, or cartpole episodes too short to score)."""
+    return "" if fraction is None else f", oracle fraction {fraction}"
+
+
 def progress_bar(quiet: bool, unit: str = "episode",
                  postfix: Callable[[dict], str] = _phase_and_return) -> Progress:
     """A tqdm bar with an ETA on stderr (nothing with ``quiet``), fed by the library's

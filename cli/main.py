@@ -10,7 +10,13 @@ from pathlib import Path
 import click
 
 from ghp_pyro.cli.bench import bench
-from ghp_pyro.cli.common import OneLineErrorGroup, UsageFailure, progress_bar, threads_option
+from ghp_pyro.cli.common import (
+    OneLineErrorGroup,
+    UsageFailure,
+    oracle_part,
+    progress_bar,
+    threads_option,
+)
 from ghp_pyro.cli.pearl import pearl
 from ghp_pyro.cli.sweep import sweep
 from ghp_pyro.cli.toy import toy
@@ -93,11 +99,13 @@ STRUCTURE_HELP = ("joint, structured, generalist, specialist, or PATH.py definin
 
 
 @main.command()
-@click.option("--env", "env_name", default=None, help=ENV_HELP + " Default: cartpole-swingup.")
+@click.option("--env", "env_name", default=None,
+              help=ENV_HELP + " Default: the --config file's env, else cartpole-swingup.")
 @click.option("--structure", default=None, help=STRUCTURE_HELP + " Default: structured.")
-@click.option("--preset", "preset_name", default="cpu", show_default=True,
+@click.option("--preset", "preset_name", default=None,
               type=click.Choice(["smoke", "cpu", "paper"]),
-              help="smoke: seconds (tests); cpu: laptop scale; paper: the paper's sizes (GPU).")
+              help="smoke: seconds (tests); cpu: laptop scale; paper: the paper's sizes (GPU). "
+                   "Default: the --config file's preset, else cpu.")
 @click.option("--seed", type=int, default=None, help="Run seed (default 0).")
 @click.option("--run-dir", default=None,
               help="Run directory (default: runs/<env>_<structure>_seed<seed>).")
@@ -134,10 +142,14 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
         if resume:
             if not run_dir:  # the default directory of the given env, structure and seed
                 run_dir = str(loop.default_run_dir(resolve(
-                    env_name or "cartpole-swingup", preset_name, None,
-                    structure=structure, seed=seed)))
+                    env_name, preset_name, None, structure=structure, seed=seed)))
             if not (Path(run_dir) / "config.yaml").exists():
                 fail(f"--resume: {run_dir} holds no run to resume")
+            from ghp_pyro.baselines.pearl import is_pearl_run
+
+            if is_pearl_run(Path(run_dir)):
+                fail(f"--resume: {run_dir} holds a PEARL run, not a GHP-MDP run; continue it "
+                     f"with: ghp-pyro pearl --resume --run-dir {run_dir}")
             cfg = Config.load(Path(run_dir) / "config.yaml")
             if env_name and get_family(env_name).name != cfg.env:
                 fail(f"{run_dir} holds a run of {cfg.env}, not {env_name}")
@@ -153,7 +165,9 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
             if config_file is not None:
                 fail("--resume continues a run with its own config.yaml; drop --config")
         else:
-            cfg = resolve(env_name or "cartpole-swingup", preset_name, config_file,
+            if structure and structure.endswith(".py"):  # so that the run loads from anywhere
+                structure = str(Path(structure).expanduser().resolve())
+            cfg = resolve(env_name, preset_name, config_file,
                           structure=structure, seed=seed, device=device)
             run_dir = run_dir or str(loop.default_run_dir(cfg))
             held = [n for n in ("checkpoint.pt", "metrics.jsonl", "summary.json",
@@ -174,15 +188,14 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
             sys.exit(130)
     train = summary["train"]
     click.echo(f"done in {summary['wall_s']:.0f} s, {summary['total_steps']} steps; "
-               f"last round: return {train['return']}, oracle fraction "
-               f"{train['oracle_fraction']}")
+               f"last round: return {train['return']}{oracle_part(train['oracle_fraction'])}")
 
 
 @main.command()
 @click.option("--run-dir", default=None,
               help="A fit's (or pearl's) run directory (default: runs/latest).")
 @click.option("--task", "split", default="holdout", show_default=True,
-              help="A split (holdout, weak, train) or one task as factor=value,...")
+              help="A split (holdout, weak, train, wide) or one task as factor=value,...")
 @click.option("--episodes", type=click.IntRange(min=1), default=None,
               help="Episodes per task (default: the config's adapt.episodes).")
 @threads_option
@@ -210,7 +223,7 @@ def adapt(run_dir, split, episodes, quiet):
             run.family.resolve_tasks(split, run.cfg.split_seed)
             summary = loop.adapt(run, split, episodes, progress_bar(quiet))
     click.echo(f"{split}: return {summary['return']}, first episode "
-               f"{summary['first_episode_return']}, oracle fraction {summary['oracle_fraction']}")
+               f"{summary['first_episode_return']}{oracle_part(summary['oracle_fraction'])}")
 
 
 @main.command()
@@ -243,9 +256,10 @@ def evaluate(run_dir, episodes, quiet):
 
 
 @main.command(name="config")
-@click.option("--env", "env_name", default="cartpole-swingup", show_default=True, help=ENV_HELP)
-@click.option("--preset", "preset_name", default="cpu", show_default=True,
-              type=click.Choice(["smoke", "cpu", "paper"]))
+@click.option("--env", "env_name", default=None,
+              help=ENV_HELP + " Default: the --config file's env, else cartpole-swingup.")
+@click.option("--preset", "preset_name", default=None, type=click.Choice(["smoke", "cpu", "paper"]),
+              help="Default: the --config file's preset, else cpu.")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
               help="A YAML file of overrides to apply.")
 def config_cmd(env_name, preset_name, config_file):

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 
 import click
 
-from ghp_pyro.cli.common import UsageFailure, progress_bar, threads_option
+from ghp_pyro.cli.common import UsageFailure, oracle_part, progress_bar, threads_option
 
 if TYPE_CHECKING:
     from ghp_pyro.baselines.pearl import PearlConfig
@@ -96,8 +96,8 @@ def pearl(env_name: str | None, preset_name: str | None, task_set: str | None,
         sys.exit(130)
     train = summary["train"]
     click.echo(f"done in {summary['wall_s']:.0f} s, {summary['total_steps']} steps; "
-               f"training tasks: return {train['return']}, oracle fraction "
-               f"{train['oracle_fraction']}")
+               f"training tasks: return {train['return']}"
+               f"{oracle_part(train['oracle_fraction'])}")
 
 
 def _resolve(env_name: str | None, preset_name: str | None, task_set: str | None,

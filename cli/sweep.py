@@ -15,16 +15,18 @@ STRUCTURES = "joint,structured,generalist,specialist"
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
-@click.option("--env", "env_name", default="cartpole-swingup", show_default=True,
-              help="Task family: cartpole-swingup, direction-ant, crippled-leg-direction-ant.")
+@click.option("--env", "env_name", default=None,
+              help="Task family: cartpole-swingup, direction-ant, crippled-leg-direction-ant. "
+                   "Default: the --config file's env, else cartpole-swingup.")
 @click.option("--structures", default=STRUCTURES, show_default=True,
               help="Comma-separated structures: joint, structured, generalist, specialist, "
                    "or PATH.py files defining STRUCTURE.")
 @click.option("--seeds", default="0-4", show_default=True,
               help="Run seeds: a range (0-4), a list (0,2,5) or both (0-2,7).")
-@click.option("--preset", "preset_name", default="cpu", show_default=True,
+@click.option("--preset", "preset_name", default=None,
               type=click.Choice(["smoke", "cpu", "paper"]),
-              help="smoke: seconds (tests); cpu: laptop scale; paper: the paper's sizes.")
+              help="smoke: seconds (tests); cpu: laptop scale; paper: the paper's sizes. "
+                   "Default: the --config file's preset, else cpu.")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
               help="YAML file overriding any value of the preset, for every run.")
 @click.option("--root", default="runs/sweep", show_default=True,
@@ -77,7 +79,8 @@ def sweep(env_name, structures, seeds, preset_name, config_file, root, address, 
         (sw.SKIP, "finished"), (sw.FIT, "to fit"), (sw.RESUME, "to resume"),
         (sw.EVALUATE, "to evaluate"))]
     where = f" on {address or 'a local Ray instance'}" if todo else ""
-    click.echo(f"sweep of {len(plan)} runs ({plan[0].cfg.env}, {preset_name} preset) -> {root}: "
+    first = plan[0].cfg
+    click.echo(f"sweep of {len(plan)} runs ({first.env}, {first.preset} preset) -> {root}: "
                + ", ".join(f"{n} {label}" for n, label in counts if n) + where, err=True)
 
     def report(result, done, total):

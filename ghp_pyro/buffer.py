@@ -71,6 +71,11 @@ class TransitionBatch:
         vectorized particles (the particle plate sits left of the model's two plates).
         """
         n, d = z.shape[-2:]
+        if n != self.num_contexts[name]:
+            raise ValueError(
+                f"batch.select(z, {name!r}): z holds {n} latents at dim -2, the {name!r} plate "
+                f"has {self.num_contexts[name]} contexts; sample z under pyro.plate(..., "
+                f"batch.num_contexts[{name!r}], dim=-1)")
         if z.dim() > 2:
             z = z.reshape(-1, n, d)
             return z[:, self.contexts[name]]

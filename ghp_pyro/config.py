@@ -98,6 +98,11 @@ class AdaptConfig:
         validation.number(self, "done_penalty")
 
 
+#: The built-in structures (``specialist`` is the Generalist trained per task, a mode of the
+#: training loop); a structure may also be a ``.py`` file defining ``STRUCTURE``.
+STRUCTURE_NAMES = ("joint", "structured", "generalist", "specialist")
+
+
 @dataclass
 class Config:
     """Everything a fit, adaptation and evaluation need."""
@@ -117,6 +122,9 @@ class Config:
     def __post_init__(self) -> None:
         validation.one_of(self, "device", DEVICES)
         validation.at_least(self, 0, "seed", "split_seed")
+        if not (self.structure in STRUCTURE_NAMES or str(self.structure).endswith(".py")):
+            raise ValueError(f"structure must be one of {', '.join(STRUCTURE_NAMES)} or a .py "
+                             f"file, got {self.structure!r}")
         e, p = self.model.ensemble_size, self.planner.particles
         if p % e:
             raise ValueError(f"planner.particles ({p}) must be a multiple of "
@@ -250,18 +258,38 @@ def preset(env: str = "cartpole-swingup", name: str = "cpu", **top: Any) -> Conf
 
 
 def resolve(
-    env: str = "cartpole-swingup",
-    preset_name: str = "cpu",
+    env: str | None = None,
+    preset_name: str | None = None,
     config_file: str | Path | None = None,
     **top: Any,
 ) -> Config:
-    """Preset, then the YAML file's values, then the given top-level options."""
-    cfg = preset(env, preset_name)
-    if config_file is not None:
-        cfg = Config.from_dict(merge(cfg.to_dict(), read_yaml(config_file)))
+    """Preset, then the YAML file's values, then the given top-level options.
+
+    The family and the preset come from the arguments, else from the file's ``env`` and
+    ``preset`` keys, else ``cartpole-swingup`` and ``cpu``: the preset's values must be those
+    of the family and preset the config says it has. An argument that contradicts the file is
+    a :class:`ConfigError`.
+    """
+    data = read_yaml(config_file) if config_file is not None else {}
+    env = _agree("env", env, data.get("env"), config_file, canon=lambda n: get_family(n).name)
+    preset_name = _agree("preset", preset_name, data.get("preset"), config_file)
+    cfg = preset(env or "cartpole-swingup", preset_name or "cpu")
+    if data:
+        cfg = Config.from_dict(merge(cfg.to_dict(), data))
     try:  # replace() checks the new values as the constructor does
         cfg = dataclasses.replace(cfg, **{k: v for k, v in top.items() if v is not None})
     except ValueError as e:
         raise ConfigError(f"config: {e}") from e
     get_family(cfg.env)
     return cfg
+
+
+def _agree(key: str, given: str | None, in_file: Any, config_file: str | Path | None,
+           canon: Any = str) -> str | None:
+    """``given``, else the file's value; both, when they name different things: an error."""
+    if given is None or in_file is None:
+        return given if given is not None else in_file
+    if not isinstance(in_file, str) or canon(given) != canon(in_file):
+        raise ConfigError(f"--{key} {given}, but {config_file} says {key}: {in_file}; "
+                          "drop one of them")
+    return given

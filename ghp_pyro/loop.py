@@ -19,6 +19,7 @@ import json
 import math
 import os
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,7 +33,7 @@ import torch
 import ghp_pyro
 from ghp_pyro.buffer import Context, ReplayBuffer, task_context
 from ghp_pyro.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from ghp_pyro.config import Config
+from ghp_pyro.config import STRUCTURE_NAMES, Config
 from ghp_pyro.envs.cartpole import cartpole_dynamics, cartpole_reward
 from ghp_pyro.envs.families import Task, TaskFamily, get_family
 from ghp_pyro.inference import Adapter, Trainer, member_nll
@@ -41,7 +42,7 @@ from ghp_pyro.planner import CEMPlanner, FunctionModel, LearnedModel
 from ghp_pyro.structure import Structure
 
 SPECIALIST = "specialist"
-STRUCTURE_CHOICES = ("joint", "structured", "generalist", SPECIALIST)
+STRUCTURE_CHOICES = STRUCTURE_NAMES
 
 
 class RunError(ValueError):
@@ -271,7 +272,13 @@ class Learner:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         for s, sd in zip(self.structures, state["structures"], strict=True):
-            s.load_state_dict(sd)
+            try:
+                s.load_state_dict(sd)
+            except RuntimeError as e:  # e.g. a structure file edited after the fit
+                detail = " ".join(str(e).split("\n", 1)[-1].split())
+                raise CheckpointError(
+                    f"the checkpoint does not fit structure {self.cfg.structure} ({detail}); "
+                    "was the structure changed after the fit?") from e
         # The optimizer's state is keyed by Pyro parameter names, which carry the structure's
         # name at save time; it may have another now (a name in use gets a suffix).
         saved = state.get("pyro_names", [s.base_name for s in self.structures])
@@ -390,10 +397,15 @@ def default_run_dir(cfg: Config, root: str | os.PathLike = "runs") -> Path:
 
 
 def point_latest(run_dir: Path) -> None:
-    """``runs/latest`` -> the last run directory (a relative symlink)."""
+    """``latest`` beside ``run_dir`` -> ``run_dir`` (a relative symlink), unless a ``latest``
+    there is something other than such a link: a user's file or directory is left alone."""
     latest = run_dir.parent / "latest"
+    if latest.exists() and not latest.is_symlink():
+        warnings.warn(f"{latest} is not a symlink; left as it is, not pointed at {run_dir.name}",
+                      stacklevel=2)
+        return
     try:
-        if latest.is_symlink() or latest.exists():
+        if latest.is_symlink():
             latest.unlink()
         latest.symlink_to(run_dir.name)
     except OSError:

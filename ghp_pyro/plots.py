@@ -63,11 +63,24 @@ def plot_runs(run_dirs: list[Path], out: Path | None = None, tested: dict | None
     """Write ``learning_curves.png``, ``adaptation.png`` and ``posteriors.png``; with runs of
     more than one structure also the claims' tests (``claims.png``, ``.json``, ``.md``, see
     :mod:`ghp_pyro.claims`), from ``tested`` when the caller has already computed them."""
+    import yaml
+
     runs = [RunDir(d) for d in run_dirs]
-    for rd in runs:
+    envs = {}
+    for i, rd in enumerate(runs):
         if not rd.config.exists():
             raise RunError(f"{rd.path} is not a run directory (no config.yaml)")
+        if any(rd.path.resolve() == other.path.resolve() for other in runs[:i]):
+            raise RunError(f"{rd.path} is given twice")
+        if not rd.read_metrics():
+            raise RunError(f"{rd.path} holds no episodes yet (no lines in metrics.jsonl)")
+        envs.setdefault((yaml.safe_load(rd.config.read_text()) or {}).get("env"), rd.path)
+    if len(envs) > 1:
+        raise RunError("runs of different families cannot share a plot: " + ", ".join(
+            f"{env} ({path})" for env, path in envs.items()))
     out = out or runs[0].path
+    if out.exists() and not out.is_dir():
+        raise RunError(f"--out {out} is a file, not a directory")
     several = len({structure_of(rd) for rd in runs}) > 1
     if several:  # first: it refuses two runs of one structure and seed before anything is written
         from ghp_pyro import claims
@@ -194,8 +207,10 @@ def _plot_adaptation(runs: list[RunDir], path: Path) -> Path | None:
                         marker="o", capsize=3, label=structure)
             ax.fill_between(x, stats[:, 1], stats[:, 2], alpha=0.15)
         ax.set_xticks(range(1, 1 + max(len(e) for e in per_structure.values())))
-        ax.set_title(f"test episodes, {split.removeprefix('eval_')} split\n(mean, 95% "
-                     "bootstrap CI over (seed, task) pairs)", fontsize=9)
+        # evaluate writes adapt/eval_<split>, adapt writes adapt/<split>: say which panel is which
+        source = "evaluate" if split.startswith("eval_") else "adapt"
+        ax.set_title(f"test episodes, {split.removeprefix('eval_')} split ({source})\n(mean, "
+                     "95% bootstrap CI over (seed, task) pairs)", fontsize=9)
         ax.set_xlabel("test episode")
         ax.set_ylabel("return")
         ax.legend()

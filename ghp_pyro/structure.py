@@ -161,6 +161,7 @@ class Structure(PyroModule):
         :param z_dynamics: ``[..., E, B, d_dyn]`` latents of the dynamics net, or ``None``.
         :param z_reward: ``[..., E, B, d_rew]`` latents of the reward net, or ``None``.
         """
+        self._check_latent_sizes(z_dynamics, z_reward)
         if batch.probe:  # latents(): read the latents, observe nothing
             self._captured = {"dynamics": z_dynamics, "reward": z_reward}
             return
@@ -188,6 +189,17 @@ class Structure(PyroModule):
                 obs=batch.reward,
             )
 
+    def _check_latent_sizes(self, z_dynamics: torch.Tensor | None,
+                            z_reward: torch.Tensor | None) -> None:
+        # A latent the net has no inputs for would be dropped without a word.
+        for part, z, net in (("dynamics", z_dynamics, self.dynamics),
+                             ("reward", z_reward, self.reward)):
+            given = 0 if z is None else z.shape[-1]
+            if given != net.latent_dim:
+                raise StructureError(
+                    f"{type(self).__name__}.model passes the {part} net a latent of size "
+                    f"{given}, but latent_dims() gives it {net.latent_dim} latent inputs")
+
     def standard_normal(self, dim: int) -> dist.Distribution:
         """The prior ``N(0, I)`` of a ``dim``-dimensional latent, on the nets' device."""
         loc = self.dynamics.input_loc.new_zeros(dim)
@@ -213,10 +225,29 @@ class Structure(PyroModule):
 
     @torch.no_grad()
     def _setup_guides(self) -> None:
-        """Create the guides' parameters now, so a state_dict can be loaded into them."""
+        """Create the guides' parameters now, so a state_dict can be loaded into them.
+
+        This is the model's first run: a model that does not follow the interface fails here,
+        with a :class:`StructureError` that says how.
+        """
         train_ctx = Context({k: 0 for k in self.context_sizes()}, self.context_sizes())
-        self.guide(self._probe(train_ctx))
-        self.test_guide(self._probe(Context.test(self.family)))
+        name = type(self).__name__
+        self._captured = None
+        try:
+            self.guide(self._probe(train_ctx))
+            self.test_guide(self._probe(Context.test(self.family)))
+        except KeyError as e:
+            if e.args and e.args[0] not in train_ctx.sizes:
+                raise StructureError(
+                    f"{name}.model: no plate {e.args[0]!r} in the batch; valid: "
+                    f"{', '.join(train_ctx.sizes)}") from e
+            raise
+        except ValueError as e:  # e.g. batch.select's check of a latent's shape
+            raise StructureError(f"{name}.model: {str(e).splitlines()[0]}") from e
+        if self._captured is None:
+            raise StructureError(f"{name}.model never calls self.likelihood(batch, "
+                                 "z_dynamics, z_reward), so nothing is observed")
+        self._captured = None
 
     def reset_test_latents(self) -> None:
         """Put the test task's latents back at the prior (the start of test-time inference)."""

@@ -67,7 +67,8 @@ def parse_seeds(text: str) -> list[int]:
             else:
                 seeds.append(int(part))
         except ValueError:
-            raise SweepError(f"bad seeds {text!r} at {part!r}; valid: a range like 0-4, "
+            where = "" if part == text.strip() else f" at {part!r}"
+            raise SweepError(f"bad seeds {text!r}{where}; valid: a range like 0-4, "
                              "a list like 0,2,5, or both (0-2,7), of seeds >= 0") from None
     if len(set(seeds)) != len(seeds):
         raise SweepError(f"seeds {text!r} name a seed twice")
@@ -186,7 +187,8 @@ def check_run_dir(cfg: Config, run_dir: Path) -> None:
                              "with that run's options or pick another --root")
 
 
-def plan_sweep(env: str, structures: list[str], seeds: list[int], preset: str = "cpu",
+def plan_sweep(env: str | None, structures: list[str], seeds: list[int],
+               preset: str | None = None,
                root: str | Path = "runs/sweep", config_file: str | Path | None = None
                ) -> list[PlannedRun]:
     """Every (structure, seed) run, seed-major (a sweep stopped early has whole seeds)."""

@@ -2,6 +2,7 @@
 
 import json
 import re
+import shutil
 
 import numpy as np
 import pytest
@@ -169,9 +170,37 @@ def test_two_runs_of_one_structure_and_seed_are_refused(runs, tmp_path):
     with pytest.raises(RunError, match=r"two \w+ runs with seed \d+: .*; pass one run per"):
         claims.report([*runs, runs[0]])
     out = tmp_path / "plots"
-    r = CliRunner().invoke(main, ["plot", *map(str, [*runs, runs[0]]), "--out", str(out)])
+    twin = tmp_path / "copy" / runs[0].name
+    shutil.copytree(runs[0], twin)
+    r = CliRunner().invoke(main, ["plot", *map(str, [*runs, twin]), "--out", str(out)])
     assert r.exit_code == 2 and "pass one run per structure and seed" in r.output
     assert not out.exists()  # refused before any plot is written
+
+
+def test_plot_refuses_what_it_cannot_draw_in_one_line(runs, tmp_path):
+    from click.testing import CliRunner
+
+    from ghp_pyro.cli.main import main
+
+    other_env = tmp_path / "ant" / runs[1].name
+    shutil.copytree(runs[1], other_env)
+    config = other_env / "config.yaml"
+    config.write_text(config.read_text() + "env: direction-ant\n")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (empty / "config.yaml").write_text("structure: joint\nseed: 0\n")
+    a_file = tmp_path / "a_file"
+    a_file.write_text("mine\n")
+    for args, message in [
+        ([runs[0], runs[0]], "is given twice"),
+        ([runs[0], other_env], "runs of different families cannot share a plot: None"),
+        ([empty], "holds no episodes yet"),
+        ([runs[0], "--out", a_file], "is a file, not a directory"),
+    ]:
+        r = CliRunner().invoke(main, ["plot", *map(str, args)])
+        assert r.exit_code == 2 and message in r.output, (args, r.output)
+        assert len(r.output.strip().splitlines()) == 1
+    assert a_file.read_text() == "mine\n"
 
 
 def test_t_interval_of_a_few_seeds():

@@ -55,6 +55,8 @@ def test_bad_task_strings_name_valid_choices():
         family.parse_task("arm=1,direction=N")
     with pytest.raises(TaskError, match="misses"):
         family.parse_task("leg=1")
+    with pytest.raises(TaskError, match="leg is given twice"):
+        family.parse_task("leg=1,leg=2,direction=N")
     with pytest.raises(TaskError, match="cartpole-swingup"):
         get_family("hopper")
     # one factor: no unseen combinations

@@ -1,5 +1,6 @@
 """Algorithm 1 end to end through the command line, at the smoke preset."""
 
+import ast
 import json
 import os
 import signal
@@ -207,6 +208,8 @@ def test_nan_loss_stops_naming_the_step_and_keeps_the_checkpoint(tmp_path):
 
 @pytest.mark.parametrize(("override", "message"), [
     ("device: gpu", "device must be one of cpu, cuda, got 'gpu'"),
+    ("structure: nope", "structure must be one of joint, structured, generalist, specialist or "
+                        "a .py file, got 'nope'"),
     ("seed: 1.5", "seed must be an integer >= 0, got 1.5"),
     ("adapt:\n  every: 0", "every must be an integer >= 1, got 0"),
     ("loop:\n  rounds: -2", "rounds must be an integer >= 0, got -2"),
@@ -245,6 +248,42 @@ def test_config_prints_resolved_yaml(tmp_path):
     bad.write_text("planner:\n  populaton: 3\n")
     r = CliRunner().invoke(main, ["config", "--config", str(bad)])
     assert r.exit_code == 2 and "unknown key(s) populaton" in r.output
+
+
+def test_config_file_names_the_family_and_preset_and_flags_may_not_contradict_it(tmp_path):
+    # The preset's values are those of the family and preset the file names (not the flags'
+    # defaults relabelled), and a flag that says otherwise stops the command.
+    ant = tmp_path / "ant.yaml"
+    ant.write_text("env: direction-ant\npreset: smoke\nseed: 3\n")
+    cfg = resolve(config_file=ant)
+    assert (cfg.env, cfg.preset, cfg.seed) == ("direction-ant", "smoke", 3)
+    assert cfg.to_dict() == resolve("direction-ant", "smoke", seed=3).to_dict()
+    assert resolve("direction-ant", "smoke", ant, seed=4).seed == 4  # agreeing flags are fine
+    for flag, message in ((["--env", "cartpole-swingup"], "--env cartpole-swingup, but"),
+                          (["--preset", "cpu"], "--preset cpu, but")):
+        r = CliRunner().invoke(main, ["config", "--config", str(ant), *flag])
+        assert r.exit_code == 2 and message in r.output, r.output
+        assert len(r.output.strip().splitlines()) == 1
+        r = CliRunner().invoke(main, ["fit", "--config", str(ant), *flag,
+                                      "--run-dir", str(tmp_path / "run")])
+        assert r.exit_code == 2 and message in r.output and not (tmp_path / "run").exists()
+    ant.write_text("preset: fast\n")
+    r = CliRunner().invoke(main, ["config", "--config", str(ant)])
+    assert r.exit_code == 2 and "unknown preset 'fast'; valid: smoke, cpu, paper" in r.output
+
+
+def test_readmes_python_example_runs_verbatim(tmp_path, monkeypatch, capsys):
+    text = README.read_text()
+    start = text.index("```python\nfrom ghp_pyro.buffer import ReplayBuffer")
+    code = text[start + len("```python\n"): text.index("```", start + 10)]
+    monkeypatch.chdir(tmp_path)
+    assert invoke("fit", "--preset", "smoke", "--quiet").exit_code == 0  # makes runs/latest
+    capsys.readouterr()
+    exec(compile(code, "README.md", "exec"), {})
+    posterior = ast.literal_eval(capsys.readouterr().out.strip())
+    assert set(posterior) == {"z_pole_length", "z_action_scale", "z_goal_x"}
+    mean, std = posterior["z_goal_x"]
+    assert any(abs(m) > 1e-3 for m in mean) and any(abs(s - 1) > 1e-3 for s in std)  # adapted
 
 
 def test_python_api_loads_acts_adapts_and_reads_the_posterior(tmp_path):
@@ -336,7 +375,19 @@ def test_resume_takes_the_structure_file_by_any_path_to_it(tmp_path, monkeypatch
     assert same.exit_code == 0, same.output
     Path("other.py").write_text(readme_structure())
     r = CliRunner().invoke(main, ["fit", "--resume", "--structure", "other.py", *common])
-    assert r.exit_code == 2 and "holds a run with structure three_factor.py" in r.output
+    assert r.exit_code == 2 and "three_factor.py, not other.py" in r.output
+
+    # The run records the file's absolute path, so it loads from any working directory ...
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    r = invoke("adapt", "--run-dir", tmp_path / "run", "--episodes", "1", "--quiet")
+    assert r.exit_code == 0, r.output
+    # ... and a file edited since the fit no longer fits its checkpoint: one line, exit 2.
+    source = tmp_path / "three_factor.py"
+    source.write_text(source.read_text().replace("DIM = 2", "DIM = 3"))
+    r = CliRunner().invoke(main, ["adapt", "--run-dir", str(tmp_path / "run"), "--quiet"])
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert "does not fit structure" in r.output and "size mismatch" in r.output
 
 
 def test_saving_a_run_after_another_cleared_the_store_is_a_clear_error(tmp_path):
@@ -355,3 +406,18 @@ def test_saving_a_run_after_another_cleared_the_store_is_a_clear_error(tmp_path)
     pyro.clear_param_store()  # what loading another run does
     with pytest.raises(RunError, match="save a run before loading another"):
         run.learner.state_dict()
+
+
+def test_latest_points_at_the_last_run_and_leaves_a_users_file_alone(tmp_path):
+    from ghp_pyro.loop import point_latest
+
+    for name in ("a", "b"):
+        (tmp_path / name).mkdir()
+        point_latest(tmp_path / name)
+        assert (tmp_path / "latest").is_symlink()
+        assert (tmp_path / "latest").resolve() == (tmp_path / name).resolve()
+    (tmp_path / "latest").unlink()
+    (tmp_path / "latest").write_text("mine\n")
+    with pytest.warns(UserWarning, match="not a symlink; left as it is"):
+        point_latest(tmp_path / "a")
+    assert (tmp_path / "latest").read_text() == "mine\n"

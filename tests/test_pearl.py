@@ -22,6 +22,7 @@ from ghp_pyro.baselines.pearl import (
     training_tasks,
 )
 from ghp_pyro.checkpoint import CheckpointError, save_checkpoint
+from ghp_pyro.cli.main import main
 from ghp_pyro.cli.pearl import ENV_NAMES, PRESETS, TASK_SETS, pearl
 from ghp_pyro.config import PRESETS as GHP_PRESETS
 from ghp_pyro.config import ConfigError
@@ -265,11 +266,13 @@ def test_cli_bad_inputs_are_one_line_exit_2(tmp_path):
         (["--tasks", "weak"], "unknown task set 'weak'; valid: train, wide"),
         (["--preset", "huge"], "unknown preset 'huge'; valid: smoke, cpu, paper"),
         (["--resume", "--run-dir", str(tmp_path / "nowhere")], "holds no run to resume"),
+        (["--seed", "-1", "--run-dir", str(tmp_path / "neg")], "seed must be an integer >= 0"),
     ]:
         r = CliRunner().invoke(pearl, args)
         assert r.exit_code == 2, (args, r.output)
         assert message in r.output, (args, r.output)
         assert len(r.output.strip().splitlines()) == 1 and "Traceback" not in r.output
+    assert not (tmp_path / "neg").exists()  # nothing written for a bad input
     save_checkpoint(run / "checkpoint.pt", {"env": "cartpole-swingup"})
     r = CliRunner().invoke(pearl, ["--preset", "smoke", "--run-dir", str(run)])
     assert r.exit_code == 2 and "already holds a run" in r.output, r.output
@@ -277,6 +280,9 @@ def test_cli_bad_inputs_are_one_line_exit_2(tmp_path):
     assert not is_pearl_run(run)
     r = CliRunner().invoke(pearl, ["--resume", "--run-dir", str(run)])
     assert r.exit_code == 2 and "not a PEARL run" in r.output, r.output
+    (run / "config.yaml").write_text("env: cartpole-swingup\nstructure: pearl\n")
+    r = CliRunner().invoke(main, ["fit", "--resume", "--run-dir", str(run)])
+    assert r.exit_code == 2 and "holds a PEARL run, not a GHP-MDP run" in r.output, r.output
 
 
 def test_wide_task_set_never_trains_on_test_tasks():

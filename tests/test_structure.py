@@ -1,5 +1,6 @@
 """The structure interface: trace shapes, checkpoints, frozen adaptation, user files."""
 
+import re
 import textwrap
 
 import pyro
@@ -209,6 +210,43 @@ def test_bad_structure_files_say_what_is_wrong(tmp_path):
     )
     with pytest.raises(StructureError, match="lacks model"):
         load_structure(str(incomplete))
+
+
+LEG_MODEL = """
+import pyro
+from ghp_pyro.structure import Structure
+
+class Slip(Structure):
+    def latent_dims(self):
+        return {dims}
+
+    def model(self, batch):
+        with pyro.plate("legs", batch.num_contexts["{plate}"], dim={dim}):
+            z = pyro.sample("z_leg", self.standard_normal(3))
+        {likelihood}
+
+STRUCTURE = Slip
+"""
+
+
+@pytest.mark.parametrize(("slip", "message"), [
+    # a latent the net has no inputs for: it would be dropped, training a Generalist
+    (dict(dims="0, 0"), "passes the dynamics net a latent of size 3, but latent_dims() "
+                        "gives it 0 latent inputs"),
+    (dict(dims="6, 0"), "latent of size 3, but latent_dims() gives it 6"),
+    (dict(plate="legs"), "no plate 'legs' in the batch; valid: task, leg, direction"),
+    (dict(dim="-2"), "z holds 1 latents at dim -2, the 'leg' plate has 4 contexts"),
+    (dict(likelihood="pass"), "Slip.model never calls self.likelihood"),
+])
+def test_a_model_that_breaks_the_interface_fails_at_construction_saying_how(
+        tmp_path, slip, message):
+    fields = dict(dims="3, 0", plate="leg", dim="-1",
+                  likelihood='self.likelihood(batch, batch.select(z, "leg"))') | slip
+    path = tmp_path / "slip.py"
+    path.write_text(LEG_MODEL.format(**fields))
+    cls = load_structure(str(path))
+    with pytest.raises(StructureError, match=re.escape(message)):
+        cls(FAMILY, TASKS, 27, 8, CONFIG)
 
 
 def test_homoscedastic_reward_fits_rare_rewards_a_heteroscedastic_net_explains_away():

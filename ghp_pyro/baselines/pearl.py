@@ -214,7 +214,7 @@ class PearlConfig:
                         "exploration_episodes")
         try:
             validation.at_least(self, 1, *positive)
-            validation.at_least(self, 0, *non_negative)
+            validation.at_least(self, 0, *non_negative, "seed", "split_seed")
             validation.within(self, "tau", 0.0, 1.0, "[0, 1]")
             validation.within(self, "discount", 0.0, 1.0, "[0, 1]")
             validation.layer_sizes(self, "hidden", "encoder_hidden")

@@ -161,6 +161,8 @@ class TaskFamily:
                     f"{self.example_task()}"
                 )
             key, raw = (s.strip() for s in part.split("=", 1))
+            if key in values:
+                raise TaskError(f"bad task {text!r}: {key} is given twice")
             values[key] = self.factor(key).parse(raw)
         return self.task(**values)
 
