@@ -75,9 +75,11 @@ def tasks(env_name: str | None, split_seed: int, as_json: bool) -> None:
         click.echo(f"{d['name']}  ({d['gym_id']})")
         for f in d["factors"]:
             held = f"  holdout: {', '.join(map(str, f['holdout']))}" if f["holdout"] else ""
+            wide = (f"  wide only: {', '.join(map(str, f['wide_extra']))}"
+                    if f["wide_extra"] else "")
             click.echo(
                 f"  factor {f['name']}: {', '.join(map(str, f['values']))}"
-                f"  [affects {', '.join(f['affects'])}]{held}"
+                f"  [affects {', '.join(f['affects'])}]{held}{wide}"
             )
         for split, ts in d["splits"].items():
             click.echo(f"  {split} ({len(ts)}): {'; '.join(ts)}")

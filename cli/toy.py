@@ -48,8 +48,9 @@ def toy(
             episodes=episodes, seed=seed, steps=steps, random_steps=random_steps,
             population=population, particles=particles, horizon=horizon, svi_steps=svi_steps,
         )
-    except ToyError as e:
-        raise click.UsageError(str(e).splitlines()[0]) from None
+    except ToyError as e:  # "svi_steps must be ..." -> "--svi-steps must be ...", the flag's name
+        field, _, rest = str(e).splitlines()[0].partition(" ")
+        raise click.UsageError(f"--{field.replace('_', '-')} {rest}") from None
     try:
         result = run_toy(config, progress=not quiet, out=Path(out_dir))
     except ToyError as e:  # a diverged SVI: not the user's input

@@ -152,6 +152,11 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
     """A YAML mapping from ``path``, or a :class:`ConfigError` in one line."""
     try:
         data = yaml.safe_load(Path(path).read_text()) or {}
+    except yaml.MarkedYAMLError as e:  # say where: line and column of the problem
+        mark = e.problem_mark or e.context_mark
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise ConfigError(f"cannot read config {path}{where}: "
+                          f"{e.problem or e.context}") from e
     except (OSError, yaml.YAMLError) as e:
         raise ConfigError(f"cannot read config {path}: {e}".splitlines()[0]) from e
     if not isinstance(data, dict):

@@ -683,7 +683,7 @@ def adapt(run: Run, split: str = "holdout", episodes: int | None = None,
     cfg, family = run.cfg, run.family
     tasks = family.resolve_tasks(split, cfg.split_seed)
     episodes = cfg.adapt.episodes if episodes is None else episodes
-    out = run.rd.adapt_dir(out_name or split)
+    out = run.rd.adapt_dir(out_name or family.canonical_spec(split))
     out.mkdir(parents=True, exist_ok=True)
     metrics_path = out / "metrics.jsonl"
     run.rd.write_metrics([], metrics_path)

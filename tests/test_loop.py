@@ -232,6 +232,14 @@ def test_bad_config_values_are_one_line_exit_2(tmp_path, override, message):
     assert message in r.output and "Traceback" not in r.output
 
 
+def test_malformed_yaml_names_the_line(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("model:\n  dynamics_hidden: [64, 64\nseed: 3\n")
+    r = CliRunner().invoke(main, ["config", "--config", str(bad)])
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1
+    assert "at line 3, column 5: expected ',' or ']'" in r.output, r.output
+
+
 def test_yaml_exponent_without_a_dot_is_a_number(tmp_path):
     config = tmp_path / "lr.yaml"
     config.write_text("train:\n  lr: 3e-3\n")  # YAML 1.1 reads this as a string
@@ -380,8 +388,12 @@ def test_resume_takes_the_structure_file_by_any_path_to_it(tmp_path, monkeypatch
     # The run records the file's absolute path, so it loads from any working directory ...
     (tmp_path / "elsewhere").mkdir()
     monkeypatch.chdir(tmp_path / "elsewhere")
-    r = invoke("adapt", "--run-dir", tmp_path / "run", "--episodes", "1", "--quiet")
+    # (one task, written with spaces and out of order: its directory has the canonical name)
+    r = invoke("adapt", "--run-dir", tmp_path / "run", "--task",
+               "goal_x=0.5, pole_length=0.7, action_scale=1.0", "--episodes", "1", "--quiet")
     assert r.exit_code == 0, r.output
+    assert [p.name for p in (tmp_path / "run" / "adapt").iterdir()] == [
+        "pole_length-0.7_action_scale-1.0_goal_x-0.5"]
     # ... and a file edited since the fit no longer fits its checkpoint: one line, exit 2.
     source = tmp_path / "three_factor.py"
     source.write_text(source.read_text().replace("DIM = 2", "DIM = 3"))

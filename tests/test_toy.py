@@ -130,7 +130,7 @@ def test_cli_tiny_run(tmp_path):
 def test_cli_bad_values_are_usage_errors(tmp_path, args):
     res = CliRunner().invoke(toy, ["--out", str(tmp_path / "x"), "--quiet", *args])
     assert res.exit_code == 2
-    assert "must be an integer >= 1" in res.output
+    assert f"{args[0]} must be an integer >= 1" in res.output  # named as the flag
     assert not (tmp_path / "x").exists()
 
 

@@ -933,7 +933,7 @@ def adapt_pearl(run: PearlRun, split: str = "holdout", episodes: int | None = No
     episodes = cfg.eval_episodes if episodes is None else episodes
     if episodes < 1:
         raise RunError(f"episodes must be at least 1, not {episodes}")
-    out = run.rd.adapt_dir(out_name or split)
+    out = run.rd.adapt_dir(out_name or family.canonical_spec(split))
     out.mkdir(parents=True, exist_ok=True)
     metrics_path = out / "metrics.jsonl"
     run.rd.write_metrics([], metrics_path)

@@ -222,6 +222,11 @@ class TaskFamily:
             return tasks
         return [self.parse_task(spec)]
 
+    def canonical_spec(self, spec: str) -> str:
+        """A split name as it is, one task in canonical form: the same task written with spaces
+        or its factors in another order gets one name (e.g. its ``adapt/`` directory)."""
+        return spec if spec in SPLITS else str(self.parse_task(spec))
+
     def _combo(self, vals: Sequence[Any]) -> Task:
         return Task(tuple((f.name, v) for f, v in zip(self.factors, vals)))
 
