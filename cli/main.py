@@ -200,9 +200,12 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
               help="A split (holdout, weak, train, wide) or one task as factor=value,...")
 @click.option("--episodes", type=click.IntRange(min=1), default=None,
               help="Episodes per task (default: the config's adapt.episodes).")
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default=None,
+              help="Where to plan and adapt (default: the run's device, e.g. cpu for a "
+                   "run trained on cuda evaluated on a laptop).")
 @threads_option
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def adapt(run_dir, split, episodes, quiet):
+def adapt(run_dir, split, episodes, device, quiet):
     """Test-time inference on unseen tasks, with the nets frozen (the paper's protocol).
 
     Fresh test-task latents start at the prior; every adapt.every steps, adapt.iterations SVI
@@ -217,11 +220,11 @@ def adapt(run_dir, split, episodes, quiet):
     with user_errors():
         path = _latest_run(run_dir)
         if is_pearl_run(path):
-            run = PearlRun.load(path)[0]
+            run = PearlRun.load(path, device)[0]
             run.family.resolve_tasks(split, run.cfg.split_seed)
             summary = adapt_pearl(run, split, episodes, progress_bar(quiet))
         else:
-            run = loop.Run.load(path)
+            run = loop.Run.load(path, device)
             run.family.resolve_tasks(split, run.cfg.split_seed)
             summary = loop.adapt(run, split, episodes, progress_bar(quiet))
     click.echo(f"{split}: return {summary['return']}, first episode "
@@ -234,9 +237,12 @@ def adapt(run_dir, split, episodes, quiet):
 @click.option("--episodes", type=click.IntRange(min=1), default=None,
               help="Episodes per task (default: the config's adapt.eval_episodes: 5 for "
                    "cartpole at the cpu preset).")
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default=None,
+              help="Where to plan and adapt (default: the run's device, e.g. cpu for a "
+                   "run trained on cuda evaluated on a laptop).")
 @threads_option
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def evaluate(run_dir, episodes, quiet):
+def evaluate(run_dir, episodes, device, quiet):
     """Weak and strong generalization: adaptation on the weak and holdout splits.
 
     Prints a table and writes evaluation.json in the run directory.
@@ -247,9 +253,9 @@ def evaluate(run_dir, episodes, quiet):
     with user_errors():
         path = _latest_run(run_dir)
         if is_pearl_run(path):
-            result = evaluate_pearl(path, episodes, progress_bar(quiet))
+            result = evaluate_pearl(path, episodes, progress_bar(quiet), device)
         else:
-            result = loop.evaluate(loop.Run.load(path), episodes, progress_bar(quiet))
+            result = loop.evaluate(loop.Run.load(path, device), episodes, progress_bar(quiet))
     click.echo(f"{'split':<9}{'return':>10}{'first ep.':>11}{'oracle frac.':>14}")
     for split, s in result["splits"].items():
         frac = "-" if s["oracle_fraction"] is None else f"{s['oracle_fraction']:.3f}"

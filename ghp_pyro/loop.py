@@ -49,6 +49,17 @@ class RunError(ValueError):
     """A run directory that cannot be used as asked; one line naming the problem."""
 
 
+def on_device(cfg: Any, device: str | None, run_dir: str | os.PathLike) -> Any:
+    """A run's config moved to ``device`` (``None``: where it was configured), e.g. a run
+    trained on a GPU evaluated on a laptop; a CUDA device this machine lacks is a RunError."""
+    if device is not None:
+        cfg = dataclasses.replace(cfg, device=device)
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        raise RunError(f"{run_dir} runs on cuda, which is not available here; valid: cpu "
+                       "(--device cpu)")
+    return cfg
+
+
 # ---------------------------------------------------------------------------------------------
 # Seeds: every draw is a function of (run seed, purpose, index), never of history.
 
@@ -599,11 +610,12 @@ class Run:
     learner: Learner
 
     @classmethod
-    def load(cls, run_dir: str | os.PathLike) -> Run:
+    def load(cls, run_dir: str | os.PathLike, device: str | None = None) -> Run:
+        """The run in ``run_dir`` at its last checkpoint, on ``device`` (default: its own)."""
         rd = RunDir(run_dir)
         if not rd.config.exists():
             raise RunError(f"{rd.path} is not a run directory (no config.yaml)")
-        cfg = Config.load(rd.config)
+        cfg = on_device(Config.load(rd.config), device, rd.path)
         state = load_checkpoint(rd.checkpoint)
         if state.get("env") != cfg.env:
             raise CheckpointError(f"{rd.checkpoint} belongs to env {state.get('env')}, "

@@ -229,7 +229,7 @@ def _plot_posteriors(runs: list[RunDir], path: Path) -> Path | None:
     if not fitted:
         return None
     rd = fitted[0]
-    run = Run.load(rd.path)
+    run = Run.load(rd.path, device="cpu")  # reads the guide only; a cuda run plots anywhere
     structure = run.learner.structures[0]
     if not structure.has_latents:
         return None

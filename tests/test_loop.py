@@ -433,3 +433,20 @@ def test_latest_points_at_the_last_run_and_leaves_a_users_file_alone(tmp_path):
     with pytest.warns(UserWarning, match="not a symlink; left as it is"):
         point_latest(tmp_path / "a")
     assert (tmp_path / "latest").read_text() == "mine\n"
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="tests the machine without CUDA")
+def test_a_run_trained_on_cuda_is_evaluated_and_plotted_on_the_cpu(tmp_path):
+    run = tmp_path / "run"
+    assert invoke("fit", "--preset", "smoke", "--run-dir", run, "--quiet").exit_code == 0
+    config = run / "config.yaml"
+    config.write_text(config.read_text().replace("device: cpu", "device: cuda"))
+    r = CliRunner().invoke(main, ["evaluate", "--run-dir", str(run), "--episodes", "1"])
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert "runs on cuda, which is not available here; valid: cpu (--device cpu)" in r.output
+    assert not (run / "evaluation.json").exists()
+    r = invoke("evaluate", "--run-dir", run, "--episodes", 1, "--device", "cpu", "--quiet")
+    assert r.exit_code == 0, r.output
+    assert json.loads((run / "evaluation.json").read_text())["splits"]
+    assert invoke("plot", run).exit_code == 0
+    assert (run / "posteriors.png").exists()

@@ -76,6 +76,7 @@ from ghp_pyro.loop import (
     RunError,
     env_dims,
     fraction,
+    on_device,
     oracle_return,
     point_latest,
     record_evaluation,
@@ -739,8 +740,10 @@ class PearlRun:
         return cls(cfg, RunDir(run_dir), family, tasks, env, learner, replay, context)
 
     @classmethod
-    def load(cls, run_dir: str | os.PathLike) -> tuple[PearlRun, dict[str, Any]]:
-        """The run in ``run_dir`` at its last checkpoint, and the checkpoint's counters.
+    def load(cls, run_dir: str | os.PathLike, device: str | None = None
+             ) -> tuple[PearlRun, dict[str, Any]]:
+        """The run in ``run_dir`` at its last checkpoint (on ``device``, default: its own), and
+        the checkpoint's counters.
 
         :raises RunError: when ``run_dir`` holds no PEARL run.
         :raises CheckpointError: when its checkpoint is missing, unreadable or foreign.
@@ -750,7 +753,7 @@ class PearlRun:
             raise RunError(f"{rd.path} is not a run directory (no config.yaml)")
         if not is_pearl_run(rd.path):
             raise RunError(f"{rd.path} holds a GHP-MDP run, not a PEARL run")
-        cfg = PearlConfig.load(rd.config)
+        cfg = on_device(PearlConfig.load(rd.config), device, rd.path)
         run = cls.create(cfg, rd.path)
         state = load_checkpoint(rd.checkpoint)
         run.restore(state)
@@ -979,17 +982,18 @@ def adapt_pearl(run: PearlRun, split: str = "holdout", episodes: int | None = No
 
 
 def evaluate_pearl(run_dir: str | os.PathLike, episodes: int | None = None,
-                   progress: Progress | None = None) -> dict:
+                   progress: Progress | None = None, device: str | None = None) -> dict:
     """Weak and strong generalization of a PEARL run: :func:`adapt_pearl` on ``weak`` and
     ``holdout``; writes ``evaluation.json`` and updates ``summary.json``, as
     :func:`ghp_pyro.loop.evaluate`.
 
     :param run_dir: the run directory of a :func:`fit_pearl`.
     :param episodes: test episodes per task (default: the config's ``eval_episodes``).
+    :param device: where to run (default: the run's own device).
     :raises RunError: when ``run_dir`` holds no PEARL run.
     :raises CheckpointError: when its checkpoint is missing, unreadable or foreign.
     """
-    run, _ = PearlRun.load(run_dir)
+    run, _ = PearlRun.load(run_dir, device)
     cfg = run.cfg
     episodes = cfg.eval_episodes if episodes is None else episodes
     result: dict[str, Any] = {"env": cfg.env, "structure": cfg.structure, "seed": cfg.seed,
