@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from contextlib import contextmanager
@@ -155,7 +156,8 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
             cfg = Config.load(Path(run_dir) / "config.yaml")
             if env_name and get_family(env_name).name != cfg.env:
                 fail(f"{run_dir} holds a run of {cfg.env}, not {env_name}")
-            given = {"structure": structure, "seed": seed, "device": device}
+            given = {"structure": structure, "seed": seed, "device": device,
+                     "preset": preset_name}
             if structure and structure.endswith(".py"):  # a path: as typed, or absolute
                 same = (Path(structure).expanduser().resolve()
                         == Path(cfg.structure).expanduser().resolve())
@@ -167,10 +169,14 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
             if config_file is not None:
                 fail("--resume continues a run with its own config.yaml; drop --config")
         else:
-            if structure and structure.endswith(".py"):  # so that the run loads from anywhere
-                structure = str(Path(structure).expanduser().resolve())
             cfg = resolve(env_name, preset_name, config_file,
                           structure=structure, seed=seed, device=device)
+            if cfg.structure.endswith(".py"):  # from the flag or the file: loads from anywhere
+                from ghp_pyro.models import load_structure
+
+                path = str(Path(cfg.structure).expanduser().resolve())
+                load_structure(path)
+                cfg = dataclasses.replace(cfg, structure=path)
             run_dir = run_dir or str(loop.default_run_dir(cfg))
             held = [n for n in ("checkpoint.pt", "metrics.jsonl", "summary.json",
                                 "evaluation.json") if (Path(run_dir) / n).exists()]

@@ -279,6 +279,7 @@ def resolve(
     env = _agree("env", env, data.get("env"), config_file, canon=lambda n: get_family(n).name)
     preset_name = _agree("preset", preset_name, data.get("preset"), config_file)
     cfg = preset(env or "cartpole-swingup", preset_name or "cpu")
+    data = {k: v for k, v in data.items() if k not in ("env", "preset")}  # cfg has them now
     if data:
         cfg = Config.from_dict(merge(cfg.to_dict(), data))
     try:  # replace() checks the new values as the constructor does

@@ -74,7 +74,8 @@ def plot_runs(run_dirs: list[Path], out: Path | None = None, tested: dict | None
             raise RunError(f"{rd.path} is given twice")
         if not rd.read_metrics():
             raise RunError(f"{rd.path} holds no episodes yet (no lines in metrics.jsonl)")
-        envs.setdefault((yaml.safe_load(rd.config.read_text()) or {}).get("env"), rd.path)
+        env = (yaml.safe_load(rd.config.read_text()) or {}).get("env", "cartpole-swingup")
+        envs.setdefault(env, rd.path)  # (a config without env is of the default family)
     if len(envs) > 1:
         raise RunError("runs of different families cannot share a plot: " + ", ".join(
             f"{env} ({path})" for env, path in envs.items()))

@@ -193,7 +193,7 @@ def test_plot_refuses_what_it_cannot_draw_in_one_line(runs, tmp_path):
     a_file.write_text("mine\n")
     for args, message in [
         ([runs[0], runs[0]], "is given twice"),
-        ([runs[0], other_env], "runs of different families cannot share a plot: None"),
+        ([runs[0], other_env], "runs of different families cannot share a plot: cartpole-swingup"),
         ([empty], "holds no episodes yet"),
         ([runs[0], "--out", a_file], "is a file, not a directory"),
     ]:

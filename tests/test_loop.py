@@ -450,3 +450,18 @@ def test_a_run_trained_on_cuda_is_evaluated_and_plotted_on_the_cpu(tmp_path):
     assert json.loads((run / "evaluation.json").read_text())["splits"]
     assert invoke("plot", run).exit_code == 0
     assert (run / "posteriors.png").exists()
+
+
+def test_a_structure_file_named_by_a_config_is_recorded_absolute(tmp_path, monkeypatch):
+    from ghp_pyro.config import Config
+
+    monkeypatch.chdir(tmp_path)
+    Path("three_factor.py").write_text(readme_structure())
+    Path("c.yaml").write_text("structure: three_factor.py\n")
+    r = invoke("fit", "--config", "c.yaml", "--preset", "smoke", "--run-dir", "run", "--quiet")
+    assert r.exit_code == 0, r.output
+    saved = Config.load(tmp_path / "run" / "config.yaml").structure
+    assert Path(saved).is_absolute() and Path(saved) == (tmp_path / "three_factor.py").resolve()
+    # and --resume refuses a preset other than the run's, as it refuses another seed
+    r = CliRunner().invoke(main, ["fit", "--resume", "--run-dir", "run", "--preset", "paper"])
+    assert r.exit_code == 2 and "holds a run with preset smoke, not paper" in r.output, r.output
