@@ -43,7 +43,10 @@ def load_structure(name_or_path: str) -> type[Structure]:
     try:
         spec.loader.exec_module(module)
     except Exception as e:  # a user's file: report where, in one line
-        raise StructureError(f"{path}: {type(e).__name__}: {e}") from e
+        hint = ""
+        if isinstance(e, TypeError) and "Structure.__init__()" in str(e):
+            hint = " (STRUCTURE must be the class, `STRUCTURE = YourStructure`, not an instance)"
+        raise StructureError(f"{path}: {type(e).__name__}: {e}{hint}") from e
     if not hasattr(module, "STRUCTURE"):
         raise StructureError(
             f"{path}: defines no STRUCTURE; add `STRUCTURE = YourStructure` at the end"

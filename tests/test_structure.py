@@ -210,6 +210,11 @@ def test_bad_structure_files_say_what_is_wrong(tmp_path):
     )
     with pytest.raises(StructureError, match="lacks model"):
         load_structure(str(incomplete))
+    instance = tmp_path / "instance.py"
+    instance.write_text(
+        "from ghp_pyro.models import Generalist\nSTRUCTURE = Generalist()\n")
+    with pytest.raises(StructureError, match="must be the class, `STRUCTURE = YourStructure`"):
+        load_structure(str(instance))
 
 
 LEG_MODEL = """
