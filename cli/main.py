@@ -132,16 +132,12 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
     import torch
 
     from ghp_pyro import loop
-    from ghp_pyro.config import Config, resolve
+    from ghp_pyro.config import STRUCTURE_NAMES, Config, resolve
 
     with user_errors():
-        if structure and structure.endswith(".py"):
-            from ghp_pyro.models import load_structure
-
-            load_structure(structure)  # a broken file fails now, before anything is written
-        elif structure and structure not in loop.STRUCTURE_CHOICES:
+        if structure and not structure.endswith(".py") and structure not in STRUCTURE_NAMES:
             fail(f"unknown structure {structure!r}; valid: "
-                 f"{', '.join(loop.STRUCTURE_CHOICES)} or a .py file")
+                 f"{', '.join(STRUCTURE_NAMES)} or a .py file")
         if resume:
             if not run_dir:  # the default directory of the given env, structure and seed
                 run_dir = str(loop.default_run_dir(resolve(

@@ -71,7 +71,7 @@ class TransitionBatch:
         vectorized particles (the particle plate sits left of the model's two plates).
         """
         n, d = z.shape[-2:]
-        if n != self.num_contexts[name]:
+        if self.probe and n != self.num_contexts[name]:  # the model's first run: not per SVI step
             raise ValueError(
                 f"batch.select(z, {name!r}): z holds {n} latents at dim -2, the {name!r} plate "
                 f"has {self.num_contexts[name]} contexts; sample z under pyro.plate(..., "

@@ -33,7 +33,7 @@ import torch
 import ghp_pyro
 from ghp_pyro.buffer import Context, ReplayBuffer, task_context
 from ghp_pyro.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from ghp_pyro.config import STRUCTURE_NAMES, Config
+from ghp_pyro.config import Config
 from ghp_pyro.envs.cartpole import cartpole_dynamics, cartpole_reward
 from ghp_pyro.envs.families import Task, TaskFamily, get_family
 from ghp_pyro.inference import Adapter, Trainer, member_nll
@@ -42,7 +42,6 @@ from ghp_pyro.planner import CEMPlanner, FunctionModel, LearnedModel
 from ghp_pyro.structure import Structure
 
 SPECIALIST = "specialist"
-STRUCTURE_CHOICES = STRUCTURE_NAMES
 
 
 class RunError(ValueError):

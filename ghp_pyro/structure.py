@@ -161,8 +161,8 @@ class Structure(PyroModule):
         :param z_dynamics: ``[..., E, B, d_dyn]`` latents of the dynamics net, or ``None``.
         :param z_reward: ``[..., E, B, d_rew]`` latents of the reward net, or ``None``.
         """
-        self._check_latent_sizes(z_dynamics, z_reward)
-        if batch.probe:  # latents(): read the latents, observe nothing
+        if batch.probe:  # latents() or the first run: read the latents, observe nothing
+            self._check_latent_sizes(z_dynamics, z_reward)  # (not per SVI step: shapes are fixed)
             self._captured = {"dynamics": z_dynamics, "reward": z_reward}
             return
         pyro.factor(

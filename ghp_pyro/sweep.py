@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from ghp_pyro import loop
-from ghp_pyro.config import Config, resolve
+from ghp_pyro.config import STRUCTURE_NAMES, Config, resolve
 from ghp_pyro.loop import RunDir
 
 RAY_MISSING = "sweep runs on Ray, which is not installed: pip install 'ghp-pyro[sweep]'"
@@ -92,11 +92,11 @@ def parse_structures(text: str) -> list[str]:
 
             load_structure(str(path))  # a broken file fails now, before anything runs
             out.append(str(path))
-        elif name in loop.STRUCTURE_CHOICES:
+        elif name in STRUCTURE_NAMES:
             out.append(name)
         else:
             raise SweepError(f"unknown structure {name!r}; valid: "
-                             f"{', '.join(loop.STRUCTURE_CHOICES)} or a .py file")
+                             f"{', '.join(STRUCTURE_NAMES)} or a .py file")
     labels = [structure_label(s) for s in out]
     twice = sorted({x for x in labels if labels.count(x) > 1})
     if twice:
