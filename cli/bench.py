@@ -10,6 +10,8 @@ import json
 
 import click
 
+from ghp_pyro.cli.common import threads_option
+
 COUNT = click.IntRange(min=1)
 
 
@@ -23,8 +25,9 @@ def _check_device(device: str) -> None:
 
     try:
         parsed = torch.device(device)
-    except RuntimeError as e:
-        raise click.UsageError(f"invalid --device {device!r}: {e}") from None
+    except RuntimeError:
+        # torch's own message lists every device type it knows, most of them irrelevant here
+        raise click.UsageError(f"invalid --device {device!r}; valid: cpu, cuda, cuda:N") from None
     if parsed.type == "cuda" and not torch.cuda.is_available():
         raise click.UsageError(f"--device {device}: CUDA is not available on this machine")
 
@@ -45,6 +48,7 @@ def _check_device(device: str) -> None:
 @click.option("--repeats", type=COUNT, default=3, show_default=True,
               help="Timed rounds (after a warm-up).")
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda or cuda:N.")
+@threads_option
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def planner(
     obs_dim: int,
@@ -122,6 +126,7 @@ def planner(
 @click.option("--batch-size", type=COUNT, default=256, show_default=True,
               help="Transitions per member.")
 @click.option("--repeats", type=COUNT, default=30, show_default=True, help="Timed steps of each.")
+@threads_option
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def svi(env: str, hidden: str, ensemble: int, batch_size: int, repeats: int,
         as_json: bool) -> None:
