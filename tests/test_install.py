@@ -15,12 +15,16 @@ def test_regular_install_imports_from_outside_repo(tmp_path):
         check=True, capture_output=True, cwd=tmp_path,
     )
     assert not (target / "models").exists() and not (target / "cli").exists()
-    code = (
-        "import ghp_pyro, ghp_pyro.models, ghp_pyro.cli.main, ghp_pyro.envs.families;"
-        "print(ghp_pyro.__file__)"
-    )
+    # Every subpackage, each checked: an editable install of the same project (as in a dev
+    # venv) would otherwise supply one the regular install lacks from the repository.
+    modules = ["ghp_pyro", "ghp_pyro.models", "ghp_pyro.cli.main", "ghp_pyro.envs.families",
+               "ghp_pyro.baselines.pearl"]
+    code = f"import importlib\nfor m in {modules!r}: print(importlib.import_module(m).__file__)"
     out = subprocess.run(
         [sys.executable, "-c", code], check=True, capture_output=True, text=True,
         cwd=tmp_path, env={"PYTHONPATH": str(target), "PATH": ""},
     )
-    assert str(target) in out.stdout
+    files = out.stdout.split()
+    assert len(files) == len(modules), out.stdout
+    for module, file in zip(modules, files):
+        assert Path(file).is_relative_to(target), (module, file)

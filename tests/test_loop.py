@@ -133,10 +133,14 @@ def test_sigkill_then_resume_continues_exactly(tmp_path):
     proc.wait()
     done = torch.load(killed / "checkpoint.pt", weights_only=True)
     assert 0 < done["episode"] < len(expected)
+    finished = metrics.read_text().splitlines()[: done["episode"]]
 
     r = invoke("fit", "--resume", "--run-dir", killed, "--quiet")
     assert r.exit_code == 0, r.output
     assert strip_timing(read_jsonl(metrics)) == strip_timing(expected)
+    # a fit rerun from scratch would give the same lines but new timings: the finished ones
+    # must be kept as they were, wall_s included
+    assert metrics.read_text().splitlines()[: done["episode"]] == finished
     a = torch.load(reference / "checkpoint.pt", weights_only=True)["buffer"]
     b = torch.load(killed / "checkpoint.pt", weights_only=True)["buffer"]
     for key in ("obs", "act", "next_obs", "reward", "task_index"):

@@ -66,6 +66,7 @@ def use(trained, name):
 
 def test_structured_posterior_separates_factor_values(trained):
     structure = use(trained, "structured")
+    assert set(structure.posterior()) == {"z_gain", "z_goal"}  # one latent per factor
     for site, (loc, scale) in structure.posterior().items():
         factor = SYNTHETIC.factor(site.removeprefix("z_"))
         for i in range(len(factor.values)):

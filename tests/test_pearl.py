@@ -179,9 +179,15 @@ def test_resume_continues_exactly_and_a_bad_checkpoint_is_named(tmp_path):
     # A kill inside the next iteration: lines past the checkpoint, the last one cut short.
     partial = json.dumps({**expected[state["episode"]], "return": 123.0}) + "\n"
     metrics = run / "metrics.jsonl"
+    finished = metrics.read_text().splitlines()[: state["episode"]]
     metrics.write_text(metrics.read_text() + partial + '{"episode": 9')
-    fit_pearl(cfg, run, resume=True)
+    seen: dict = {"iterations": []}
+    fit_pearl(cfg, run, resume=True, progress=Progress(
+        start=lambda total, done, desc: seen.update(done=done),
+        advance=lambda line: seen["iterations"].append(line["iteration"])))
+    assert seen == {"done": 1, "iterations": [1, 2]}  # it went on, it did not start over
     assert strip_timing(read_jsonl(metrics)) == strip_timing(expected)
+    assert metrics.read_text().splitlines()[: state["episode"]] == finished
     a = torch.load(reference / "checkpoint.pt", weights_only=True)
     b = torch.load(run / "checkpoint.pt", weights_only=True)
     for net, params in a["learner"]["nets"].items():

@@ -50,9 +50,13 @@ def mtimes(path):
 @pytest.fixture(scope="module")
 def swept(tmp_path_factory):
     """A sweep on a local Ray instance of its own, which it shuts down."""
+    import ray
+
     root = tmp_path_factory.mktemp("sweep")
     r = invoke(*ARGS, "--root", root)
     assert r.exit_code == 0, r.output
+    # checked here, not in a test: shared_ray keeps an instance up once a later test uses it
+    assert not ray.is_initialized(), "the sweep left up the Ray instance it started"
     return root, r.output
 
 
@@ -102,9 +106,6 @@ def test_smoke_sweep_writes_runs_table_and_plots(swept):
     assert "## The paper's claims" in md
     assert "![claims](claims.png)" in md and "[claims.json](claims.json)" in md
     assert "![claims](claims.json)" not in md  # only images are embedded
-    import ray
-
-    assert not ray.is_initialized()  # the sweep shut down the instance it started
 
 
 class Stop(Exception):
@@ -131,6 +132,9 @@ def test_rerun_redoes_only_unfinished_runs_and_matches_a_direct_fit(swept, share
     with pytest.raises(Stop):
         loop.fit(cfg, killed, progress=loop.Progress(advance=advance))
     assert not (killed / "summary.json").exists() and len(read_jsonl(killed / "metrics.jsonl"))
+    checkpointed = torch.load(killed / "checkpoint.pt", weights_only=True)["episode"]
+    finished = (killed / "metrics.jsonl").read_text().splitlines()[:checkpointed]
+    assert 0 < checkpointed == len(finished)
     untouched = run_dir(root, "generalist", 0)
     before = mtimes(untouched)
     fit_files = {p: p.stat().st_mtime_ns
@@ -144,6 +148,11 @@ def test_rerun_redoes_only_unfinished_runs_and_matches_a_direct_fit(swept, share
                        ("generalist", 0): "skip", ("generalist", 1): "resume"}
     assert mtimes(untouched) == before
     assert {p: p.stat().st_mtime_ns for p in fit_files} == fit_files
+    # resumed, not fitted again: the finished episodes' lines are kept, wall_s included
+    assert (killed / "metrics.jsonl").read_text().splitlines()[:checkpointed] == finished
+    import ray
+
+    assert ray.is_initialized()  # a sweep leaves up an instance it did not start
     for d in (evaluated, summarized, killed):
         assert (d / "summary.json").exists() and (d / "evaluation.json").exists()
 
