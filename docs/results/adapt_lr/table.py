@@ -56,21 +56,16 @@ def main(root: Path, seeds: set[int] | None = None, plot: Path | None = None) ->
             diff = f"{d_mean:+.3f} [{d_lo:+.3f}, {d_hi:+.3f}]"
         print(f"| {structure} | {split} | {mult:g} | {mean:.3f} [{lo:.3f}, {hi:.3f}] | {diff} "
               f"| {len(v)} |")
-    generalist = {split: values.get(("generalist", split, DEFAULT))
-                  for split in ("weak", "holdout")}
-    if not all(generalist.values()):
+    if not all(values.get(("generalist", split, DEFAULT)) for split in ("weak", "holdout")):
         return
+    rows = claim_rows(values)
     print()
     print("| structure | split | lr multiplier | minus Generalist [95% CI] | pairs | verdict |")
     print("|---|---|---|---|---|---|")
-    for (structure, split, mult), v in sorted(values.items()):
-        if structure == "generalist":
-            continue
-        shared = sorted(set(v) & set(generalist[split]))
-        d_mean, d_lo, d_hi = bootstrap_interval([v[k] - generalist[split][k] for k in shared])
-        print(f"| {structure} | {split} | {mult:g} | {d_mean:+.3f} [{d_lo:+.3f}, {d_hi:+.3f}] "
-              f"| {len(shared)} | {verdict(d_lo, d_hi)} |")
-    rows = claim_rows(values)
+    against_generalist = [r for r in rows if r["b"] == "generalist"]
+    for r in sorted(against_generalist, key=lambda r: (r["a"], r["split"], r["mult"])):
+        print(f"| {r['a']} | {r['split']} | {r['mult']:g} | {r['mean']:+.3f} [{r['lo']:+.3f}, "
+              f"{r['hi']:+.3f}] | {r['pairs']} | {verdict(r['lo'], r['hi'])} |")
     print()
     print("| comparison | split | lr multiplier | difference [95% CI over pairs] | over seeds "
           "| pairs / seeds |")
