@@ -1,8 +1,5 @@
-"""``ghp-pyro bench``: benchmarks of the hot paths, each measured in one process.
-
-Import-light: torch and the benchmarks are imported inside the commands, so attaching this
-group to the main CLI costs nothing until a benchmark runs.
-"""
+"""``ghp-pyro bench``: benchmarks of the hot paths, each measured in one process
+(:mod:`ghp_pyro.bench_planner`, :mod:`ghp_pyro.bench_svi`; numbers in docs/BENCHMARKS.md)."""
 
 from __future__ import annotations
 
@@ -67,9 +64,6 @@ def planner(
 ) -> None:
     """Full CEM / TS-infinity planning steps on random nets, against the straightforward
     implementation and the roofline matmul. Defaults: mbrl-lib's PETS cartpole sizes."""
-    for name, value in (("particles", particles), ("repeats", repeats)):
-        if value < 1:
-            raise click.UsageError(f"--{name} must be at least 1")
     if particles % ensemble:
         raise click.UsageError(f"--particles ({particles}) must be a multiple of --ensemble")
     _check_device(device)

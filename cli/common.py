@@ -1,22 +1,52 @@
-"""What every command shares: one-line usage errors, the progress bar, ``--threads``."""
+"""What every command shares: one-line errors for bad input, the progress bar, ``--threads``."""
 
 from __future__ import annotations
 
 import sys
 from collections.abc import Callable
 from contextlib import contextmanager
-from typing import TYPE_CHECKING
 
 import click
 
-if TYPE_CHECKING:
-    from ghp_pyro.loop import Progress
+from ghp_pyro.checkpoint import CheckpointError
+from ghp_pyro.config import PRESETS, STRUCTURE_NAMES, ConfigError
+from ghp_pyro.envs.families import FAMILIES, TaskError
+from ghp_pyro.episodes import Progress
+from ghp_pyro.inference import NonFiniteLossError
+from ghp_pyro.runs import RunError
+from ghp_pyro.structure import StructureError
+
+#: The library's errors for bad input, one type per concern: a family, task or split; a
+#: setting; a checkpoint; a run directory; a user's structure.
+USER_ERRORS = (TaskError, ConfigError, CheckpointError, RunError, StructureError)
+
+
+#: The options' help and choices, from the library's own lists.
+ENV_HELP = "Task family: " + ", ".join(FAMILIES) + "."
+PRESET_CHOICE = click.Choice(PRESETS)
+STRUCTURE_HELP = (", ".join(STRUCTURE_NAMES) + ", or PATH.py defining STRUCTURE = "
+                  "YourStructure (a ghp_pyro.structure.Structure subclass).")
 
 
 class UsageFailure(click.ClickException):
     """A bad input: printed as one line (``Error: ...``), exit code 2."""
 
     exit_code = 2
+
+
+def fail(message: str) -> None:
+    raise UsageFailure(message)
+
+
+@contextmanager
+def user_errors():
+    """Bad input of any layer -> one line, exit code 2; a diverged loss -> exit code 1."""
+    try:
+        yield
+    except USER_ERRORS as e:
+        fail(str(e).splitlines()[0] if str(e) else type(e).__name__)
+    except NonFiniteLossError as e:
+        raise click.ClickException(f"{e}; the last good checkpoint is kept") from e
 
 
 class OneLineErrorGroup(click.Group):
@@ -59,9 +89,8 @@ def oracle_part(fraction: float | None) -> str:
 def progress_bar(quiet: bool, unit: str = "episode",
                  postfix: Callable[[dict], str] = _phase_and_return) -> Progress:
     """A tqdm bar with an ETA on stderr (nothing with ``quiet``), fed by the library's
-    :class:`~ghp_pyro.loop.Progress` callbacks; ``postfix`` formats each line it advances on."""
-    from ghp_pyro.loop import Progress
-
+    :class:`~ghp_pyro.episodes.Progress` callbacks; ``postfix`` formats each line it advances
+    on."""
     if quiet:
         return Progress()
     from tqdm.auto import tqdm

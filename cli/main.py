@@ -5,44 +5,27 @@ from __future__ import annotations
 import dataclasses
 import json
 import sys
-from contextlib import contextmanager
 from pathlib import Path
 
 import click
 
 from ghp_pyro.cli.bench import bench
 from ghp_pyro.cli.common import (
+    ENV_HELP,
+    PRESET_CHOICE,
+    STRUCTURE_HELP,
     OneLineErrorGroup,
-    UsageFailure,
+    fail,
     oracle_part,
     progress_bar,
     threads_option,
+    user_errors,
 )
 from ghp_pyro.cli.pearl import pearl
 from ghp_pyro.cli.sweep import sweep
 from ghp_pyro.cli.toy import toy
-from ghp_pyro.envs.families import FAMILIES, TaskError, get_family
-
-
-def fail(message: str) -> None:
-    raise UsageFailure(message)
-
-
-@contextmanager
-def user_errors():
-    """Bad input of any layer -> one line, exit code 2; a diverged loss -> exit code 1."""
-    from ghp_pyro.checkpoint import CheckpointError
-    from ghp_pyro.config import ConfigError
-    from ghp_pyro.inference import NonFiniteLossError
-    from ghp_pyro.loop import RunError
-    from ghp_pyro.structure import StructureError
-
-    try:
-        yield
-    except (TaskError, ConfigError, CheckpointError, RunError, StructureError) as e:
-        fail(str(e).splitlines()[0] if str(e) else type(e).__name__)
-    except NonFiniteLossError as e:
-        raise click.ClickException(f"{e}; the last good checkpoint is kept") from e
+from ghp_pyro.config import DEVICES
+from ghp_pyro.envs.families import FAMILIES, get_family
 
 
 @click.group(cls=OneLineErrorGroup, context_settings={"help_option_names": ["-h", "--help"]})
@@ -55,19 +38,14 @@ def main() -> None:
     """
 
 
-ENV_HELP = "Task family: " + ", ".join(FAMILIES) + "."
-
-
 @main.command()
 @click.option("--env", "env_name", default=None, help=ENV_HELP + " Default: all.")
 @click.option("--split-seed", default=0, show_default=True, help="Seed of the task splits.")
 @click.option("--json", "as_json", is_flag=True, help="Print JSON (a list of families).")
 def tasks(env_name: str | None, split_seed: int, as_json: bool) -> None:
     """List task families, their factors of variation and their splits."""
-    try:
+    with user_errors():
         families = [get_family(env_name)] if env_name else list(FAMILIES.values())
-    except TaskError as e:
-        fail(str(e))
     described = [f.describe(split_seed) for f in families]
     if as_json:
         click.echo(json.dumps(described, indent=2))
@@ -87,7 +65,6 @@ def tasks(env_name: str | None, split_seed: int, as_json: bool) -> None:
         click.echo()
 
 
-
 def _latest_run(run_dir: str | None) -> Path:
     if run_dir:
         return Path(run_dir)
@@ -97,22 +74,18 @@ def _latest_run(run_dir: str | None) -> Path:
     return latest.resolve()
 
 
-STRUCTURE_HELP = ("joint, structured, generalist, specialist, or PATH.py defining "
-                  "STRUCTURE = YourStructure (a ghp_pyro.structure.Structure subclass).")
-
-
 @main.command()
 @click.option("--env", "env_name", default=None,
               help=ENV_HELP + " Default: the --config file's env, else cartpole-swingup.")
 @click.option("--structure", default=None, help=STRUCTURE_HELP + " Default: structured.")
 @click.option("--preset", "preset_name", default=None,
-              type=click.Choice(["smoke", "cpu", "paper"]),
+              type=PRESET_CHOICE,
               help="smoke: seconds (tests); cpu: laptop scale; paper: the paper's sizes (GPU). "
                    "Default: the --config file's preset, else cpu.")
 @click.option("--seed", type=int, default=None, help="Run seed (default 0).")
 @click.option("--run-dir", default=None,
               help="Run directory (default: runs/<env>_<structure>_seed<seed>).")
-@click.option("--device", type=click.Choice(["cpu", "cuda"]), default=None,
+@click.option("--device", type=click.Choice(DEVICES), default=None,
               help="Where nets train and plan (default cpu).")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
               help="YAML file overriding any value of the preset (see `ghp-pyro config`).")
@@ -132,21 +105,19 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
     import torch
 
     from ghp_pyro import loop
-    from ghp_pyro.config import STRUCTURE_NAMES, Config, resolve
+    from ghp_pyro.config import Config, check_structure_name, resolve
+    from ghp_pyro.runs import RunDir, default_run_dir, first_difference
 
     with user_errors():
-        if structure and not structure.endswith(".py") and structure not in STRUCTURE_NAMES:
-            fail(f"unknown structure {structure!r}; valid: "
-                 f"{', '.join(STRUCTURE_NAMES)} or a .py file")
+        if structure:
+            check_structure_name(structure)
         if resume:
             if not run_dir:  # the default directory of the given env, structure and seed
-                run_dir = str(loop.default_run_dir(resolve(
+                run_dir = str(default_run_dir(resolve(
                     env_name, preset_name, None, structure=structure, seed=seed)))
             if not (Path(run_dir) / "config.yaml").exists():
                 fail(f"--resume: {run_dir} holds no run to resume")
-            from ghp_pyro.baselines.pearl import is_pearl_run
-
-            if is_pearl_run(Path(run_dir)):
+            if RunDir(run_dir).kind == "pearl":
                 fail(f"--resume: {run_dir} holds a PEARL run, not a GHP-MDP run; continue it "
                      f"with: ghp-pyro pearl --resume --run-dir {run_dir}")
             cfg = Config.load(Path(run_dir) / "config.yaml")
@@ -158,10 +129,11 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
                 same = (Path(structure).expanduser().resolve()
                         == Path(cfg.structure).expanduser().resolve())
                 given["structure"] = cfg.structure if same else structure
-            for key, value in given.items():
-                if value is not None and value != getattr(cfg, key):
-                    fail(f"{run_dir} holds a run with {key} {getattr(cfg, key)}, not {value}; "
-                         f"--resume continues it as it was configured")
+            given = {k: v for k, v in given.items() if v is not None}
+            if diff := first_difference({k: getattr(cfg, k) for k in given}, given):
+                key, saved, value = diff
+                fail(f"{run_dir} holds a run with {key} {saved}, not {value}; --resume "
+                     "continues it as it was configured")
             if config_file is not None:
                 fail("--resume continues a run with its own config.yaml; drop --config")
         else:
@@ -173,7 +145,7 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
                 path = str(Path(cfg.structure).expanduser().resolve())
                 load_structure(path)
                 cfg = dataclasses.replace(cfg, structure=path)
-            run_dir = run_dir or str(loop.default_run_dir(cfg))
+            run_dir = run_dir or str(default_run_dir(cfg))
             held = [n for n in ("checkpoint.pt", "metrics.jsonl", "summary.json",
                                 "evaluation.json") if (Path(run_dir) / n).exists()]
             if held:
@@ -202,7 +174,7 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
               help="A split (holdout, weak, train, wide) or one task as factor=value,...")
 @click.option("--episodes", type=click.IntRange(min=1), default=None,
               help="Episodes per task (default: the config's adapt.episodes).")
-@click.option("--device", type=click.Choice(["cpu", "cuda"]), default=None,
+@click.option("--device", type=click.Choice(DEVICES), default=None,
               help="Where to plan and adapt (default: the run's device, e.g. cpu for a "
                    "run trained on cuda evaluated on a laptop).")
 @threads_option
@@ -216,19 +188,11 @@ def adapt(run_dir, split, episodes, device, quiet):
     values are the default: 10, 100, 5x and -100). Writes adapt/<split>/metrics.jsonl and
     summary.json in the run directory.
     """
-    from ghp_pyro import loop
-    from ghp_pyro.baselines.pearl import PearlRun, adapt_pearl, is_pearl_run
+    from ghp_pyro.run_kinds import load_run
 
     with user_errors():
-        path = _latest_run(run_dir)
-        if is_pearl_run(path):
-            run = PearlRun.load(path, device)[0]
-            run.family.resolve_tasks(split, run.cfg.split_seed)
-            summary = adapt_pearl(run, split, episodes, progress_bar(quiet))
-        else:
-            run = loop.Run.load(path, device)
-            run.family.resolve_tasks(split, run.cfg.split_seed)
-            summary = loop.adapt(run, split, episodes, progress_bar(quiet))
+        run = load_run(_latest_run(run_dir), device)
+        summary = run.adapt(split, episodes, progress_bar(quiet))
     click.echo(f"{split}: return {summary['return']}, first episode "
                f"{summary['first_episode_return']}{oracle_part(summary['oracle_fraction'])}")
 
@@ -239,7 +203,7 @@ def adapt(run_dir, split, episodes, device, quiet):
 @click.option("--episodes", type=click.IntRange(min=1), default=None,
               help="Episodes per task (default: the config's adapt.eval_episodes: 5 for "
                    "cartpole at the cpu preset).")
-@click.option("--device", type=click.Choice(["cpu", "cuda"]), default=None,
+@click.option("--device", type=click.Choice(DEVICES), default=None,
               help="Where to plan and adapt (default: the run's device, e.g. cpu for a "
                    "run trained on cuda evaluated on a laptop).")
 @threads_option
@@ -249,15 +213,10 @@ def evaluate(run_dir, episodes, device, quiet):
 
     Prints a table and writes evaluation.json in the run directory.
     """
-    from ghp_pyro import loop
-    from ghp_pyro.baselines.pearl import evaluate_pearl, is_pearl_run
+    from ghp_pyro.run_kinds import load_run
 
     with user_errors():
-        path = _latest_run(run_dir)
-        if is_pearl_run(path):
-            result = evaluate_pearl(path, episodes, progress_bar(quiet), device)
-        else:
-            result = loop.evaluate(loop.Run.load(path, device), episodes, progress_bar(quiet))
+        result = load_run(_latest_run(run_dir), device).evaluate(episodes, progress_bar(quiet))
     click.echo(f"{'split':<9}{'return':>10}{'first ep.':>11}{'oracle frac.':>14}")
     for split, s in result["splits"].items():
         frac = "-" if s["oracle_fraction"] is None else f"{s['oracle_fraction']:.3f}"
@@ -268,7 +227,7 @@ def evaluate(run_dir, episodes, device, quiet):
 @main.command(name="config")
 @click.option("--env", "env_name", default=None,
               help=ENV_HELP + " Default: the --config file's env, else cartpole-swingup.")
-@click.option("--preset", "preset_name", default=None, type=click.Choice(["smoke", "cpu", "paper"]),
+@click.option("--preset", "preset_name", default=None, type=PRESET_CHOICE,
               help="Default: the --config file's preset, else cpu.")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
               help="A YAML file of overrides to apply.")

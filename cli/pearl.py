@@ -1,26 +1,38 @@
 """``ghp-pyro pearl``: train the PEARL baseline, see :mod:`ghp_pyro.baselines.pearl`.
 
-Import-light: torch is imported inside the command, so attaching it to the main CLI group
-costs nothing until it runs.
+The options' choices (families, presets, task sets) come from the library's own lists.
 """
 
 from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import click
 
-from ghp_pyro.cli.common import UsageFailure, oracle_part, progress_bar, threads_option
+from ghp_pyro.baselines.pearl import (
+    KIND,
+    PEARL_PRESETS,
+    PearlConfig,
+    default_run_dir,
+    fit_pearl,
+    pearl_preset,
+)
+from ghp_pyro.baselines.pearl import TASK_SETS as PEARL_TASK_SETS
+from ghp_pyro.cli.common import (
+    ENV_HELP,
+    fail,
+    oracle_part,
+    progress_bar,
+    threads_option,
+    user_errors,
+)
+from ghp_pyro.envs.families import DEFAULT_ENV, FAMILIES, get_family
+from ghp_pyro.runs import RunDir, first_difference
 
-if TYPE_CHECKING:
-    from ghp_pyro.baselines.pearl import PearlConfig
-
-# Spelled out, not imported, to keep this module free of torch (a test checks they match).
-ENV_NAMES = ("cartpole-swingup", "direction-ant", "crippled-leg-direction-ant")
-PRESETS = ("smoke", "cpu", "paper")
-TASK_SETS = ("train", "wide")
+ENV_NAMES = tuple(FAMILIES)
+PRESETS = PEARL_PRESETS
+TASK_SETS = PEARL_TASK_SETS
 
 
 def _iteration_postfix(line: dict) -> str:
@@ -29,8 +41,7 @@ def _iteration_postfix(line: dict) -> str:
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
-@click.option("--env", "env_name", default=None,
-              help="Task family: " + ", ".join(ENV_NAMES) + ". Default: cartpole-swingup.")
+@click.option("--env", "env_name", default=None, help=f"{ENV_HELP} Default: {DEFAULT_ENV}.")
 @click.option("--preset", "preset_name", default=None,
               help="smoke: seconds (tests); cpu: the cartpole family on a 2-core CPU in about "
                    "40 minutes; paper: the original's hyperparameters (GPU scale). "
@@ -60,36 +71,21 @@ def pearl(env_name: str | None, preset_name: str | None, task_set: str | None,
     `ghp-pyro evaluate --run-dir DIR`: one episode with z from the prior, then z from the
     posterior of everything collected in the task.
     """
-    from ghp_pyro.checkpoint import CheckpointError
-    from ghp_pyro.config import ConfigError
-    from ghp_pyro.envs.families import TaskError, get_family
-    from ghp_pyro.inference import NonFiniteLossError
-    from ghp_pyro.loop import RunError
-
-    try:
+    with user_errors():
         for value, valid, what in ((preset_name, PRESETS, "preset"),
                                    (task_set, TASK_SETS, "task set")):
             if value is not None and value not in valid:
-                raise UsageFailure(f"unknown {what} {value!r}; valid: {', '.join(valid)}")
+                fail(f"unknown {what} {value!r}; valid: {', '.join(valid)}")
         if env_name is not None:
             env_name = get_family(env_name).name
         cfg, run_dir = _resolve(env_name, preset_name, task_set, seed, run_dir, resume)
-    except (TaskError, ConfigError, CheckpointError, RunError) as e:
-        raise UsageFailure(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
-
-    import torch  # noqa: F401  (the heavy imports, after the input is checked)
-
-    from ghp_pyro.baselines.pearl import fit_pearl
 
     click.echo(f"pearl ({cfg.structure}) on {cfg.env} ({cfg.preset} preset, seed {cfg.seed}) "
                f"-> {run_dir}", err=True)
     try:
-        bar = progress_bar(quiet, "iteration", _iteration_postfix)
-        summary = fit_pearl(cfg, run_dir, resume=resume, progress=bar)
-    except (CheckpointError, RunError) as e:
-        raise UsageFailure(str(e).splitlines()[0]) from None
-    except NonFiniteLossError as e:
-        raise click.ClickException(f"{e}; the last good checkpoint is kept") from None
+        with user_errors():
+            bar = progress_bar(quiet, "iteration", _iteration_postfix)
+            summary = fit_pearl(cfg, run_dir, resume=resume, progress=bar)
     except KeyboardInterrupt:
         click.echo(f"interrupted; the last completed iteration is saved. Continue with: "
                    f"ghp-pyro pearl --resume --run-dir {run_dir}", err=True)
@@ -103,29 +99,24 @@ def pearl(env_name: str | None, preset_name: str | None, task_set: str | None,
 def _resolve(env_name: str | None, preset_name: str | None, task_set: str | None,
              seed: int | None, run_dir: str | None, resume: bool) -> tuple[PearlConfig, str]:
     """The config and run directory of the command (bad input raises one-line errors)."""
-    from ghp_pyro.baselines.pearl import (
-        PearlConfig,
-        default_run_dir,
-        is_pearl_run,
-        pearl_preset,
-    )
-
-    fresh = pearl_preset(env_name or "cartpole-swingup", preset_name or "cpu",
-                         task_set or "train", **({} if seed is None else {"seed": seed}))
+    fresh = pearl_preset(env_name or DEFAULT_ENV, preset_name or "cpu", task_set or "train",
+                         **({} if seed is None else {"seed": seed}))
     run_dir = run_dir or str(default_run_dir(fresh))
     path = Path(run_dir)
     if not resume:
         if (path / "checkpoint.pt").exists():
-            raise UsageFailure(f"{run_dir} already holds a run; pass --resume to continue "
-                                  "it, or --run-dir for a new one")
+            fail(f"{run_dir} already holds a run; pass --resume to continue it, or --run-dir "
+                 "for a new one")
         return fresh, run_dir
     if not (path / "config.yaml").exists():
-        raise UsageFailure(f"--resume: {run_dir} holds no run to resume")
-    if not is_pearl_run(path):
-        raise UsageFailure(f"--resume: {run_dir} holds a GHP-MDP run, not a PEARL run")
+        fail(f"--resume: {run_dir} holds no run to resume")
+    if RunDir(path).kind != KIND:
+        fail(f"--resume: {run_dir} holds a GHP-MDP run, not a PEARL run")
     cfg = PearlConfig.load(path / "config.yaml")
-    for given, held, what in ((env_name, cfg.env, "env"), (task_set, cfg.tasks, "task set"),
-                              (seed, cfg.seed, "seed"), (preset_name, cfg.preset, "preset")):
-        if given is not None and given != held:
-            raise UsageFailure(f"{run_dir} holds a run of {what} {held}, not {given}")
+    held = {"env": cfg.env, "task set": cfg.tasks, "seed": cfg.seed, "preset": cfg.preset}
+    given = {what: value for what, value in zip(held, (env_name, task_set, seed, preset_name))
+             if value is not None}
+    if diff := first_difference({what: held[what] for what in given}, given):
+        what, saved, value = diff
+        fail(f"{run_dir} holds a run of {what} {saved}, not {value}")
     return cfg, run_dir

@@ -1,8 +1,8 @@
 """``ghp-pyro sweep``: every (structure, seed) fit and evaluation as Ray tasks, see
 :mod:`ghp_pyro.sweep`.
 
-Import-light: Ray and the library are imported inside the command, so attaching it to the main
-CLI group costs nothing until it runs, and the CLI works without Ray installed.
+Ray is imported only when runs are dispatched, so the CLI works without it installed and a
+finished sweep's report is rebuilt without it.
 """
 
 from __future__ import annotations
@@ -11,20 +11,22 @@ import sys
 
 import click
 
-STRUCTURES = "joint,structured,generalist,specialist"
+from ghp_pyro.cli.common import ENV_HELP, PRESET_CHOICE, fail, user_errors
+from ghp_pyro.config import STRUCTURE_NAMES
+
+STRUCTURES = ",".join(STRUCTURE_NAMES)
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--env", "env_name", default=None,
-              help="Task family: cartpole-swingup, direction-ant, crippled-leg-direction-ant. "
-                   "Default: the --config file's env, else cartpole-swingup.")
+              help=ENV_HELP + " Default: the --config file's env, else cartpole-swingup.")
 @click.option("--structures", default=STRUCTURES, show_default=True,
               help="Comma-separated structures: joint, structured, generalist, specialist, "
                    "or PATH.py files defining STRUCTURE.")
 @click.option("--seeds", default="0-4", show_default=True,
               help="Run seeds: a range (0-4), a list (0,2,5) or both (0-2,7).")
 @click.option("--preset", "preset_name", default=None,
-              type=click.Choice(["smoke", "cpu", "paper"]),
+              type=PRESET_CHOICE,
               help="smoke: seconds (tests); cpu: laptop scale; paper: the paper's sizes. "
                    "Default: the --config file's preset, else cpu.")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
@@ -55,7 +57,7 @@ def sweep(env_name, structures, seeds, preset_name, config_file, root, address, 
     any failed.
     """
     from ghp_pyro import sweep as sw
-    from ghp_pyro.cli.main import fail, user_errors
+    from ghp_pyro.sweep_report import finish_sweep, markdown_table
 
     if num_cpus is not None and num_cpus < 1:
         fail(f"--num-cpus {num_cpus}: must be at least 1")
@@ -64,17 +66,14 @@ def sweep(env_name, structures, seeds, preset_name, config_file, root, address, 
     if address and num_cpus is not None:
         fail("--num-cpus sizes a local Ray instance; with --address the cluster's CPUs are used")
     with user_errors():
-        try:
-            plan = sw.plan_sweep(env_name, sw.parse_structures(structures),
-                                 sw.parse_seeds(seeds), preset_name, root, config_file)
-        except sw.SweepError as e:
-            fail(str(e))
+        plan = sw.plan_sweep(env_name, sw.parse_structures(structures), sw.parse_seeds(seeds),
+                             preset_name, root, config_file)
     todo = [p for p in plan if p.action != sw.SKIP]
     if todo:  # a finished sweep's report is rebuilt without Ray
         try:
             import ray  # noqa: F401
         except ImportError:
-            fail("sweep runs on Ray, which is not installed: pip install 'ghp-pyro[sweep]'")
+            fail(sw.RAY_MISSING)
     counts = [(sum(p.action == a for p in plan), label) for a, label in (
         (sw.SKIP, "finished"), (sw.FIT, "to fit"), (sw.RESUME, "to resume"),
         (sw.EVALUATE, "to evaluate"))]
@@ -97,15 +96,14 @@ def sweep(env_name, structures, seeds, preset_name, config_file, root, address, 
                        err=True)
 
     try:
-        results = sw.run_sweep(plan, address, num_cpus, threads, report, quiet)
-    except sw.SweepError as e:
-        fail(str(e))
+        with user_errors():
+            results = sw.run_sweep(plan, address, num_cpus, threads, report, quiet)
     except KeyboardInterrupt:
         click.echo("interrupted; finished runs and checkpoints are kept. Continue with the "
                    "same command.", err=True)
         sys.exit(130)
-    outcome = sw.finish_sweep(plan, results, root)
-    click.echo(sw.markdown_table(outcome.report))
+    outcome = finish_sweep(plan, results, root)
+    click.echo(markdown_table(outcome.report))
     for path in outcome.files:
         click.echo(f"wrote {path}", err=True)
     if outcome.plot_error:

@@ -1,66 +1,65 @@
 """``ghp-pyro toy``: the paper's didactic example (Figure 2), see :mod:`ghp_pyro.toy`.
 
-Import-light: torch and Pyro are imported inside the command, so attaching it to the main
-CLI group costs nothing until it runs.
+Each option sets the :class:`~ghp_pyro.toy.ToyConfig` field of its name, and its default is
+that field's, read from the library: the main CLI group imports every command with the task
+families (hence torch), so importing :mod:`ghp_pyro.toy` here costs nothing more, and the
+help cannot drift from the settings that run.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import click
 
+from ghp_pyro.config import ConfigError
+from ghp_pyro.toy import FACTORS, ToyConfig, run_toy
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+_DEFAULT = ToyConfig()
+_MOVE = _DEFAULT.move_episode
+
+
+def _setting(name: str, help: str) -> Callable:
+    """Option ``--<name>`` (dashes for underscores) of the field ``name``, its default the
+    field's default (its type follows)."""
+    return click.option(f"--{name.replace('_', '-')}", name, default=getattr(_DEFAULT, name),
+                        show_default=True, help=help)
+
+
+@click.command(
+    context_settings={"help_option_names": ["-h", "--help"]},
+    help="Infer the cartpole's hidden parameters (action scale, pole length, goal) from the "
+    "known dynamics and reward, and control by CEM under the posterior; the goal moves in "
+    f"episode {_MOVE}. Writes toy.json and toy.png under --out.",
+)
 @click.option("--out", "out_dir", default="runs/toy", show_default=True,
               type=click.Path(file_okay=False), help="Directory for toy.json and toy.png.")
-@click.option("--episodes", default=5, show_default=True,
-              help="Episodes per task (1: random; the goal moves in episode 4).")
-@click.option("--seed", default=0, show_default=True, help="Seed of every random draw.")
-@click.option("--steps", default=200, show_default=True, help="Steps per planned episode.")
-@click.option("--random-steps", default=200, show_default=True,
-              help="Steps of the random episode 1.")
-@click.option("--population", default=100, show_default=True, help="CEM candidates.")
-@click.option("--particles", default=4, show_default=True,
-              help="Posterior samples (particles) per candidate.")
-@click.option("--horizon", default=15, show_default=True, help="Planning horizon.")
-@click.option("--svi-steps", default=400, show_default=True, help="SVI steps per episode.")
+@_setting("episodes", f"Episodes per task (1: random; the goal moves in episode {_MOVE}).")
+@_setting("seed", "Seed of every random draw.")
+@_setting("steps", "Steps per planned episode.")
+@_setting("random_steps", "Steps of the random episode 1.")
+@_setting("population", "CEM candidates.")
+@_setting("particles", "Posterior samples (particles) per candidate.")
+@_setting("horizon", "Planning horizon.")
+@_setting("svi_steps", "SVI steps per episode.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def toy(
-    out_dir: str,
-    episodes: int,
-    seed: int,
-    steps: int,
-    random_steps: int,
-    population: int,
-    particles: int,
-    horizon: int,
-    svi_steps: int,
-    quiet: bool,
-) -> None:
-    """Infer the cartpole's hidden parameters (action scale, pole length, goal) from the
-    known dynamics and reward, and control by CEM under the posterior; the goal moves in
-    episode 4. Writes toy.json and toy.png under --out."""
-    from ghp_pyro.toy import ToyConfig, ToyError, run_toy
-
+def toy(out_dir: str, quiet: bool, **settings: int) -> None:
     try:
-        config = ToyConfig(
-            episodes=episodes, seed=seed, steps=steps, random_steps=random_steps,
-            population=population, particles=particles, horizon=horizon, svi_steps=svi_steps,
-        )
-    except ToyError as e:  # "svi_steps must be ..." -> "--svi-steps must be ...", the flag's name
+        config = ToyConfig(**settings)
+    except ConfigError as e:  # "svi_steps must be ..." -> "--svi-steps must be ...", the flag
         field, _, rest = str(e).splitlines()[0].partition(" ")
         raise click.UsageError(f"--{field.replace('_', '-')} {rest}") from None
     try:
         result = run_toy(config, progress=not quiet, out=Path(out_dir))
-    except ToyError as e:  # a diverged SVI: not the user's input
+    except ConfigError as e:  # a diverged SVI: not the user's input
         raise click.ClickException(str(e).splitlines()[0]) from None
     for task in result["tasks"]:
         rows = task["episodes"]
         first = rows[1]
         params = "  ".join(
             f"{k} {first[k]['mean']:.3f}±{first[k]['std']:.1e} (true {first[k]['true']:g})"
-            for k in ("eta_a", "eta_l", "eta_x")
+            for k in FACTORS
         )
         dists = " ".join(f"{r['distance']:.2f}" for r in rows[1:])
         click.echo(f"pole {task['pole_length']}: after episode 1: {params}")

@@ -2,7 +2,7 @@
 
 Three things are timed in one process, interleaved so that they see the same machine state:
 
-- ours: :class:`~ghp_pyro.planner.CEMPlanner` with :class:`~ghp_pyro.planner.LearnedModel`;
+- ours: :class:`~ghp_pyro.planning.CEMPlanner` with :class:`~ghp_pyro.planning.LearnedModel`;
 - the straightforward implementation of the same step, the pattern of mbrl-lib's PETS: per
   layer ``x.matmul(W) + b`` then SiLU, inputs concatenated and standardized every step, a
   permutation gather into member groups and a scatter back every step, fresh Gaussian noise
@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 
 from ghp_pyro.nets import GaussianEnsemble
-from ghp_pyro.planner import CEMConfig, CEMPlanner, LearnedModel, PlanningModel, Rollout
+from ghp_pyro.planning import CEMConfig, CEMPlanner, LearnedModel, PlanningModel, Rollout
 
 REWARD_HIDDEN = (32,)  # the paper's reward net: 1 hidden layer of 32 units
 

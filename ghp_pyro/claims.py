@@ -28,8 +28,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from ghp_pyro.loop import RunDir, RunError
-from ghp_pyro.plots import bootstrap_interval, structure_of
+from ghp_pyro.runs import RunDir, RunError, structure_of
 
 #: (metric, what it is): every metric in return and, where an oracle exists, oracle fraction.
 METRICS = {
@@ -63,6 +62,17 @@ Values = dict[tuple[int, str], float]
 
 
 Series = dict[tuple[int, str], list[float | None]]
+
+
+def bootstrap_interval(values, n_boot: int = 1000, level: float = 0.95, seed: int = 0):
+    """Mean and the ``level`` bootstrap interval of the mean."""
+    x = np.asarray(values, dtype=float)
+    if len(x) == 0:
+        return np.nan, np.nan, np.nan
+    rng = np.random.default_rng(seed)
+    means = rng.choice(x, size=(n_boot, len(x)), replace=True).mean(1)
+    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return float(x.mean()), float(lo), float(hi)
 
 
 def seed_of(rd: RunDir) -> int:

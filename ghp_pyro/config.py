@@ -14,7 +14,7 @@ from typing import Any
 import yaml
 
 from ghp_pyro import validation
-from ghp_pyro.envs.families import get_family
+from ghp_pyro.envs.families import DEFAULT_ENV, get_family
 from ghp_pyro.planner import CEMConfig
 from ghp_pyro.structure import ModelConfig
 
@@ -103,11 +103,25 @@ class AdaptConfig:
 STRUCTURE_NAMES = ("joint", "structured", "generalist", "specialist")
 
 
+def is_structure_name(name: str) -> bool:
+    """Whether ``name`` names a structure: a built-in one, or a ``.py`` file."""
+    return name in STRUCTURE_NAMES or str(name).endswith(".py")
+
+
+def check_structure_name(name: str) -> None:
+    """:class:`ConfigError` naming the valid structures, unless ``name`` is one."""
+    if not is_structure_name(name):
+        raise ConfigError(f"unknown structure {name!r}; valid: {', '.join(STRUCTURE_NAMES)} "
+                          "or a .py file")
+
+
 @dataclass
 class Config:
-    """Everything a fit, adaptation and evaluation need."""
+    """Everything a fit, adaptation and evaluation need (``kind``: what its run directory
+    holds, see :mod:`ghp_pyro.runs`)."""
 
-    env: str = "cartpole-swingup"
+    kind: str = "fit"
+    env: str = DEFAULT_ENV
     structure: str = "structured"
     preset: str = "cpu"
     seed: int = 0
@@ -120,9 +134,10 @@ class Config:
     adapt: AdaptConfig = field(default_factory=AdaptConfig)
 
     def __post_init__(self) -> None:
+        validation.one_of(self, "kind", ("fit",))
         validation.one_of(self, "device", DEVICES)
         validation.at_least(self, 0, "seed", "split_seed")
-        if not (self.structure in STRUCTURE_NAMES or str(self.structure).endswith(".py")):
+        if not is_structure_name(self.structure):
             raise ValueError(f"structure must be one of {', '.join(STRUCTURE_NAMES)} or a .py "
                              f"file, got {self.structure!r}")
         e, p = self.model.ensemble_size, self.planner.particles
@@ -215,8 +230,9 @@ def merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def preset(env: str = "cartpole-swingup", name: str = "cpu", **top: Any) -> Config:
-    """The preset ``name`` for family ``env``.
+def preset(env: str = DEFAULT_ENV, name: str = "cpu", **top: Any) -> Config:
+    """The preset ``name`` for family ``env``: the preset's shared base below, then the
+    family's own values (:attr:`~ghp_pyro.envs.families.TaskFamily.preset_overrides`).
 
     - ``smoke``: seconds on any family (tests).
     - ``cpu``: the default. Cartpole: a fit of 7 to 15 minutes on 2 cores. Ant families: a
@@ -227,38 +243,26 @@ def preset(env: str = "cartpole-swingup", name: str = "cpu", **top: Any) -> Conf
     family = get_family(env)
     if name not in PRESETS:
         raise ConfigError(f"unknown preset {name!r}; valid: {', '.join(PRESETS)}")
-    ant = family.name != "cartpole-swingup"
     if name == "smoke":
         cfg = Config(
-            model=ModelConfig(ensemble_size=2, dynamics_hidden=(16, 16), reward_hidden=(8,),
-                              heteroscedastic_reward=ant),  # as the cpu presets
+            model=ModelConfig(ensemble_size=2, dynamics_hidden=(16, 16), reward_hidden=(8,)),
             train=TrainConfig(steps=20, batch_size=64),
             planner=CEMConfig(horizon=5, population=16, iterations=2, particles=2),
             loop=LoopConfig(random_episodes=1, rounds=1, episode_steps=12),
             adapt=AdaptConfig(every=5, iterations=5, episodes=1, eval_episodes=1),
         )
-    elif name == "cpu" and not ant:
-        # The swing-up's reward is a narrow bump, zero almost everywhere: a reward net with a
-        # constant variance (and two layers) fits it; a heteroscedastic one explains it away
-        # and the agent never learns to balance (docs/RESULTS.md).
-        cfg = Config(model=ModelConfig(reward_hidden=(64, 64), heteroscedastic_reward=False))
     elif name == "cpu":
-        cfg = Config(
-            model=ModelConfig(dynamics_hidden=(128, 128)),
-            train=TrainConfig(steps=1000),
-            planner=CEMConfig(horizon=10, population=100, iterations=3, particles=10),
-            loop=LoopConfig(random_episodes=1, rounds=3, episode_steps=100),
-            adapt=AdaptConfig(eval_episodes=2),
-        )
+        cfg = Config()  # the dataclasses' defaults
     else:
         cfg = Config(
             model=ModelConfig(ensemble_size=5, dynamics_hidden=(256, 256, 256),
                               reward_hidden=(32,), latent_dim=4),
             train=TrainConfig(steps=2000),
             planner=CEMConfig.paper(),
-            loop=LoopConfig(random_episodes=1, rounds=30 if ant else 15,
-                            episode_steps=1000 if ant else 200),
+            loop=LoopConfig(random_episodes=1),
         )
+    if overrides := family.preset_overrides.get(name):
+        cfg = Config.from_dict(merge(cfg.to_dict(), overrides))
     return dataclasses.replace(cfg, env=family.name, preset=name, **top)
 
 
@@ -278,7 +282,7 @@ def resolve(
     data = read_yaml(config_file) if config_file is not None else {}
     env = _agree("env", env, data.get("env"), config_file, canon=lambda n: get_family(n).name)
     preset_name = _agree("preset", preset_name, data.get("preset"), config_file)
-    cfg = preset(env or "cartpole-swingup", preset_name or "cpu")
+    cfg = preset(env or DEFAULT_ENV, preset_name or "cpu")
     data = {k: v for k, v in data.items() if k not in ("env", "preset")}  # cfg has them now
     if data:
         cfg = Config.from_dict(merge(cfg.to_dict(), data))

@@ -8,7 +8,13 @@ layer evaluates every member. Latent inputs enter the first layer through their 
 block, so a latent can be projected once and reused (the planner does so).
 
 Inputs are standardized and targets de-standardized with data statistics kept as buffers; the
-predicted log-variance is softly bounded by learned limits, as in PETS (Chua et al. 2018).
+predicted log-variance is softly bounded by learned limits (:func:`soft_bound_logvar`), as in
+PETS (Chua et al. 2018).
+
+:class:`FoldedEnsemble` (from :meth:`GaussianEnsemble.folded`) is a detached, inference-only
+view of an ensemble with the standardization folded into the weights, and kernels that write
+into caller-provided buffers: the planner's fast rollout
+(:class:`~ghp_pyro.planning.LearnedModel`) is built on it.
 """
 
 from __future__ import annotations
@@ -44,6 +50,19 @@ def _spread(x: torch.Tensor) -> torch.Tensor | float:
         return 1.0
     std = x.std(0)
     return torch.where(std < 1e-6, torch.ones_like(std), std)
+
+
+def soft_bound_logvar(
+    raw: torch.Tensor, min_logvar: torch.Tensor, max_logvar: torch.Tensor
+) -> torch.Tensor:
+    """PETS' soft bounds on a predicted log-variance: smooth in ``raw``, it approaches
+    ``max_logvar`` from below and ``min_logvar`` from above (standardized target units).
+
+    The one definition of the bounds: :meth:`GaussianEnsemble.forward` and
+    :class:`FoldedEnsemble` both call it.
+    """
+    logvar = max_logvar - F.softplus(max_logvar - raw)
+    return min_logvar + F.softplus(logvar - min_logvar)
 
 
 class GaussianEnsemble(PyroModule):
@@ -134,11 +153,166 @@ class GaussianEnsemble(PyroModule):
     def head_to_gaussian(self, out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Split the head's output into mean and softly bounded log-variance, de-standardized."""
         mean, logvar = out.split(self.output_dim, dim=-1)
-        logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)
-        logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
+        logvar = soft_bound_logvar(logvar, self.min_logvar, self.max_logvar)
         mean = mean * self.target_scale + self.target_loc
         return mean, logvar + 2.0 * torch.log(self.target_scale)
 
     def logvar_bound_penalty(self) -> torch.Tensor:
         """PETS' regularizer that keeps the learned log-variance bounds tight."""
         return 0.01 * (self.max_logvar.sum() - self.min_logvar.sum())
+
+    def folded(self, ensemble_size: int | None = None) -> FoldedEnsemble:
+        """A :class:`FoldedEnsemble` of the current weights, for fast inference.
+
+        :param ensemble_size: members to present (default: this ensemble's); a one-member
+            ensemble may be broadcast to more.
+        """
+        return FoldedEnsemble(self, self.ensemble_size if ensemble_size is None else ensemble_size)
+
+
+# --------------------------------------------------------------------------------------------
+# The folded view: fast inference
+
+
+def _column_major(w: torch.Tensor) -> torch.Tensor:
+    """The same ``[E, in, out]`` values with the ``in`` dimension contiguous."""
+    return w.transpose(1, 2).contiguous().transpose(1, 2)
+
+
+class FoldedEnsemble:
+    """A :class:`GaussianEnsemble`'s weights rearranged for inference (no autograd).
+
+    Input standardization is folded into the first layer (``((x - m) / s) W = x (W / s) -
+    (m / s) W``) and the target's de-standardization into the mean columns of the head, so
+    neither costs a pass over the rows. The first layer is kept as one block per input part
+    and one for the latent: parts are applied by separate matmuls instead of concatenating
+    them, and the latent's block can be applied once per particle, not once per row and step.
+    A snapshot: fold again after the ensemble's weights change.
+
+    :param net: the ensemble.
+    :param ensemble_size: members ``E`` to present: ``net.ensemble_size``, or any when ``net``
+        has one member (its weights are broadcast).
+
+    :ivar bias: first-layer bias with the standardization folded in, ``[E, 1, H0]``.
+    :ivar parts: first-layer weight block of each observed input part, ``[E, d_i, H0]``.
+    :ivar latent_weight: the latent's block ``[E, dz, H0]``, or ``None`` without a latent.
+    :ivar output_dim: size of the target.
+    :ivar widths: hidden layer sizes.
+    """
+
+    def __init__(self, net: GaussianEnsemble, ensemble_size: int) -> None:
+        e = ensemble_size
+        if net.ensemble_size not in (1, e):
+            raise ValueError(f"ensemble of {net.ensemble_size} members, expected 1 or {e}")
+        w_x, w_z, b = (t.detach() for t in net.first_layer())
+        inv_scale = 1.0 / net.input_scale
+        folded = w_x * inv_scale[:, None]
+        self.bias = (b - torch.matmul((net.input_loc * inv_scale), w_x)[:, None]).expand(e, 1, -1)
+        self.parts: list[torch.Tensor] = [
+            p.expand(e, -1, -1) for p in folded.split(list(net.input_dims), dim=1)
+        ]
+        self.latent_weight = w_z.expand(e, -1, -1) if net.latent_dim else None
+        self.hidden = [
+            (layer.weight.detach().expand(e, -1, -1), layer.bias.detach().expand(e, 1, -1))
+            for layer in net.layers[1:]
+        ]
+        d = net.output_dim
+        scale = net.target_scale
+        w_head, b_head = net.head.weight.detach(), net.head.bias.detach()
+        if not net.heteroscedastic:  # a constant log-variance: the head's bias alone
+            w_head = torch.cat((w_head[..., :d], torch.zeros_like(w_head[..., d:])), -1)
+        # Stored transposed (a column-major view): MKL's skinny-output GEMM runs about twice
+        # as fast this way for the head's few output columns (measured, 2 cores).
+        self.head_weight = _column_major(
+            torch.cat((w_head[..., :d] * scale, w_head[..., d:]), -1)
+        ).expand(e, -1, -1)
+        self.head_bias = torch.cat(
+            (b_head[..., :d] * scale + net.target_loc, b_head[..., d:]), -1
+        ).expand(e, 1, -1)
+        self.max_logvar = net.max_logvar.detach()
+        self.min_logvar = net.min_logvar.detach()
+        self.log_target_scale = torch.log(scale)
+        self.output_dim = d
+        self.widths = net.hidden
+        self.groups = 1
+        self._grouped: list[tuple[torch.Tensor, torch.Tensor]] = []
+
+    def first_layer(
+        self, parts: Sequence[torch.Tensor], latent: torch.Tensor | None
+    ) -> torch.Tensor:
+        """First-layer pre-activation of whole rows ``[E, n, H0]`` (the general, unblocked
+        path): ``parts`` are the observed inputs ``[E, n, d_i]``, ``latent [E, n, dz]``."""
+        pre = torch.baddbmm(self.bias, parts[0], self.parts[0])
+        for x, w in zip(parts[1:], self.parts[1:]):
+            pre.baddbmm_(x, w)
+        if self.latent_weight is not None:
+            pre.baddbmm_(latent, self.latent_weight)
+        return pre
+
+    def latent_preactivation(self, latent: torch.Tensor) -> torch.Tensor:
+        """``bias + z W_z`` for each particle slot: ``[E, k, dz] -> [E, k, H0]``."""
+        e, k = latent.shape[:2]
+        if self.latent_weight is None:
+            return self.bias.expand(e, k, -1).contiguous()
+        return torch.baddbmm(self.bias, latent, self.latent_weight)
+
+    def split_rows(self, groups: int) -> None:
+        """Evaluate each member's rows as ``groups`` matmuls of one batch (see ``groups``).
+
+        With 5 members on 2 threads a batched matmul of 5 splits unevenly; 10 half-size
+        matrices split evenly. The weights are repeated per group once, here.
+        """
+        self.groups = groups
+        self._grouped = [
+            (w.repeat_interleave(groups, 0), b.repeat_interleave(groups, 0))
+            for w, b in (*self.hidden, (self.head_weight, self.head_bias))
+        ]
+
+    def trunk_and_head(
+        self,
+        pre: torch.Tensor,
+        buffers: tuple[torch.Tensor, torch.Tensor] | None = None,
+        out: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Hidden layers and head from the first-layer pre-activation ``pre [E, n, H0]``.
+
+        ``pre`` is overwritten. With ``buffers`` (two flat tensors of at least ``E * n *
+        max(hidden)`` elements) and ``out`` no memory is allocated: layers ping-pong between the
+        two buffers, which therefore stay in cache.
+
+        :return: the head's output ``[E, n, 2 * output_dim]``: the mean in target units, then
+            the raw log-variance (see :meth:`gaussian`, :meth:`std`).
+        """
+        e, n, _ = pre.shape
+        layers = [*self.hidden, (self.head_weight, self.head_bias)]
+        g = self.groups
+        if buffers is not None and out is not None and g > 1 and n % g == 0:
+            layers, e, n = self._grouped, e * g, n // g
+            pre = pre.view(e, n, pre.shape[-1])
+        h = F.silu(pre, inplace=True)
+        for i, (w, b) in enumerate(layers[:-1]):
+            if buffers is None:
+                h = torch.baddbmm(b, h, w)
+            else:
+                dst = buffers[i % 2][: e * n * w.shape[-1]].view(e, n, w.shape[-1])
+                h = torch.baddbmm(b, h, w, out=dst)
+            F.silu(h, inplace=True)
+        w, b = layers[-1]
+        if out is None:
+            return torch.baddbmm(b, h, w)
+        torch.baddbmm(b, h, w, out=out.view(e, n, out.shape[-1]))
+        return out
+
+    def bounded_logvar(self, raw: torch.Tensor) -> torch.Tensor:
+        """The soft log-variance bounds (:func:`soft_bound_logvar`), in standardized units."""
+        return soft_bound_logvar(raw, self.min_logvar, self.max_logvar)
+
+    def gaussian(self, out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(mean, log-variance)`` in target units, as :meth:`GaussianEnsemble.forward`."""
+        d = self.output_dim
+        return out[..., :d], self.bounded_logvar(out[..., d:]) + 2.0 * self.log_target_scale
+
+    def std(self, out: torch.Tensor) -> torch.Tensor:
+        """Standard deviation in target units from the head's output."""
+        raw = out[..., self.output_dim :]
+        return torch.exp(0.5 * self.bounded_logvar(raw) + self.log_target_scale)

@@ -16,26 +16,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ghp_pyro.loop import RunDir, RunError  # noqa: E402
-
-
-def bootstrap_interval(values, n_boot: int = 1000, level: float = 0.95, seed: int = 0):
-    """Mean and the ``level`` bootstrap interval of the mean."""
-    x = np.asarray(values, dtype=float)
-    if len(x) == 0:
-        return np.nan, np.nan, np.nan
-    rng = np.random.default_rng(seed)
-    means = rng.choice(x, size=(n_boot, len(x)), replace=True).mean(1)
-    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
-    return float(x.mean()), float(lo), float(hi)
-
-
-def structure_of(rd: RunDir) -> str:
-    """The structure a run directory holds (a user's file: its name without ``.py``)."""
-    import yaml
-
-    name = yaml.safe_load(rd.config.read_text())["structure"]
-    return Path(name).stem if str(name).endswith(".py") else name
+from ghp_pyro import claims  # noqa: E402
+from ghp_pyro.claims import bootstrap_interval  # noqa: E402
+from ghp_pyro.envs.families import DEFAULT_ENV  # noqa: E402
+from ghp_pyro.runs import RunDir, RunError, structure_of  # noqa: E402
 
 
 def learning_curves(runs: list[RunDir]) -> dict[str, list[tuple[float, float, float, float]]]:
@@ -63,8 +47,6 @@ def plot_runs(run_dirs: list[Path], out: Path | None = None, tested: dict | None
     """Write ``learning_curves.png``, ``adaptation.png`` and ``posteriors.png``; with runs of
     more than one structure also the claims' tests (``claims.png``, ``.json``, ``.md``, see
     :mod:`ghp_pyro.claims`), from ``tested`` when the caller has already computed them."""
-    import yaml
-
     runs = [RunDir(d) for d in run_dirs]
     envs = {}
     for i, rd in enumerate(runs):
@@ -74,7 +56,7 @@ def plot_runs(run_dirs: list[Path], out: Path | None = None, tested: dict | None
             raise RunError(f"{rd.path} is given twice")
         if not rd.read_metrics():
             raise RunError(f"{rd.path} holds no episodes yet (no lines in metrics.jsonl)")
-        env = (yaml.safe_load(rd.config.read_text()) or {}).get("env", "cartpole-swingup")
+        env = rd.read_config().get("env", DEFAULT_ENV)
         envs.setdefault(env, rd.path)  # (a config without env is of the default family)
     if len(envs) > 1:
         raise RunError("runs of different families cannot share a plot: " + ", ".join(
@@ -84,8 +66,6 @@ def plot_runs(run_dirs: list[Path], out: Path | None = None, tested: dict | None
         raise RunError(f"--out {out} is a file, not a directory")
     several = len({structure_of(rd) for rd in runs}) > 1
     if several:  # first: it refuses two runs of one structure and seed before anything is written
-        from ghp_pyro import claims
-
         tested = tested or claims.report([rd.path for rd in runs])
     out.mkdir(parents=True, exist_ok=True)
     written = [_plot_learning(runs, out / "learning_curves.png")]
@@ -223,10 +203,9 @@ def _plot_adaptation(runs: list[RunDir], path: Path) -> Path | None:
 
 def _plot_posteriors(runs: list[RunDir], path: Path) -> Path | None:
     """The first latent model's trained per-value latents, and its test latents over adaptation."""
-    from ghp_pyro.baselines.pearl import is_pearl_run
-    from ghp_pyro.loop import Run
+    from ghp_pyro.adaptation import Run
 
-    fitted = [r for r in runs if r.checkpoint.exists() and not is_pearl_run(r.path)]
+    fitted = [r for r in runs if r.checkpoint.exists() and r.kind == "fit"]
     if not fitted:
         return None
     rd = fitted[0]
@@ -277,20 +256,6 @@ def _seen_contexts(run, factor: str) -> list[int]:
         return list(range(len(tasks)))
     f = run.family.factor(factor)
     return sorted({f.index(t[factor]) for t in tasks})
-
-
-def summary_table(run_dirs: list[Path]) -> str:
-    """A plain-text table of the runs' summaries."""
-    rows = []
-    for d in run_dirs:
-        s = json.loads((Path(d) / "summary.json").read_text())
-        rows.append((s["structure"], s["seed"], s["train"]["return"],
-                     s.get("weak", {}).get("return"), s.get("holdout", {}).get("return")))
-    lines = [f"{'structure':<12}{'seed':>5}{'train':>10}{'weak':>10}{'holdout':>10}"]
-    for r in rows:
-        lines.append(f"{r[0]:<12}{r[1]:>5}" + "".join(
-            f"{'-' if v is None else f'{v:.2f}':>10}" for v in r[2:]))
-    return "\n".join(lines)
 
 
 def plot_claims(claims: dict, path: Path) -> Path:

@@ -1,6 +1,10 @@
+import shutil
+from pathlib import Path
+
 import pyro
 import pytest
 import torch
+from click.testing import CliRunner
 
 import ghp_pyro  # noqa: F401  (registers the envs)
 
@@ -13,3 +17,25 @@ def fresh_pyro():
     torch.set_num_threads(2)
     yield
     pyro.clear_param_store()
+
+
+@pytest.fixture(scope="session")
+def _smoke_fit(tmp_path_factory) -> Path:
+    """``ghp-pyro fit --preset smoke`` (the structured model on cartpole, seed 0), once."""
+    from ghp_pyro.cli.main import main
+
+    torch.set_num_threads(2)  # as every test runs
+    run = tmp_path_factory.mktemp("shared") / "run"
+    result = CliRunner().invoke(main, ["fit", "--preset", "smoke", "--run-dir", str(run),
+                                       "--quiet"], catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    return run
+
+
+@pytest.fixture
+def smoke_run(_smoke_fit, tmp_path) -> Path:
+    """A copy of the session's smoke fit in this test's own directory, ``tmp_path / "run"``,
+    to use, break or extend; the same files a fresh ``fit --preset smoke`` writes."""
+    run = tmp_path / "run"
+    shutil.copytree(_smoke_fit, run)
+    return run

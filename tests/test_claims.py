@@ -164,7 +164,7 @@ def test_two_runs_of_one_structure_and_seed_are_refused(runs, tmp_path):
     from click.testing import CliRunner
 
     from ghp_pyro.cli.main import main
-    from ghp_pyro.loop import RunError
+    from ghp_pyro.runs import RunError
 
     # their (seed, task) pairs would replace one another in the comparisons
     with pytest.raises(RunError, match=r"two \w+ runs with seed \d+: .*; pass one run per"):

@@ -107,7 +107,9 @@ def test_same_seed_same_metrics(tmp_path):
     assert a == b
 
 
-def test_sigkill_then_resume_continues_exactly(tmp_path):
+def kill_and_resume(tmp_path, at_line=None):
+    """SIGKILL a fit once ``at_line`` metric lines are written (default: inside the planned
+    episodes), resume it, and check it ends exactly as an uninterrupted fit."""
     config = tmp_path / "slow.yaml"
     config.write_text("loop:\n  rounds: 2\n  episode_steps: 20\n")
     common = ["fit", "--preset", "smoke", "--structure", "structured", "--config", str(config),
@@ -122,7 +124,7 @@ def test_sigkill_then_resume_continues_exactly(tmp_path):
         [sys.executable, "-m", "ghp_pyro.cli.main", *common, "--run-dir", str(killed)],
         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )
-    target = len(expected) // 2 + 3  # inside the planned episodes
+    target = len(expected) // 2 + 3 if at_line is None else at_line
     deadline = time.time() + 240
     metrics = killed / "metrics.jsonl"
     while time.time() < deadline:
@@ -147,9 +149,19 @@ def test_sigkill_then_resume_continues_exactly(tmp_path):
         assert torch.equal(a[key], b[key]), key
 
 
-def test_bad_inputs_are_one_line_exit_2_and_overwrite_nothing(tmp_path):
-    run = tmp_path / "run"
-    assert invoke("fit", "--preset", "smoke", "--run-dir", run, "--quiet").exit_code == 0
+def test_sigkill_then_resume_continues_exactly(tmp_path):
+    kill_and_resume(tmp_path)
+
+
+@pytest.mark.soak
+@pytest.mark.parametrize("at_line", [2, 6, 10, 14, 19, 24, 28])
+def test_sigkill_at_any_episode_then_resume_continues_exactly(tmp_path, at_line):
+    # The 10 random and 20 planned episodes of the smoke fit at 2 rounds: kills across both.
+    kill_and_resume(tmp_path, at_line)
+
+
+def test_bad_inputs_are_one_line_exit_2_and_overwrite_nothing(tmp_path, smoke_run):
+    run = smoke_run
     before = (run / "metrics.jsonl").read_text()
     particles = tmp_path / "particles.yaml"
     particles.write_text("planner:\n  particles: 3\n")
@@ -187,9 +199,8 @@ def test_bad_inputs_are_one_line_exit_2_and_overwrite_nothing(tmp_path):
     assert not (tmp_path / "b").exists()
 
 
-def test_corrupted_checkpoint_exits_2(tmp_path):
-    run = tmp_path / "run"
-    assert invoke("fit", "--preset", "smoke", "--run-dir", run, "--quiet").exit_code == 0
+def test_corrupted_checkpoint_exits_2(smoke_run):
+    run = smoke_run
     data = (run / "checkpoint.pt").read_bytes()
     (run / "checkpoint.pt").write_bytes(data[: len(data) // 2])
     for args in (("adapt", "--run-dir", run), ("fit", "--resume", "--run-dir", run)):
@@ -298,13 +309,11 @@ def test_readmes_python_example_runs_verbatim(tmp_path, monkeypatch, capsys):
     assert any(abs(m) > 1e-3 for m in mean) and any(abs(s - 1) > 1e-3 for s in std)  # adapted
 
 
-def test_python_api_loads_acts_adapts_and_reads_the_posterior(tmp_path):
+def test_python_api_loads_acts_adapts_and_reads_the_posterior(smoke_run):
+    from ghp_pyro.adaptation import Run, TestTimeLearner
     from ghp_pyro.buffer import ReplayBuffer
-    from ghp_pyro.loop import Run, TestTimeLearner
 
-    run_dir = tmp_path / "run"
-    assert invoke("fit", "--preset", "smoke", "--run-dir", run_dir, "--quiet").exit_code == 0
-    run = Run.load(run_dir)
+    run = Run.load(smoke_run)
     task = run.family.split("holdout")[0]
     learner = TestTimeLearner(run, task)
     prior = learner.posterior()
@@ -328,7 +337,8 @@ def test_python_api_loads_acts_adapts_and_reads_the_posterior(tmp_path):
 
 def test_specialist_steps_set_each_per_task_models_training():
     from ghp_pyro.buffer import ReplayBuffer
-    from ghp_pyro.loop import Learner, env_dims, run_episode
+    from ghp_pyro.episodes import env_dims, run_episode
+    from ghp_pyro.learners import make_learner
 
     cfg = resolve("cartpole-swingup", "smoke", structure="specialist")
     family = get_family(cfg.env)
@@ -344,19 +354,17 @@ def test_specialist_steps_set_each_per_task_models_training():
 
     for specialist_steps, expected in ((None, cfg.train.steps), (3, 3)):
         cfg.train.specialist_steps = specialist_steps
-        learner = Learner(cfg, family, tasks, *env_dims(env))
+        learner = make_learner(cfg, family, tasks, *env_dims(env))
         learner.train(buffer, seed=0)
         assert [adam_steps(t) for t in learner.trainers] == [{expected}] * len(tasks)
 
 
-def test_two_runs_loaded_side_by_side_keep_their_own_weights(tmp_path):
-    from ghp_pyro.loop import Run
+def test_two_runs_loaded_side_by_side_keep_their_own_weights(tmp_path, smoke_run):
+    from ghp_pyro.adaptation import Run
 
-    for seed in (0, 1):
-        r = invoke("fit", "--preset", "smoke", "--seed", seed, "--run-dir", tmp_path / str(seed),
-                   "--quiet")
-        assert r.exit_code == 0, r.output
-    first = Run.load(tmp_path / "0")
+    r = invoke("fit", "--preset", "smoke", "--seed", 1, "--run-dir", tmp_path / "1", "--quiet")
+    assert r.exit_code == 0, r.output
+    first = Run.load(smoke_run)  # seed 0
     before = first.learner.structures[0].posterior()
     second = Run.load(tmp_path / "1")  # clears the global store, builds a same-named structure
     a, b = first.learner.structures[0], second.learner.structures[0]
@@ -406,16 +414,16 @@ def test_resume_takes_the_structure_file_by_any_path_to_it(tmp_path, monkeypatch
     assert "does not fit structure" in r.output and "size mismatch" in r.output
 
 
-def test_saving_a_run_after_another_cleared_the_store_is_a_clear_error(tmp_path):
+def test_saving_a_run_after_another_cleared_the_store_is_a_clear_error(smoke_run):
     import pyro
 
+    from ghp_pyro.adaptation import Run
     from ghp_pyro.buffer import ReplayBuffer
     from ghp_pyro.checkpoint import load_checkpoint
-    from ghp_pyro.loop import Run, RunError
+    from ghp_pyro.runs import RunError
 
-    assert invoke("fit", "--preset", "smoke", "--run-dir", tmp_path, "--quiet").exit_code == 0
-    run = Run.load(tmp_path)
-    state = load_checkpoint(tmp_path / "checkpoint.pt")
+    run = Run.load(smoke_run)
+    state = load_checkpoint(smoke_run / "checkpoint.pt")
     buffer = ReplayBuffer.from_state_dict(run.family, state["buffer"])
     run.learner.train(buffer, seed=0)
     assert None not in run.learner.state_dict()["optimizers"][0]
@@ -425,7 +433,7 @@ def test_saving_a_run_after_another_cleared_the_store_is_a_clear_error(tmp_path)
 
 
 def test_latest_points_at_the_last_run_and_leaves_a_users_file_alone(tmp_path):
-    from ghp_pyro.loop import point_latest
+    from ghp_pyro.runs import point_latest
 
     for name in ("a", "b"):
         (tmp_path / name).mkdir()
@@ -440,9 +448,8 @@ def test_latest_points_at_the_last_run_and_leaves_a_users_file_alone(tmp_path):
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="tests the machine without CUDA")
-def test_a_run_trained_on_cuda_is_evaluated_and_plotted_on_the_cpu(tmp_path):
-    run = tmp_path / "run"
-    assert invoke("fit", "--preset", "smoke", "--run-dir", run, "--quiet").exit_code == 0
+def test_a_run_trained_on_cuda_is_evaluated_and_plotted_on_the_cpu(smoke_run):
+    run = smoke_run
     config = run / "config.yaml"
     config.write_text(config.read_text().replace("device: cpu", "device: cuda"))
     r = CliRunner().invoke(main, ["evaluate", "--run-dir", str(run), "--episodes", "1"])

@@ -12,10 +12,10 @@ from click.testing import CliRunner
 from ghp_pyro.baselines.pearl import (
     ContextEncoder,
     PearlLearner,
+    PearlRun,
     TaskBuffers,
     context_of,
     default_run_dir,
-    evaluate_pearl,
     fit_pearl,
     is_pearl_run,
     pearl_preset,
@@ -27,7 +27,7 @@ from ghp_pyro.cli.pearl import ENV_NAMES, PRESETS, TASK_SETS, pearl
 from ghp_pyro.config import PRESETS as GHP_PRESETS
 from ghp_pyro.config import ConfigError
 from ghp_pyro.envs.families import FAMILIES, get_family
-from ghp_pyro.loop import Progress, reseed
+from ghp_pyro.episodes import Progress, reseed
 
 
 @pytest.fixture(autouse=True)
@@ -201,7 +201,7 @@ def test_resume_continues_exactly_and_a_bad_checkpoint_is_named(tmp_path):
     with pytest.raises(CheckpointError, match="not a readable ghp-pyro checkpoint"):
         fit_pearl(cfg, run, resume=True)
     with pytest.raises(CheckpointError, match="not a readable ghp-pyro checkpoint"):
-        evaluate_pearl(run)
+        PearlRun.load(run).evaluate()
     r = CliRunner().invoke(pearl, ["--resume", "--run-dir", str(run), "--quiet"])
     assert r.exit_code == 2 and "not a readable ghp-pyro checkpoint" in r.output, r.output
     save_checkpoint(run / "checkpoint.pt", {"env": "cartpole-swingup", "episode": 3})
@@ -244,7 +244,7 @@ def test_cli_smoke_run_then_evaluate(tmp_path):
     assert r.exit_code == 0, r.output
     assert len(read_jsonl(run / "metrics.jsonl")) == len(metrics)
 
-    result = evaluate_pearl(run, episodes=2)
+    result = PearlRun.load(run).evaluate(episodes=2)
     assert set(result["splits"]) == {"weak", "holdout"}
     assert json.loads((run / "evaluation.json").read_text()) == result
     family = get_family("cartpole-swingup")
@@ -286,7 +286,7 @@ def test_cli_bad_inputs_are_one_line_exit_2(tmp_path):
     assert not is_pearl_run(run)
     r = CliRunner().invoke(pearl, ["--resume", "--run-dir", str(run)])
     assert r.exit_code == 2 and "not a PEARL run" in r.output, r.output
-    (run / "config.yaml").write_text("env: cartpole-swingup\nstructure: pearl\n")
+    (run / "config.yaml").write_text("kind: pearl\nenv: cartpole-swingup\nstructure: pearl\n")
     r = CliRunner().invoke(main, ["fit", "--resume", "--run-dir", str(run)])
     assert r.exit_code == 2 and "holds a PEARL run, not a GHP-MDP run" in r.output, r.output
 
@@ -336,8 +336,8 @@ def test_main_cli_treats_a_pearl_run_like_a_fit(tmp_path):
 
 
 def test_sample_efficiency_ratio_from_real_metric_files(tmp_path):
-    from ghp_pyro.loop import RunDir
     from ghp_pyro.plots import sample_efficiency
+    from ghp_pyro.runs import RunDir
 
     def write_run(path, structure, lines):
         path.mkdir()

@@ -10,7 +10,7 @@ import torch
 import ghp_pyro  # noqa: F401  (registers the environments)
 from ghp_pyro.envs.cartpole import cartpole_dynamics, cartpole_reward, cartpole_termination
 from ghp_pyro.nets import GaussianEnsemble
-from ghp_pyro.planner import CEMConfig, CEMPlanner, FunctionModel, LearnedModel
+from ghp_pyro.planning import CEMConfig, CEMPlanner, FunctionModel, LearnedModel
 
 
 def _line_model(reward_fn, ensemble_size: int = 1) -> FunctionModel:
@@ -246,7 +246,7 @@ def test_warm_start_shifts_the_previous_plan() -> None:
     middle = torch.tensor([[0.5]])
     assert torch.equal(planner.initial_mean(), middle.expand(5, 1))
     first = planner.plan(torch.zeros(1))
-    plan = planner.last_plan.clone()
+    plan = planner._previous_plan.clone()  # the final CEM mean, kept for the warm start
     assert torch.equal(first, plan[0])
     assert torch.equal(planner.initial_mean(), torch.cat((plan[1:], middle)))
     planner.reset()

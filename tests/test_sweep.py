@@ -10,9 +10,12 @@ import torch
 from click.testing import CliRunner
 
 from ghp_pyro import loop
+from ghp_pyro.adaptation import Run
 from ghp_pyro.cli.sweep import sweep
 from ghp_pyro.config import resolve
 from ghp_pyro.envs.families import get_family
+from ghp_pyro.episodes import Progress
+from ghp_pyro.runs import default_run_dir
 from ghp_pyro.sweep import SweepError, parse_seeds
 
 needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None,
@@ -28,7 +31,7 @@ def invoke(*args, catch=False):
 
 
 def run_dir(root, structure, seed):
-    return loop.default_run_dir(resolve(ENV, "smoke", structure=structure, seed=seed), root)
+    return default_run_dir(resolve(ENV, "smoke", structure=structure, seed=seed), root)
 
 
 def read_jsonl(path):
@@ -130,7 +133,7 @@ def test_rerun_redoes_only_unfinished_runs_and_matches_a_direct_fit(swept, share
             raise Stop
 
     with pytest.raises(Stop):
-        loop.fit(cfg, killed, progress=loop.Progress(advance=advance))
+        loop.fit(cfg, killed, progress=Progress(advance=advance))
     assert not (killed / "summary.json").exists() and len(read_jsonl(killed / "metrics.jsonl"))
     checkpointed = torch.load(killed / "checkpoint.pt", weights_only=True)["episode"]
     finished = (killed / "metrics.jsonl").read_text().splitlines()[:checkpointed]
@@ -158,7 +161,7 @@ def test_rerun_redoes_only_unfinished_runs_and_matches_a_direct_fit(swept, share
 
     direct = tmp_path / "direct"
     loop.fit(cfg, direct)
-    loop.evaluate(loop.Run.load(direct))
+    Run.load(direct).evaluate()
     assert read_jsonl(killed / "metrics.jsonl") != []
     assert no_timing(read_jsonl(killed / "metrics.jsonl")) == no_timing(
         read_jsonl(direct / "metrics.jsonl"))
@@ -249,7 +252,7 @@ def test_committed_run_files_without_checkpoints_are_kept_and_reported(swept, tm
 
 
 def test_overrides_name_what_a_config_file_changes_in_the_preset(tmp_path):
-    from ghp_pyro.sweep import overrides
+    from ghp_pyro.sweep_report import overrides
 
     path = tmp_path / "budget.yaml"
     path.write_text("loop: {rounds: 2}\ntrain: {specialist_steps: 5}\n")

@@ -26,7 +26,8 @@ from pyro.infer import TraceMeanField_ELBO
 
 from ghp_pyro import toy as toy_module
 from ghp_pyro.cli.toy import toy
-from ghp_pyro.toy import FACTORS, ToyConfig, ToyError, run_toy
+from ghp_pyro.config import ConfigError
+from ghp_pyro.toy import FACTORS, ToyConfig, run_toy
 
 
 @pytest.fixture(autouse=True)
@@ -135,9 +136,9 @@ def test_cli_bad_values_are_usage_errors(tmp_path, args):
 
 
 def test_config_validation():
-    with pytest.raises(ToyError, match="unknown toy settings"):
+    with pytest.raises(ConfigError, match="unknown toy settings"):
         run_toy(bogus=1)
-    with pytest.raises(ToyError, match="obs_noise"):
+    with pytest.raises(ConfigError, match="obs_noise"):
         ToyConfig(obs_noise=0.0)
 
 
@@ -199,7 +200,7 @@ def test_svi_matches_the_laplace_approximation_of_a_short_random_episode():
     400 steps to converge. A likelihood counted 4 times (as the bug that counted it once per
     ELBO particle did) gives std ratios of 0.49 here."""
     from ghp_pyro.envs.cartpole import CartPoleSwingUpEnv
-    from ghp_pyro.loop import play
+    from ghp_pyro.episodes import play
 
     env = CartPoleSwingUpEnv(pole_length=0.5, action_scale=1.0, goal_x=0.0,
                              reward_mode="squared", track_limit=False)

@@ -27,10 +27,16 @@ import gymnasium as gym
 import torch
 
 from ghp_pyro.envs.ant import DIRECTIONS, LEG_NAMES, ant_termination
-from ghp_pyro.envs.cartpole import cartpole_termination
+from ghp_pyro.envs.cartpole import cartpole_dynamics, cartpole_reward, cartpole_termination
 
 PARTS = ("dynamics", "agent", "reward")
 SPLITS = ("train", "weak", "holdout", "wide")
+#: The family every command uses when none is named.
+DEFAULT_ENV = "cartpole-swingup"
+
+#: A family's true model of one task: batched torch ``dynamics(obs, act, z)`` and
+#: ``reward(obs, act, next_obs, z)`` (``z`` ignored), as the oracle plans with them.
+KnownModel = tuple[Callable[..., torch.Tensor], Callable[..., torch.Tensor]]
 
 
 class TaskError(ValueError):
@@ -113,6 +119,11 @@ class TaskFamily:
     :param num_train: size of the ``train`` split.
     :param num_weak: size of the ``weak`` split.
     :param num_holdout: size of the ``holdout`` split (``None``: every combination).
+    :param true_model: ``(task, env) -> KnownModel`` where the family's dynamics and reward are
+        known in closed form (the oracle plans with them), else ``None``.
+    :param preset_overrides: per preset name (``smoke``, ``cpu``, ``paper``), the values this
+        family sets over the preset's shared base (nested mappings of
+        :class:`ghp_pyro.config.Config` sections), so that a family's settings live with it.
     """
 
     name: str
@@ -124,6 +135,8 @@ class TaskFamily:
     num_weak: int = 5
     num_holdout: int | None = None
     max_episode_steps: int = 1000
+    true_model: Callable[[Task, gym.Env], KnownModel] | None = None
+    preset_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     # Tasks --------------------------------------------------------------------------------
     def factor(self, name: str) -> Factor:
@@ -245,6 +258,15 @@ class TaskFamily:
         return sorted(chosen + extra, key=combos.index)
 
     # Envs ---------------------------------------------------------------------------------
+    @property
+    def has_known_model(self) -> bool:
+        """Whether the family's true model is known, so that an oracle can score returns."""
+        return self.true_model is not None
+
+    def known_model(self, task: Task, env: gym.Env) -> KnownModel | None:
+        """The true dynamics and reward of ``task`` (on ``env``'s settings), or ``None``."""
+        return None if self.true_model is None else self.true_model(task, env)
+
     def env_task_kwargs(self, task: Task) -> dict[str, Any]:
         """The env keywords (and ``reset`` options) that select ``task``."""
         out = {}
@@ -313,6 +335,26 @@ def _direction_factor() -> Factor:
     )
 
 
+def _cartpole_model(task: Task, env: gym.Env) -> KnownModel:
+    eta = torch.tensor([task["action_scale"], task["pole_length"], task["goal_x"]])
+    mode = env.unwrapped.reward_mode
+    return (lambda o, a, z: cartpole_dynamics(o, a, eta),
+            lambda o, a, o2, z: cartpole_reward(o, a, o2, eta, mode=mode))
+
+
+# The Ant families' presets (shared by both): the cpu preset a reduced budget, a smoke test of
+# the method rather than a reproduction (docs/RESULTS.md).
+_ANT_PRESETS: dict[str, dict[str, Any]] = {
+    "cpu": {
+        "model": {"dynamics_hidden": (128, 128)},
+        "train": {"steps": 1000},
+        "planner": {"horizon": 10, "population": 100, "iterations": 3, "particles": 10},
+        "loop": {"random_episodes": 1, "rounds": 3, "episode_steps": 100},
+        "adapt": {"eval_episodes": 2},
+    },
+    "paper": {"loop": {"rounds": 30, "episode_steps": 1000}},
+}
+
 CARTPOLE = TaskFamily(
     name="cartpole-swingup",
     gym_id="ghp_pyro/CartPoleSwingUp-v0",
@@ -328,6 +370,15 @@ CARTPOLE = TaskFamily(
     num_weak=5,
     num_holdout=3,
     max_episode_steps=200,
+    true_model=_cartpole_model,
+    preset_overrides={
+        # The swing-up's reward is a narrow bump, zero almost everywhere: a reward net with a
+        # constant variance (and two layers) fits it; a heteroscedastic one explains it away
+        # and the agent never learns to balance (docs/RESULTS.md).
+        "smoke": {"model": {"heteroscedastic_reward": False}},
+        "cpu": {"model": {"reward_hidden": (64, 64), "heteroscedastic_reward": False}},
+        "paper": {"loop": {"rounds": 15, "episode_steps": 200}},
+    },
 )
 
 DIRECTION_ANT = TaskFamily(
@@ -337,6 +388,7 @@ DIRECTION_ANT = TaskFamily(
     termination=ant_termination,
     num_train=7,
     num_weak=0,
+    preset_overrides=_ANT_PRESETS,
 )
 
 CRIPPLED_LEG_DIRECTION_ANT = TaskFamily(
@@ -349,6 +401,7 @@ CRIPPLED_LEG_DIRECTION_ANT = TaskFamily(
     termination=ant_termination,
     num_train=12,
     num_weak=5,
+    preset_overrides=_ANT_PRESETS,
 )
 
 FAMILIES: dict[str, TaskFamily] = {

@@ -19,8 +19,7 @@ import json
 import re
 from pathlib import Path
 
-from ghp_pyro.claims import seed_interval, verdict
-from ghp_pyro.plots import bootstrap_interval
+from ghp_pyro.claims import bootstrap_interval, seed_interval, verdict
 
 DEFAULT = 5.0
 # the claims tested on first test episodes: (a, b) is "a - b holds"

@@ -19,8 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ghp_pyro.claims import seed_interval, verdict
-from ghp_pyro.plots import bootstrap_interval
+from ghp_pyro.claims import bootstrap_interval, seed_interval, verdict
 
 Values = dict[tuple[int, str], float]
 

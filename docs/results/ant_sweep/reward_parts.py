@@ -14,8 +14,7 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
-from ghp_pyro.loop import RunDir
-from ghp_pyro.plots import structure_of
+from ghp_pyro.runs import RunDir, structure_of
 
 PARTS = ("forward", "ctrl", "survive")
 

@@ -1,3 +1,4 @@
+kind: pearl
 env: cartpole-swingup
 tasks: train
 structure: pearl

@@ -17,9 +17,9 @@ from pathlib import Path
 
 import torch
 
-from ghp_pyro import loop
 from ghp_pyro.config import preset
 from ghp_pyro.envs.families import get_family
+from ghp_pyro.oracle import oracle_return
 
 OUT = Path(__file__).with_name("compare.json")
 
@@ -35,7 +35,8 @@ def main() -> None:
             cfg = preset("cartpole-swingup", "cpu", seed=seed)
             cfg = dataclasses.replace(cfg, planner=dataclasses.replace(cfg.planner, smoothing=rule))
             for task in tasks:
-                ret = loop.oracle_return(cfg, family.make_env(task), task, 0.0, None)
+                # the training phase: done penalty 0
+                ret = oracle_return(cfg, family.make_env(task), task, "train", None)
                 returns[rule].append(round(ret, 3))
         print(f"{rule:>8}: mean {statistics.mean(returns[rule]):.2f} over {len(returns[rule])} "
               f"episodes (min {min(returns[rule]):.2f})")

@@ -27,7 +27,8 @@ import torch
 
 from ghp_pyro import toy
 from ghp_pyro.envs.cartpole import CartPoleSwingUpEnv
-from ghp_pyro.loop import play
+from ghp_pyro.episodes import play
+from ghp_pyro.toy import run as toy_run
 
 OUT = Path(__file__).with_name("laplace.json")
 BUDGETS = (400, 1000, 3000)
@@ -50,11 +51,12 @@ def default_run() -> list[dict]:
         rows.append({"prefix": prefix, **compare(q, data, prior, cfg)})
         return q, loss
 
-    toy.infer_episode = checked
+    # run_toy looks infer_episode up in its own module, so the wrapper goes there
+    toy_run.infer_episode = checked
     try:
         result = toy.run_toy()
     finally:
-        toy.infer_episode = inner
+        toy_run.infer_episode = inner
     per_task = len(rows) // len(result["tasks"])
     for i, row in enumerate(rows):
         row["pole_length"] = result["tasks"][i // per_task]["pole_length"]

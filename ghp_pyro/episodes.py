@@ -1,0 +1,138 @@
+"""Episodes and seeds: what every experiment of ghp-pyro shares.
+
+An :class:`Episode` holds one episode's transitions; :func:`play` runs one on any Gymnasium env
+with any policy (the fit, adaptation, the oracle, PEARL and the toy all act through it). Every
+random draw of a run derives from ``(run seed, purpose, index)`` (:func:`seed_for`), never from
+history, so a run resumed after episode k draws exactly what an uninterrupted run draws.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import gymnasium as gym
+import numpy as np
+import pyro
+import torch
+
+if TYPE_CHECKING:
+    from ghp_pyro.buffer import ReplayBuffer
+    from ghp_pyro.envs.families import Task, TaskFamily
+
+# One table for every kind of run, so that runs of different kinds share the seeds of the
+# purposes they share (PEARL's oracle episodes are the fit's).
+_PURPOSES = {"episode": 0, "train": 1, "adapt": 2, "oracle": 3, "init": 4, "tasks": 5,
+             "collect": 6}
+
+
+def seed_for(cfg: Any, purpose: str, index: int) -> int:
+    """The seed of draw ``index`` for ``purpose`` (a key of the table above) in the run
+    seeded ``cfg.seed``."""
+    return (cfg.seed * 1_000_003 + _PURPOSES[purpose] * 100_003 + index) % (2**31)
+
+
+def reseed(seed: int) -> None:
+    pyro.set_rng_seed(seed)  # python, numpy and torch
+
+
+@dataclass
+class Progress:
+    """Progress reporting hooks (the CLI passes tqdm bars; tests pass nothing)."""
+
+    start: Callable[[int, int, str], None] = lambda total, done, desc: None
+    advance: Callable[[dict], None] = lambda line: None
+    close: Callable[[], None] = lambda: None
+
+
+@dataclass
+class Episode:
+    """The transitions of one episode, and the env's ``info`` of each step."""
+
+    obs: list[np.ndarray] = field(default_factory=list)
+    act: list[np.ndarray] = field(default_factory=list)
+    next_obs: list[np.ndarray] = field(default_factory=list)
+    reward: list[float] = field(default_factory=list)
+    info: list[dict] = field(default_factory=list)
+    terminated: bool = False
+
+    @property
+    def ret(self) -> float:
+        return float(sum(self.reward))
+
+    def __len__(self) -> int:
+        return len(self.reward)
+
+    def reward_parts(self) -> dict[str, float]:
+        """The return split into the parts the env reports in ``info`` as ``reward_<part>``
+        (the Ant envs: ``forward``, the velocity along the task's direction; ``ctrl``;
+        ``survive``), summed over the episode; empty for an env that reports none."""
+        names = [k for k in (self.info[0] if self.info else {}) if k.startswith("reward_")]
+        return {k.removeprefix("reward_"): round(float(sum(i[k] for i in self.info)), 4)
+                for k in names}
+
+    def add_to(self, buffer: ReplayBuffer, task: Task) -> None:
+        if len(self):
+            buffer.add(task, np.stack(self.obs), np.stack(self.act), np.stack(self.next_obs),
+                       np.asarray(self.reward))
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        """``obs``, ``act``, ``next_obs`` and ``reward`` as float32 tensors."""
+        def f32(rows) -> torch.Tensor:
+            return torch.as_tensor(np.asarray(rows), dtype=torch.float32)
+
+        return {"obs": f32(np.stack(self.obs)), "act": f32(np.stack(self.act)),
+                "next_obs": f32(np.stack(self.next_obs)), "reward": f32(self.reward)}
+
+
+def play(
+    env: gym.Env,
+    policy: Callable[[np.ndarray], np.ndarray] | None,
+    steps: int,
+    seed: int,
+    reset_options: dict | None = None,
+    on_step: Callable[[Episode], None] | None = None,
+) -> Episode:
+    """One episode of at most ``steps`` steps; ``policy=None`` acts uniformly at random.
+
+    :param reset_options: passed to ``env.reset`` (a family's task settings).
+    :param on_step: called after every step with the episode so far.
+    """
+    obs, _ = env.reset(seed=seed, options=reset_options)
+    env.action_space.seed(seed)
+    episode = Episode()
+    for _ in range(steps):
+        action = env.action_space.sample() if policy is None else policy(obs)
+        action = np.asarray(action, dtype=np.float32).reshape(env.action_space.shape)
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        episode.obs.append(obs)
+        episode.act.append(action)
+        episode.next_obs.append(next_obs)
+        episode.reward.append(float(reward))
+        episode.info.append(info)
+        if on_step is not None:
+            on_step(episode)
+        obs = next_obs
+        if terminated or truncated:
+            episode.terminated = bool(terminated)
+            break
+    return episode
+
+
+def run_episode(
+    env: gym.Env,
+    family: TaskFamily,
+    task: Task,
+    policy: Callable[[np.ndarray], np.ndarray] | None,
+    steps: int,
+    seed: int,
+    on_step: Callable[[Episode], None] | None = None,
+) -> Episode:
+    """One episode on ``task`` of ``family`` (see :func:`play`)."""
+    return play(env, policy, steps, seed, family.env_task_kwargs(task), on_step)
+
+
+def env_dims(env: gym.Env) -> tuple[int, int]:
+    """The sizes of ``env``'s observations and actions."""
+    return int(env.observation_space.shape[0]), int(env.action_space.shape[0])

@@ -1,0 +1,99 @@
+"""Test-time protocol shared by every kind of run: adapt on a split's tasks, evaluate on the
+``weak`` and ``holdout`` splits.
+
+A run kind (a GHP-MDP fit, :class:`ghp_pyro.adaptation.Run`; PEARL,
+:class:`ghp_pyro.baselines.pearl.PearlRun`) subclasses :class:`TestableRun` and says how it
+meets one unseen task (:meth:`TestableRun.adapt_task`); the files written, their names and
+their summaries are the same for all of them: ``adapt/<split or task>/metrics.jsonl`` and
+``summary.json``, ``evaluation.json``, and the splits' returns in the run's ``summary.json``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+from ghp_pyro.envs.families import Task, TaskFamily
+from ghp_pyro.episodes import Progress
+from ghp_pyro.runs import RunDir, RunError, record_evaluation, summarize_adapt, write_json
+
+#: The splits of an evaluation: weak and strong generalization.
+EVALUATION_SPLITS = ("weak", "holdout")
+
+
+@dataclass
+class TestClock:
+    """Steps and seconds since an adaptation started, for its metric lines."""
+
+    total_steps: int = 0
+    start: float = field(default_factory=time.perf_counter)
+
+    def wall(self) -> float:
+        return time.perf_counter() - self.start
+
+
+class TestableRun:
+    """A loaded run that can meet unseen tasks. Subclasses have ``cfg`` (with ``env``,
+    ``structure``, ``seed``, ``split_seed``), ``rd`` (:class:`~ghp_pyro.runs.RunDir`) and
+    ``family``, and define :meth:`adapt_task` and :meth:`test_episodes`."""
+
+    cfg: Any
+    rd: RunDir
+    family: TaskFamily
+    #: What the progress bar calls an adaptation of this kind of run.
+    progress_name = "adapt"
+
+    def test_episodes(self, evaluation: bool) -> int:
+        """The default number of test episodes per task (of ``evaluate`` or of ``adapt``)."""
+        raise NotImplementedError
+
+    def adapt_task(self, task_index: int, task: Task, episodes: int, clock: TestClock
+                   ) -> Iterator[dict]:
+        """Meet ``task`` (the ``task_index``-th of its split) for ``episodes`` episodes, yielding
+        each episode's metrics line (``clock`` gives its ``total_steps`` and ``wall_s``)."""
+        raise NotImplementedError
+
+    def adapt(self, split: str = "holdout", episodes: int | None = None,
+              progress: Progress | None = None, out_name: str | None = None) -> dict:
+        """Test-time learning on each task of ``split`` (a split name or one task string);
+        writes ``adapt/<out_name or split>/`` and returns its summary."""
+        progress = progress or Progress()
+        tasks = self.family.resolve_tasks(split, self.cfg.split_seed)
+        episodes = self.test_episodes(evaluation=False) if episodes is None else episodes
+        if episodes < 1:
+            raise RunError(f"episodes must be at least 1, not {episodes}")
+        out = self.rd.adapt_dir(out_name or self.family.canonical_spec(split))
+        out.mkdir(parents=True, exist_ok=True)
+        metrics_path = out / "metrics.jsonl"
+        self.rd.write_metrics([], metrics_path)
+        lines: list[dict] = []
+        clock = TestClock()
+        progress.start(len(tasks) * episodes, 0, f"{self.progress_name} {split}")
+        try:
+            for ti, task in enumerate(tasks):
+                for line in self.adapt_task(ti, task, episodes, clock):
+                    clock.total_steps = line["total_steps"]
+                    lines.append(line)
+                    self.rd.append_metric(line, metrics_path)
+                    progress.advance(line)
+        finally:
+            progress.close()
+        summary = summarize_adapt(self.cfg, split, lines)
+        write_json(out / "summary.json", summary)
+        return summary
+
+    def evaluate(self, episodes: int | None = None, progress: Progress | None = None) -> dict:
+        """Weak and strong generalization: :meth:`adapt` on the ``weak`` and ``holdout`` splits
+        (those the family has); writes ``evaluation.json`` and updates ``summary.json``."""
+        episodes = self.test_episodes(evaluation=True) if episodes is None else episodes
+        result: dict[str, Any] = {"env": self.cfg.env, "structure": self.cfg.structure,
+                                  "seed": self.cfg.seed, "episodes_per_task": episodes,
+                                  "splits": {}}
+        for split in EVALUATION_SPLITS:
+            if not self.family.split(split, self.cfg.split_seed):
+                continue
+            result["splits"][split] = self.adapt(split, episodes, progress,
+                                                 out_name=f"eval_{split}")
+        return record_evaluation(self.rd, result)

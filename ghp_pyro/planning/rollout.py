@@ -1,0 +1,132 @@
+"""Trajectory sampling of candidate action sequences, and the early-termination rule.
+
+:func:`evaluate_action_sequences` propagates the particles of every candidate through a
+:class:`~ghp_pyro.planning.PlanningModel` by TS-infinity (Chua, Calandra, McAllister, Levine,
+"Deep Reinforcement Learning in a Handful of Trials using Probabilistic Dynamics Models",
+NeurIPS 2018): each of the ``P`` particles of a candidate keeps one ensemble member for the
+whole horizon and, as in GHP-MDPs, its own sample of the task latents. Rows are laid out as
+described in :mod:`ghp_pyro.planning.models`. The result, a :class:`RolloutResult`, holds each
+candidate's predicted return.
+
+Early termination
+    ``termination_fn(next_obs [E, R, ds]) -> bool [E, R]`` is applied to predicted observations.
+    With ``termination_rule="particle"`` (the paper's text, default) a particle that terminates
+    at any step of the horizon has return ``done_penalty`` (its rewards are discarded) and a
+    candidate's return is the mean over its particles. With ``termination_rule="candidate"``
+    (Algorithm 1's rule) a candidate any of whose particles terminates has return
+    ``done_penalty``. ``done_penalty`` is 0 while training and -100 at test time in the paper;
+    with 0, rewards must be non-negative or terminating scores better than staying alive.
+    A candidate whose return is NaN gets ``-inf``, so that it is never chosen.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+
+from ghp_pyro.planning.models import PlanningModel
+
+Tensor = torch.Tensor
+TerminationFn = Callable[[Tensor], Tensor]
+
+__all__ = ["RolloutResult", "TerminationFn", "evaluate_action_sequences"]
+
+
+@dataclass
+class RolloutResult:
+    """Predicted outcome of a batch of candidate action sequences.
+
+    Particle ``p`` uses ensemble member ``member[p]`` and latent sample ``p``.
+
+    :ivar returns: candidate returns ``[population]`` (after the termination rule).
+    :ivar particle_returns: ``[population, P]``: summed rewards, or ``done_penalty`` where
+        terminated.
+    :ivar terminated: ``[population, P]`` bool: terminated at some step of the horizon.
+    :ivar member: ``[P]`` ensemble member of each particle.
+    :ivar observations: ``[H + 1, population, P, ds]`` predicted trajectories (with
+        ``record=True``), the start included.
+    :ivar rewards: ``[H, population, P]`` predicted rewards (with ``record=True``).
+    """
+
+    returns: Tensor
+    particle_returns: Tensor
+    terminated: Tensor
+    member: Tensor
+    observations: Tensor | None = None
+    rewards: Tensor | None = None
+
+
+def evaluate_action_sequences(
+    model: PlanningModel,
+    obs: Tensor,
+    actions: Tensor,
+    z_dynamics: Tensor,
+    z_reward: Tensor,
+    *,
+    termination_fn: TerminationFn | None = None,
+    termination_rule: Literal["particle", "candidate"] = "particle",
+    done_penalty: float = 0.0,
+    sample_reward: bool = False,
+    generator: torch.Generator | None = None,
+    record: bool = False,
+) -> RolloutResult:
+    """Roll ``P = E * P / E`` particles of each candidate out from ``obs`` and score them.
+
+    :param model: the model to roll out; it lives on ``actions``' device.
+    :param obs: the start observation ``[ds]``, shared by every particle.
+    :param actions: candidate action sequences ``[population, H, da]``.
+    :param z_dynamics: latent of each particle slot ``[E, P / E, dz]``, shared by all
+        candidates (common random numbers, so candidates are ranked on the same draws).
+    :param z_reward: likewise ``[E, P / E, dz_reward]``.
+    :param termination_fn: ``next_obs [E, R, ds] -> bool [E, R]``, or ``None`` for none.
+    :param termination_rule: ``"particle"`` or ``"candidate"`` (see the module docstring).
+    :param done_penalty: return of a terminated particle or candidate.
+    :param sample_reward: draw rewards instead of using the model's mean (where it can).
+    :param generator: random number generator for the model's noise.
+    :param record: keep the trajectories and rewards in the result.
+    """
+    e, k = model.ensemble_size, z_dynamics.shape[1]
+    pop, horizon = actions.shape[:2]
+    device = actions.device
+    obs = torch.as_tensor(obs, dtype=torch.float32, device=device).reshape(-1)
+    rows = obs.expand(e, pop * k, obs.numel()).contiguous()
+    rollout = model.start_rollout(actions, z_dynamics, z_reward, sample_reward, generator)
+    total = torch.zeros(e, pop * k, device=device)
+    done = torch.zeros(e, pop * k, dtype=torch.bool, device=device)
+    trajectory, rewards = [rows.clone()] if record else None, [] if record else None
+    for t in range(horizon):
+        rows, r = rollout.step(t, rows)
+        total += r
+        if termination_fn is not None:
+            done |= termination_fn(rows)
+        if record:
+            trajectory.append(rows.clone())
+            rewards.append(r.clone())
+
+    def per_candidate(x: Tensor) -> Tensor:  # [E, pop * k, ...] -> [pop, P, ...]
+        x = x.reshape(e, pop, k, *x.shape[2:]).transpose(0, 1)
+        return x.reshape(pop, e * k, *x.shape[3:])
+
+    penalty = done_penalty  # a Python scalar: no host-to-device copy per iteration
+    # torch.where, not arithmetic: a terminated particle's rewards may be inf or NaN.
+    particle_returns = per_candidate(torch.where(done, penalty, total))
+    terminated = per_candidate(done)
+    if termination_rule == "particle":
+        returns = particle_returns.mean(1)
+    else:
+        returns = torch.where(terminated.any(1), penalty, per_candidate(total).mean(1))
+    returns = torch.nan_to_num(returns, nan=-math.inf)
+    result = RolloutResult(
+        returns=returns,
+        particle_returns=particle_returns,
+        terminated=terminated,
+        member=torch.arange(e, device=device).repeat_interleave(k),
+    )
+    if record:
+        result.observations = torch.stack([per_candidate(x) for x in trajectory])
+        result.rewards = torch.stack([per_candidate(x) for x in rewards])
+    return result

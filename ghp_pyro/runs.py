@@ -1,0 +1,241 @@
+"""Run directories: the files of one run, written atomically, and what every kind of run
+writes into them alike (summaries, evaluations, versions).
+
+A run directory holds ``config.yaml`` (with the run's ``kind``: ``fit`` for a GHP-MDP fit,
+``pearl`` for the PEARL baseline), ``metrics.jsonl`` (one line per episode, appended and
+fsynced), ``checkpoint.pt`` (:mod:`ghp_pyro.checkpoint`), ``summary.json``, ``oracle.json``,
+``evaluation.json`` and ``adapt/<split or task>/``. Every file but the appended metrics is
+replaced atomically (:func:`write_text`), so a crash never leaves a half-written one.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import yaml
+
+KINDS = ("fit", "pearl")
+
+
+class RunError(ValueError):
+    """A run directory that cannot be used as asked; one line naming the problem."""
+
+
+def write_text(path: str | os.PathLike, text: str) -> None:
+    """Replace ``path``'s contents with ``text`` atomically (a temporary file, then a rename)."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_json(path: str | os.PathLike, data: Any) -> None:
+    write_text(path, json.dumps(data, indent=2))
+
+
+class RunDir:
+    """The files of one run."""
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+
+    config = property(lambda self: self.path / "config.yaml")
+    metrics = property(lambda self: self.path / "metrics.jsonl")
+    checkpoint = property(lambda self: self.path / "checkpoint.pt")
+    summary = property(lambda self: self.path / "summary.json")
+    oracle = property(lambda self: self.path / "oracle.json")
+    evaluation = property(lambda self: self.path / "evaluation.json")
+
+    def adapt_dir(self, split: str) -> Path:
+        return self.path / "adapt" / split.replace("=", "-").replace(",", "_")
+
+    def read_config(self) -> dict[str, Any]:
+        """``config.yaml`` as a dict (empty where it is missing or not a mapping)."""
+        try:
+            data = yaml.safe_load(self.config.read_text())
+        except (OSError, yaml.YAMLError):
+            return {}
+        return data if isinstance(data, dict) else {}
+
+    @property
+    def kind(self) -> str:
+        """The kind of run the directory holds, from its config (``fit`` by default)."""
+        return str(self.read_config().get("kind", "fit"))
+
+    def read_metrics(self, path: Path | None = None) -> list[dict]:
+        path = path or self.metrics
+        if not path.exists():
+            return []
+        lines = []
+        for line in path.read_text().splitlines():
+            try:
+                lines.append(json.loads(line))
+            except json.JSONDecodeError:
+                break  # a line cut by a crash: everything after it is gone too
+        return lines
+
+    def write_metrics(self, lines: list[dict], path: Path | None = None) -> None:
+        write_text(path or self.metrics, "".join(json.dumps(x) + "\n" for x in lines))
+
+    def append_metric(self, line: dict, path: Path | None = None) -> None:
+        with open(path or self.metrics, "a") as f:
+            f.write(json.dumps(line) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+
+def first_difference(saved: dict[str, Any], wanted: dict[str, Any]
+                     ) -> tuple[str, Any, Any] | None:
+    """The first key (in ``wanted``'s order, then ``saved``'s) whose value differs between a
+    run's saved settings and the wanted ones, as ``(key, saved value, wanted value)``; ``None``
+    when they agree. The one test of whether a run directory holds the run asked for."""
+    for key in dict.fromkeys([*wanted, *saved]):
+        if saved.get(key) != wanted.get(key):
+            return key, saved.get(key), wanted.get(key)
+    return None
+
+
+def on_device(cfg: Any, device: str | None, run_dir: str | os.PathLike) -> Any:
+    """A run's config moved to ``device`` (``None``: where it was configured), e.g. a run
+    trained on a GPU evaluated on a laptop; a CUDA device this machine lacks is a RunError."""
+    import dataclasses
+
+    if device is not None:
+        cfg = dataclasses.replace(cfg, device=device)
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        raise RunError(f"{run_dir} runs on cuda, which is not available here; valid: cpu "
+                       "(--device cpu)")
+    return cfg
+
+
+def structure_label(structure: str) -> str:
+    """The short name of a structure: its name, or a ``.py`` file's stem."""
+    return Path(structure).stem if str(structure).endswith(".py") else str(structure)
+
+
+def structure_of(rd: RunDir) -> str:
+    """The structure a run directory holds (a user's file: its name without ``.py``)."""
+    return structure_label(yaml.safe_load(rd.config.read_text())["structure"])
+
+
+def default_run_dir(cfg: Any, root: str | os.PathLike = "runs") -> Path:
+    """``<root>/<env>_<structure label>_seed<seed>`` for a config of any kind."""
+    return Path(root) / f"{cfg.env}_{structure_label(cfg.structure)}_seed{cfg.seed}"
+
+
+def point_latest(run_dir: Path) -> None:
+    """``latest`` beside ``run_dir`` -> ``run_dir`` (a relative symlink), unless a ``latest``
+    there is something other than such a link: a user's file or directory is left alone."""
+    latest = run_dir.parent / "latest"
+    if latest.exists() and not latest.is_symlink():
+        warnings.warn(f"{latest} is not a symlink; left as it is, not pointed at {run_dir.name}",
+                      stacklevel=2)
+        return
+    try:
+        if latest.is_symlink():
+            latest.unlink()
+        latest.symlink_to(run_dir.name)
+    except OSError:
+        pass
+
+
+def versions() -> dict[str, str]:
+    import gymnasium
+    import mujoco
+    import pyro
+
+    import ghp_pyro
+
+    return {"ghp_pyro": ghp_pyro.__version__, "pyro": pyro.__version__,
+            "torch": torch.__version__, "gymnasium": gymnasium.__version__,
+            "mujoco": mujoco.__version__}
+
+
+# ---------------------------------------------------------------------------------------------
+# Numbers as the run files hold them
+
+
+def rounded(x: float | None, digits: int = 4) -> float | None:
+    return None if x is None else round(x, digits)
+
+
+def mean_or_none(xs: list) -> float | None:
+    """The mean of the values that are not ``None``; ``None`` if there are none."""
+    xs = [x for x in xs if x is not None]
+    return float(np.mean(xs)) if xs else None
+
+
+def fraction(ret: float, oracle: float | None) -> float | None:
+    """``ret`` as a fraction of the oracle's return, where there is a meaningful one."""
+    # An oracle that scores nothing (a too-short episode) makes the ratio meaningless.
+    if oracle is None or not math.isfinite(ret) or abs(oracle) < 1e-2:
+        return None
+    return ret / oracle
+
+
+# ---------------------------------------------------------------------------------------------
+# Summaries and evaluations, the same for every kind of run
+
+
+def write_summary(rd: RunDir, summary: dict, last: list[dict]) -> dict:
+    """Write ``summary.json``: ``summary`` plus, as ``train``, the mean return and oracle
+    fraction of ``last`` (each training task's latest episode), keeping the ``weak`` and
+    ``holdout`` entries an evaluation wrote before."""
+    summary = dict(summary, train={
+        "return": rounded(mean_or_none([m["return"] for m in last])),
+        "oracle_fraction": rounded(mean_or_none([m["oracle_fraction"] for m in last])),
+    })
+    previous = json.loads(rd.summary.read_text()) if rd.summary.exists() else {}
+    for split in ("weak", "holdout"):
+        if split in previous:
+            summary[split] = previous[split]
+    write_json(rd.summary, summary)
+    return summary
+
+
+def summarize_adapt(cfg: Any, split: str, lines: list[dict]) -> dict:
+    """An adaptation's ``summary.json``: per task and over tasks, the mean return, the first
+    episode's return and the mean oracle fraction."""
+    per_task: dict[str, dict] = {}
+    for task in dict.fromkeys(m["task"] for m in lines):
+        mine = [m for m in lines if m["task"] == task]
+        per_task[task] = {
+            "return": rounded(mean_or_none([m["return"] for m in mine])),
+            "first_episode_return": mine[0]["return"],
+            "oracle_fraction": rounded(mean_or_none([m["oracle_fraction"] for m in mine])),
+        }
+    return {
+        "env": cfg.env, "structure": cfg.structure, "seed": cfg.seed, "split": split,
+        "episodes_per_task": len(lines) // max(1, len(per_task)),
+        "return": rounded(mean_or_none([t["return"] for t in per_task.values()])),
+        "first_episode_return": rounded(mean_or_none([t["first_episode_return"]
+                                                      for t in per_task.values()])),
+        "oracle_fraction": rounded(mean_or_none([t["oracle_fraction"]
+                                                 for t in per_task.values()])),
+        "tasks": per_task,
+    }
+
+
+def record_evaluation(rd: RunDir, result: dict) -> dict:
+    """Write ``evaluation.json`` and each split's returns into ``summary.json``."""
+    write_json(rd.evaluation, result)
+    if rd.summary.exists():
+        summary = json.loads(rd.summary.read_text())
+        for split, s in result["splits"].items():
+            summary[split] = {"return": s["return"], "oracle_fraction": s["oracle_fraction"],
+                              "first_episode_return": s["first_episode_return"]}
+        write_json(rd.summary, summary)
+    return result
