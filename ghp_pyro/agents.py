@@ -18,7 +18,7 @@ import torch
 from ghp_pyro.buffer import Context
 from ghp_pyro.config import Config
 from ghp_pyro.envs.families import get_family
-from ghp_pyro.planner import CEMConfig, CEMPlanner, LearnedModel
+from ghp_pyro.planning import CEMConfig, CEMPlanner, LearnedModel
 from ghp_pyro.structure import Structure
 
 PHASES = ("train", "test")

@@ -15,7 +15,7 @@ import yaml
 
 from ghp_pyro import validation
 from ghp_pyro.envs.families import DEFAULT_ENV, get_family
-from ghp_pyro.planner import CEMConfig
+from ghp_pyro.planning import CEMConfig
 from ghp_pyro.structure import ModelConfig
 
 PRESETS = ("smoke", "cpu", "paper")

@@ -15,7 +15,7 @@ from ghp_pyro.agents import done_penalty, planner_config
 from ghp_pyro.config import Config
 from ghp_pyro.envs.families import Task, get_family
 from ghp_pyro.episodes import Episode, reseed, run_episode, seed_for
-from ghp_pyro.planner import CEMPlanner, FunctionModel
+from ghp_pyro.planning import CEMPlanner, FunctionModel
 from ghp_pyro.runs import fraction, rounded, write_text
 
 

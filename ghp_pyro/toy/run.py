@@ -17,7 +17,7 @@ Episodes and the random-walk prior
     old belief, and inference after it must move ``z_x`` only.
 
 Control
-    :class:`~ghp_pyro.planner.CEMPlanner` on a :class:`~ghp_pyro.planner.FunctionModel` of
+    :class:`~ghp_pyro.planning.CEMPlanner` on a :class:`~ghp_pyro.planning.FunctionModel` of
     the known dynamics and squared reward conditioned on each particle's latent ``z`` (both
     functions get the whole 3-vector); every planning step draws ``planner.num_latent_samples``
     fresh guide samples, so each candidate is scored under posterior samples.
@@ -44,7 +44,7 @@ from ghp_pyro.envs.cartpole import (
     cartpole_reward,
 )
 from ghp_pyro.episodes import Episode, play
-from ghp_pyro.planner import CEMConfig, CEMPlanner, FunctionModel
+from ghp_pyro.planning import CEMConfig, CEMPlanner, FunctionModel
 from ghp_pyro.toy.config import ToyConfig
 from ghp_pyro.toy.inference import Belief, infer_episode, natural_posterior, to_eta
 from ghp_pyro.toy.plot import write_outputs

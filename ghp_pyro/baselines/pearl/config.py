@@ -23,8 +23,9 @@ from ghp_pyro.runs import write_text
 
 #: The run kind recorded in a PEARL run's ``config.yaml`` (see :attr:`ghp_pyro.runs.RunDir.kind`).
 KIND = "pearl"
-#: The presets of :func:`pearl_preset`.
-PEARL_PRESETS = ("smoke", "cpu", "paper")
+#: The presets of :func:`pearl_preset`: the names of the model's presets (PEARL's ``cpu`` and
+#: ``paper`` are its oracle's).
+PEARL_PRESETS = ghp_config.PRESETS
 #: The task sets a run trains on: the family's ``train`` split (PEARL) or ``wide`` (PEARL-N).
 TASK_SETS = ("train", "wide")
 #: The structure name (what plots and summaries call the run) of each task set.
