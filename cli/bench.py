@@ -1,5 +1,6 @@
 """``ghp-pyro bench``: benchmarks of the hot paths, each measured in one process
-(:mod:`ghp_pyro.bench_planner`, :mod:`ghp_pyro.bench_svi`; numbers in docs/BENCHMARKS.md)."""
+(:mod:`ghp_pyro.bench_planner`, :mod:`ghp_pyro.bench_svi`, :mod:`ghp_pyro.bench_storage`;
+numbers in docs/BENCHMARKS.md)."""
 
 from __future__ import annotations
 
@@ -146,3 +147,33 @@ def svi(env: str, hidden: str, ensemble: int, batch_size: int, repeats: int,
     click.echo(f"pyro SVI step   {result['pyro_ms']:8.2f} ms")
     click.echo(f"hand-written    {result['torch_ms']:8.2f} ms")
     click.echo(f"ratio           {result['ratio']:8.3f}")
+
+
+@bench.command()
+@click.option("--episodes", type=COUNT, default=372, show_default=True,
+              help="Episodes of the synthetic run (default: the paper's Ant budget).")
+@click.option("--steps", type=COUNT, default=1000, show_default=True,
+              help="Transitions per episode.")
+@click.option("--obs-dim", type=COUNT, default=27, show_default=True, help="Observation size.")
+@click.option("--act-dim", type=COUNT, default=8, show_default=True, help="Action size.")
+@click.option("--dir", "directory", type=click.Path(file_okay=False, exists=True), default=None,
+              help="Where the temporary files go (default: the system's temp directory).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def storage(episodes: int, steps: int, obs_dim: int, act_dim: int, directory: str | None,
+            as_json: bool) -> None:
+    """Bytes written and seconds spent saving a fit's replay buffer over a whole run: one file
+    per episode (what a fit does) against the whole buffer in every checkpoint (before)."""
+    from ghp_pyro.bench_storage import bench_storage
+
+    result = bench_storage(episodes, steps, obs_dim, act_dim, directory=directory)
+    if as_json:
+        click.echo(json.dumps(result))
+        return
+    click.echo(f"{result['transitions']} transitions in {episodes} episodes of {steps}")
+    for name, label in (("episode_files", "episode files"), ("whole_buffer", "whole buffer")):
+        r = result[name]
+        click.echo(f"{label:<14}{r['bytes'] / 1e9:9.3f} GB {r['save_s']:9.2f} s "
+                   f"({r['bytes_per_transition']:.0f} bytes per transition)")
+    a = result["append_s"]
+    click.echo(f"appending in memory: {a['doubling']:.2f} s (doubling) vs "
+               f"{a['concatenate']:.2f} s (concatenating)")

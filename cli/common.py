@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import errno
 import sys
 from collections.abc import Callable
 from contextlib import contextmanager
+from pathlib import Path
+from typing import NoReturn
 
 import click
 
@@ -34,19 +37,78 @@ class UsageFailure(click.ClickException):
     exit_code = 2
 
 
-def fail(message: str) -> None:
+class DiskFull(click.ClickException):
+    """A full disk (or quota) while writing: one line, exit code :data:`DISK_FULL_EXIT`."""
+
+    exit_code = 1
+
+
+#: The exit code of a full disk: 1, the code of every failure that is not the input's (a
+#: diverged loss, a failed sweep run), the line saying "disk full".
+DISK_FULL_EXIT = DiskFull.exit_code
+
+#: OS errors of a place that cannot be used as asked (a read-only file system, a file where a
+#: directory should be, no permission): bad input, exit code 2.
+BAD_PLACE_ERRNOS = frozenset({errno.EROFS, errno.ENOTDIR, errno.EEXIST, errno.EISDIR,
+                              errno.EACCES, errno.EPERM, errno.ENAMETOOLONG})
+#: OS errors of a full disk, by what the line calls them: exit code :data:`DISK_FULL_EXIT`.
+NO_SPACE_ERRNOS = {errno.ENOSPC: "disk full", errno.EDQUOT: "disk quota exceeded"}
+
+
+def fail(message: str) -> NoReturn:
     raise UsageFailure(message)
+
+
+def _where(e: OSError) -> str:
+    """The path an OS error names: a temporary file of an atomic write as its directory."""
+    name = e.filename
+    if name is None or isinstance(name, int):
+        return ""
+    name = Path(name.decode(errors="replace") if isinstance(name, bytes) else name)
+    return f"in {name.parent}" if name.name.endswith(".tmp") else str(name)
+
+
+def os_failure(e: OSError) -> NoReturn:
+    """Raise ``e`` as one line: a bad place (exit code 2) or a full disk (exit code 1);
+    any other OS error as it is."""
+    where = _where(e)
+    reason = e.strerror or type(e).__name__
+    if e.errno in NO_SPACE_ERRNOS:
+        writing = f" writing {where}" if where else ""
+        raise DiskFull(f"{NO_SPACE_ERRNOS[e.errno]} ({reason}){writing}: the files written "
+                       "before are kept, a fit's last good checkpoint too; free space and run "
+                       "the command again (fit and pearl: with --resume)") from e
+    if e.errno in BAD_PLACE_ERRNOS:
+        verb = "write" if e.errno == errno.EROFS else "use"
+        fail(f"cannot {verb} {where or 'the file'}: {reason}")
+    raise e
+
+
+def check_dir(path: str | Path, option: str) -> None:
+    """``option path`` must be a directory or able to become one: the first of it and its
+    parents that exists must be a directory (not a file), else one line, exit code 2."""
+    path = Path(path)
+    for p in (path, *path.parents):
+        if p.exists():
+            if not p.is_dir():
+                fail(f"{option} {path} is a file, not a directory" if p == path else
+                     f"{option} {path}: {p} is a file, not a directory")
+            return
 
 
 @contextmanager
 def user_errors():
-    """Bad input of any layer -> one line, exit code 2; a diverged loss -> exit code 1."""
+    """Bad input of any layer -> one line, exit code 2; a diverged loss -> exit code 1; an OS
+    error of a place that cannot be written (:data:`BAD_PLACE_ERRNOS`) -> one line, exit code
+    2; a full disk -> one line, exit code :data:`DISK_FULL_EXIT` (1)."""
     try:
         yield
     except USER_ERRORS as e:
         fail(str(e).splitlines()[0] if str(e) else type(e).__name__)
     except NonFiniteLossError as e:
         raise click.ClickException(f"{e}; the last good checkpoint is kept") from e
+    except OSError as e:
+        os_failure(e)
 
 
 class OneLineErrorGroup(click.Group):
@@ -110,6 +172,21 @@ def progress_bar(quiet: bool, unit: str = "episode",
             state.pop("bar").close()
 
     return Progress(start, advance, close)
+
+
+def announced(progress: Progress, line: str) -> Progress:
+    """``progress`` that prints ``line`` on stderr when the work starts, once: after the run's
+    inputs (config, checkpoint, run directory) are loaded and checked, so that a bad one is
+    the only line printed."""
+    said: list[bool] = []
+
+    def start(total: int, done: int, desc: str) -> None:
+        if not said:
+            said.append(True)
+            click.echo(line, err=True)
+        progress.start(total, done, desc)
+
+    return Progress(start, progress.advance, progress.close)
 
 
 def _set_threads(ctx: click.Context, param: click.Parameter, value: int | None) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 import click
@@ -15,6 +16,8 @@ from ghp_pyro.cli.common import (
     PRESET_CHOICE,
     STRUCTURE_HELP,
     OneLineErrorGroup,
+    announced,
+    check_dir,
     fail,
     oracle_part,
     progress_bar,
@@ -40,7 +43,8 @@ def main() -> None:
 
 @main.command()
 @click.option("--env", "env_name", default=None, help=ENV_HELP + " Default: all.")
-@click.option("--split-seed", default=0, show_default=True, help="Seed of the task splits.")
+@click.option("--split-seed", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Seed of the task splits.")
 @click.option("--json", "as_json", is_flag=True, help="Print JSON (a list of families).")
 def tasks(env_name: str | None, split_seed: int, as_json: bool) -> None:
     """List task families, their factors of variation and their splits."""
@@ -63,6 +67,27 @@ def tasks(env_name: str | None, split_seed: int, as_json: bool) -> None:
         for split, ts in d["splits"].items():
             click.echo(f"  {split} ({len(ts)}): {'; '.join(ts)}")
         click.echo()
+
+
+def _interrupted_before_first_episode(run_dir: str) -> bool:
+    """A fit's directory with nothing to keep: a config and metrics, no checkpoint, summary or
+    evaluation (a fit killed before its first checkpoint)."""
+    path = Path(run_dir)
+    return ((path / "config.yaml").exists() and (path / "metrics.jsonl").exists()
+            and not any((path / n).exists() for n in ("checkpoint.pt", "summary.json",
+                                                      "evaluation.json")))
+
+
+@contextmanager
+def _unfinished_on_interrupt(command: str):
+    """Ctrl-C: one line and exit code 130 (the adaptation is left without its summary, so that
+    plots and claims leave it out), not click's ``Aborted!``."""
+    try:
+        yield
+    except KeyboardInterrupt:
+        click.echo(f"interrupted; the adaptation that was running did not finish and is left "
+                   f"out of plots; run `ghp-pyro {command}` again", err=True)
+        sys.exit(130)
 
 
 def _latest_run(run_dir: str | None) -> Path:
@@ -136,6 +161,10 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
                      "continues it as it was configured")
             if config_file is not None:
                 fail("--resume continues a run with its own config.yaml; drop --config")
+            if _interrupted_before_first_episode(run_dir):
+                click.echo(f"{run_dir} holds no checkpoint (interrupted before its first "
+                           "episode was saved): starting it over", err=True)
+                resume = False
         else:
             cfg = resolve(env_name, preset_name, config_file,
                           structure=structure, seed=seed, device=device)
@@ -146,21 +175,31 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
                 load_structure(path)
                 cfg = dataclasses.replace(cfg, structure=path)
             run_dir = run_dir or str(default_run_dir(cfg))
-            held = [n for n in ("checkpoint.pt", "metrics.jsonl", "summary.json",
-                                "evaluation.json") if (Path(run_dir) / n).exists()]
-            if held:
-                fail(f"{run_dir} already holds a run ({', '.join(held)}); pass --resume to "
-                     "continue it, or --run-dir for a new one")
+            check_dir(run_dir, "--run-dir")
+            if _interrupted_before_first_episode(run_dir):
+                click.echo(f"{run_dir} holds no checkpoint (interrupted before its first "
+                           "episode was saved): starting it over", err=True)
+            else:
+                held = [n for n in ("checkpoint.pt", "metrics.jsonl", "summary.json",
+                                    "evaluation.json") if (Path(run_dir) / n).exists()]
+                if held:
+                    fail(f"{run_dir} already holds a run ({', '.join(held)}); pass --resume "
+                         "to continue it, or --run-dir for a new one")
         if cfg.device == "cuda" and not torch.cuda.is_available():
             fail("device cuda: CUDA is not available here; valid: cpu")
-        click.echo(f"fit {cfg.structure} on {cfg.env} ({cfg.preset} preset, seed {cfg.seed}) "
-                   f"-> {run_dir}", err=True)
+        banner = (f"fit {cfg.structure} on {cfg.env} ({cfg.preset} preset, seed {cfg.seed}) "
+                  f"-> {run_dir}")
         try:
-            summary = loop.fit(cfg, run_dir, resume=resume, progress=progress_bar(quiet),
+            summary = loop.fit(cfg, run_dir, resume=resume,
+                               progress=announced(progress_bar(quiet), banner),
                                tensorboard=tensorboard)
         except KeyboardInterrupt:
-            click.echo(f"interrupted; the last completed episode is saved. Continue with: "
-                       f"ghp-pyro fit --resume --run-dir {run_dir}", err=True)
+            if (Path(run_dir) / "checkpoint.pt").exists():
+                click.echo(f"interrupted; the last completed episode is saved. Continue with: "
+                           f"ghp-pyro fit --resume --run-dir {run_dir}", err=True)
+            else:
+                click.echo(f"interrupted before the first episode was saved; `ghp-pyro fit "
+                           f"--run-dir {run_dir}` starts it over", err=True)
             sys.exit(130)
     train = summary["train"]
     click.echo(f"done in {summary['wall_s']:.0f} s, {summary['total_steps']} steps; "
@@ -190,7 +229,7 @@ def adapt(run_dir, split, episodes, device, quiet):
     """
     from ghp_pyro.run_kinds import load_run
 
-    with user_errors():
+    with user_errors(), _unfinished_on_interrupt("adapt"):
         run = load_run(_latest_run(run_dir), device)
         summary = run.adapt(split, episodes, progress_bar(quiet))
     click.echo(f"{split}: return {summary['return']}, first episode "
@@ -215,7 +254,7 @@ def evaluate(run_dir, episodes, device, quiet):
     """
     from ghp_pyro.run_kinds import load_run
 
-    with user_errors():
+    with user_errors(), _unfinished_on_interrupt("evaluate"):
         result = load_run(_latest_run(run_dir), device).evaluate(episodes, progress_bar(quiet))
     click.echo(f"{'split':<9}{'return':>10}{'first ep.':>11}{'oracle frac.':>14}")
     for split, s in result["splits"].items():
@@ -256,7 +295,10 @@ def plot(run_dirs, out):
     from ghp_pyro.plots import plot_runs
 
     with user_errors():
-        written = plot_runs([Path(d) for d in run_dirs], Path(out) if out else None)
+        if out:
+            check_dir(out, "--out")
+        written = plot_runs([Path(d) for d in run_dirs], Path(out) if out else None,
+                            notify=lambda message: click.echo(message, err=True))
     for path in written:
         click.echo(str(path))
         if path.name == "claims.json":

@@ -21,6 +21,8 @@ from ghp_pyro.baselines.pearl import (
 from ghp_pyro.baselines.pearl import TASK_SETS as PEARL_TASK_SETS
 from ghp_pyro.cli.common import (
     ENV_HELP,
+    announced,
+    check_dir,
     fail,
     oracle_part,
     progress_bar,
@@ -80,11 +82,11 @@ def pearl(env_name: str | None, preset_name: str | None, task_set: str | None,
             env_name = get_family(env_name).name
         cfg, run_dir = _resolve(env_name, preset_name, task_set, seed, run_dir, resume)
 
-    click.echo(f"pearl ({cfg.structure}) on {cfg.env} ({cfg.preset} preset, seed {cfg.seed}) "
-               f"-> {run_dir}", err=True)
+    banner = (f"pearl ({cfg.structure}) on {cfg.env} ({cfg.preset} preset, seed {cfg.seed}) "
+              f"-> {run_dir}")
     try:
         with user_errors():
-            bar = progress_bar(quiet, "iteration", _iteration_postfix)
+            bar = announced(progress_bar(quiet, "iteration", _iteration_postfix), banner)
             summary = fit_pearl(cfg, run_dir, resume=resume, progress=bar)
     except KeyboardInterrupt:
         click.echo(f"interrupted; the last completed iteration is saved. Continue with: "
@@ -104,6 +106,7 @@ def _resolve(env_name: str | None, preset_name: str | None, task_set: str | None
     run_dir = run_dir or str(default_run_dir(fresh))
     path = Path(run_dir)
     if not resume:
+        check_dir(path, "--run-dir")
         if (path / "checkpoint.pt").exists():
             fail(f"{run_dir} already holds a run; pass --resume to continue it, or --run-dir "
                  "for a new one")

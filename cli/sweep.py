@@ -11,7 +11,7 @@ import sys
 
 import click
 
-from ghp_pyro.cli.common import ENV_HELP, PRESET_CHOICE, fail, user_errors
+from ghp_pyro.cli.common import ENV_HELP, PRESET_CHOICE, check_dir, fail, user_errors
 from ghp_pyro.config import STRUCTURE_NAMES
 
 STRUCTURES = ",".join(STRUCTURE_NAMES)
@@ -65,6 +65,7 @@ def sweep(env_name, structures, seeds, preset_name, config_file, root, address, 
         fail(f"--threads-per-run {threads}: must be at least 1")
     if address and num_cpus is not None:
         fail("--num-cpus sizes a local Ray instance; with --address the cluster's CPUs are used")
+    check_dir(root, "--root")
     with user_errors():
         plan = sw.plan_sweep(env_name, sw.parse_structures(structures), sw.parse_seeds(seeds),
                              preset_name, root, config_file)

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import click
 
+from ghp_pyro.cli.common import check_dir, os_failure
 from ghp_pyro.config import ConfigError
 from ghp_pyro.toy import FACTORS, ToyConfig, run_toy
 
@@ -50,10 +51,13 @@ def toy(out_dir: str, quiet: bool, **settings: int) -> None:
     except ConfigError as e:  # "svi_steps must be ..." -> "--svi-steps must be ...", the flag
         field, _, rest = str(e).splitlines()[0].partition(" ")
         raise click.UsageError(f"--{field.replace('_', '-')} {rest}") from None
+    check_dir(out_dir, "--out")  # before the computation, not after it
     try:
         result = run_toy(config, progress=not quiet, out=Path(out_dir))
     except ConfigError as e:  # a diverged SVI: not the user's input
         raise click.ClickException(str(e).splitlines()[0]) from None
+    except OSError as e:  # a read-only file system, a full disk: one line
+        os_failure(e)
     for task in result["tasks"]:
         rows = task["episodes"]
         first = rows[1]

@@ -24,7 +24,7 @@ from ghp_pyro.config import Config
 from ghp_pyro.envs.families import Task, TaskFamily, get_family
 from ghp_pyro.episodes import Episode, env_dims, reseed, run_episode, seed_for
 from ghp_pyro.evaluation import TestableRun, TestClock
-from ghp_pyro.learners import Learner, make_learner
+from ghp_pyro.learners import Learner, check_fit_checkpoint, make_learner
 from ghp_pyro.oracle import episode_line, oracle_return
 from ghp_pyro.runs import RunDir, RunError, on_device
 
@@ -40,13 +40,26 @@ class Run(TestableRun):
     learner: Learner
 
     @classmethod
-    def load(cls, run_dir: str | os.PathLike, device: str | None = None) -> Run:
-        """The run in ``run_dir`` at its last checkpoint, on ``device`` (default: its own)."""
+    def load(cls, run_dir: str | os.PathLike, device: str | None = None, *,
+             rewrites_summary: bool = True) -> Run:
+        """The run in ``run_dir`` at its last checkpoint, on ``device`` (default: its own).
+
+        Everything an adaptation or evaluation reads or rewrites is checked here, before any
+        episode: the config, the checkpoint and (``rewrites_summary``: an evaluation rewrites
+        it at its end; plots that only read the guide pass ``False``) ``summary.json``.
+
+        :raises RunError: when ``run_dir`` holds no run, or its ``summary.json`` is unreadable.
+        :raises CheckpointError: when its checkpoint is missing, unreadable, foreign, lacks
+            what a fit's holds, or does not fit the run's structure.
+        """
         rd = RunDir(run_dir)
         if not rd.config.exists():
             raise RunError(f"{rd.path} is not a run directory (no config.yaml)")
         cfg = on_device(Config.load(rd.config), device, rd.path)
+        if rewrites_summary:
+            rd.check_summary(f"ghp-pyro fit --resume --run-dir {rd.path}")
         state = load_checkpoint(rd.checkpoint)
+        check_fit_checkpoint(state, rd.checkpoint)
         if state.get("env") != cfg.env:
             raise CheckpointError(f"{rd.checkpoint} belongs to env {state.get('env')}, "
                                   f"not {cfg.env}")
@@ -55,7 +68,10 @@ class Run(TestableRun):
         tasks = family.split("train", cfg.split_seed)
         env = family.make_env(tasks[0])
         learner = make_learner(cfg, family, tasks, *env_dims(env))
-        learner.load_state_dict(state["learner"])
+        try:
+            learner.load_state_dict(state["learner"])
+        except CheckpointError as e:  # name the file
+            raise CheckpointError(f"{rd.checkpoint}: {e}") from e
         return cls(cfg, rd, family, env, learner)
 
     def agent(self, task: Task | None = None, phase: str = "test") -> Agent:

@@ -8,10 +8,13 @@ plates). The test task of adaptation is the single context 0 of plates of size 1
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 
+from ghp_pyro.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from ghp_pyro.envs.families import Task, TaskFamily
 
 TASK_CONTEXT = "task"
@@ -110,41 +113,51 @@ class TransitionBatch:
         )
 
 
-@dataclass
+_COLUMNS = ("obs", "act", "next_obs", "reward", "task_index")
+
+
 class ReplayBuffer:
     """All transitions so far, each with the index of its task in ``tasks``.
+
+    The columns (``obs``, ``act``, ``next_obs``, ``reward``, ``task_index``) are views of
+    storage that doubles its capacity when full, so adding an episode costs time in proportion
+    to the episode, not to the buffer.
 
     :param family: the task family.
     :param tasks: the tasks whose transitions it holds, in plate order.
     """
 
-    family: TaskFamily
-    tasks: list[Task]
-    obs: torch.Tensor = field(default=None)  # type: ignore[assignment]
-    act: torch.Tensor = field(default=None)  # type: ignore[assignment]
-    next_obs: torch.Tensor = field(default=None)  # type: ignore[assignment]
-    reward: torch.Tensor = field(default=None)  # type: ignore[assignment]
-    task_index: torch.Tensor = field(default=None)  # type: ignore[assignment]
-
-    def __post_init__(self) -> None:
-        if self.obs is None:
-            self.obs = torch.zeros(0, 0)
-            self.act = torch.zeros(0, 0)
-            self.next_obs = torch.zeros(0, 0)
-            self.reward = torch.zeros(0)
-            self.task_index = torch.zeros(0, dtype=torch.long)
+    def __init__(self, family: TaskFamily, tasks: list[Task], obs: torch.Tensor | None = None,
+                 act: torch.Tensor | None = None, next_obs: torch.Tensor | None = None,
+                 reward: torch.Tensor | None = None, task_index: torch.Tensor | None = None
+                 ) -> None:
+        self.family, self.tasks = family, list(tasks)
+        if obs is None:
+            obs, act, next_obs = torch.zeros(0, 0), torch.zeros(0, 0), torch.zeros(0, 0)
+            reward, task_index = torch.zeros(0), torch.zeros(0, dtype=torch.long)
+        # Given columns are used as they are (a copy's views): storage of exactly their length,
+        # so that adding to one buffer never writes into another's.
+        self._storage = {"obs": obs, "act": act, "next_obs": next_obs, "reward": reward,
+                         "task_index": task_index}
+        self._size = int(task_index.shape[0])
         table = [[i] + list(self.family.indices(t)) for i, t in enumerate(self.tasks)]
         self._context_table = torch.tensor(
             table, dtype=torch.long, device=self.device
         ).reshape(len(self.tasks), -1)
         self._context_names = [TASK_CONTEXT] + [f.name for f in self.family.factors]
 
+    obs = property(lambda self: self._storage["obs"][: self._size])
+    act = property(lambda self: self._storage["act"][: self._size])
+    next_obs = property(lambda self: self._storage["next_obs"][: self._size])
+    reward = property(lambda self: self._storage["reward"][: self._size])
+    task_index = property(lambda self: self._storage["task_index"][: self._size])
+
     def __len__(self) -> int:
-        return int(self.task_index.shape[0])
+        return self._size
 
     @property
     def device(self) -> torch.device:
-        return self.task_index.device
+        return self._storage["task_index"].device
 
     def add(self, task: Task, obs, act, next_obs, reward) -> None:
         """Append transitions of ``task`` (array-likes ``[n, ...]``)."""
@@ -152,19 +165,35 @@ class ReplayBuffer:
             return torch.as_tensor(x, dtype=torch.float32, device=self.device).reshape(
                 len(reward), -1)
 
-        obs, act, next_obs = as2d(obs), as2d(act), as2d(next_obs)
-        reward = torch.as_tensor(reward, dtype=torch.float32, device=self.device).reshape(-1)
-        if len(self) == 0:
-            self.obs, self.act, self.next_obs = obs, act, next_obs
-            self.reward = reward
+        rows = {"obs": as2d(obs), "act": as2d(act), "next_obs": as2d(next_obs),
+                "reward": torch.as_tensor(reward, dtype=torch.float32,
+                                          device=self.device).reshape(-1)}
+        n = len(rows["reward"])
+        rows["task_index"] = torch.full((n,), self.tasks.index(task), dtype=torch.long,
+                                        device=self.device)
+        self.extend(rows)
+
+    def extend(self, rows: dict[str, torch.Tensor]) -> None:
+        """Append rows given as columns (``obs``, ``act``, ``next_obs``, ``reward``,
+        ``task_index``)."""
+        n = int(rows["task_index"].shape[0])
+        if self._size == 0:  # the first rows fix the columns' widths
+            self._storage = {k: rows[k].to(self.device).clone() for k in _COLUMNS}
         else:
-            self.obs = torch.cat([self.obs, obs])
-            self.act = torch.cat([self.act, act])
-            self.next_obs = torch.cat([self.next_obs, next_obs])
-            self.reward = torch.cat([self.reward, reward])
-        idx = torch.full((len(reward),), self.tasks.index(task), dtype=torch.long,
-                         device=self.device)
-        self.task_index = torch.cat([self.task_index, idx])
+            self._reserve(self._size + n)
+            for k in _COLUMNS:
+                self._storage[k][self._size: self._size + n] = rows[k]
+        self._size += n
+
+    def _reserve(self, size: int) -> None:
+        capacity = int(self._storage["task_index"].shape[0])
+        if size <= capacity:
+            return
+        capacity = max(size, 2 * capacity)
+        for k, column in self._storage.items():
+            grown = column.new_empty((capacity, *column.shape[1:]))
+            grown[: self._size] = column[: self._size]
+            self._storage[k] = grown
 
     def of_task(self, task: Task) -> ReplayBuffer:
         """The transitions of one task, as a buffer of its own."""
@@ -207,23 +236,76 @@ class ReplayBuffer:
 
     def copy(self) -> ReplayBuffer:
         """A buffer with the same transitions, to extend without touching this one."""
-        return ReplayBuffer(self.family, self.tasks, self.obs, self.act, self.next_obs,
-                            self.reward, self.task_index)
+        return ReplayBuffer(self.family, self.tasks, *self.columns(self._size).values())
 
     def to(self, device: torch.device | str) -> ReplayBuffer:
         """The buffer on ``device``: its batches are gathered there and what it adds goes
         there."""
-        return ReplayBuffer(self.family, self.tasks, self.obs.to(device), self.act.to(device),
-                            self.next_obs.to(device), self.reward.to(device),
-                            self.task_index.to(device))
+        return ReplayBuffer(self.family, self.tasks,
+                            *(c.to(device) for c in self.columns(self._size).values()))
+
+    def columns(self, stop: int, start: int = 0) -> dict[str, torch.Tensor]:
+        """Rows ``start:stop`` of every column (views)."""
+        return {k: v[start:stop] for k, v in self._storage.items()}
 
     def state_dict(self) -> dict:
-        return {"obs": self.obs, "act": self.act, "next_obs": self.next_obs,
-                "reward": self.reward, "task_index": self.task_index,
-                "tasks": [str(t) for t in self.tasks]}
+        """Every transition, in one dict (a checkpoint that holds the buffer whole)."""
+        columns = {k: v.clone() for k, v in self.columns(self._size).items()}  # not the storage
+        return {**columns, "tasks": [str(t) for t in self.tasks]}
 
     @classmethod
     def from_state_dict(cls, family: TaskFamily, state: dict) -> ReplayBuffer:
         tasks = [family.parse_task(s) for s in state["tasks"]]
-        return cls(family, tasks, state["obs"], state["act"], state["next_obs"],
-                   state["reward"], state["task_index"])
+        return cls(family, tasks, *(state[k] for k in _COLUMNS))
+
+
+class EpisodeStore:
+    """A fit's replay buffer on disk as it grows: one file per episode, written once
+    (atomically) and never rewritten, so that saving costs time and bytes in proportion to the
+    episode. The checkpoint holds the buffer's *manifest*: the tasks and, per episode, its
+    index, row count and SHA-256. So a file written after the last checkpoint (by an episode
+    that a resume reruns, and rewrites) is never read, and a damaged one is detected.
+
+    :param directory: where the episode files go (a run's ``transitions/``).
+    """
+
+    def __init__(self, directory: str | Path) -> None:
+        self.directory = Path(directory)
+
+    def path(self, episode: int) -> Path:
+        return self.directory / f"episode{episode:06d}.pt"
+
+    def write(self, episode: int, buffer: ReplayBuffer, start: int) -> dict:
+        """Write the rows ``start:`` of ``buffer`` (episode ``episode``'s); its manifest entry."""
+        rows = buffer.columns(len(buffer), start)
+        # clone(): a view would save the whole storage behind it
+        digest = save_checkpoint(self.path(episode), {k: v.cpu().clone() for k, v in rows.items()})
+        return {"episode": episode, "rows": len(buffer) - start, "sha256": digest}
+
+    @staticmethod
+    def manifest(buffer: ReplayBuffer, entries: list[dict]) -> dict:
+        """What a checkpoint holds of a buffer stored in episode files."""
+        return {"tasks": [str(t) for t in buffer.tasks], "episode_files": list(entries)}
+
+    def load(self, family: TaskFamily, state: dict) -> tuple[ReplayBuffer, list[dict]]:
+        """The buffer a checkpoint's ``state["buffer"]`` describes, and its manifest entries.
+
+        A checkpoint written before episode files (the whole buffer inside it) loads as well.
+        :raises CheckpointError: when a listed file is missing, damaged or of another size.
+        """
+        if "episode_files" not in state:
+            buffer = ReplayBuffer.from_state_dict(family, state)
+            return buffer, []
+        buffer = ReplayBuffer(family, [family.parse_task(s) for s in state["tasks"]])
+        for entry in state["episode_files"]:
+            path = self.path(entry["episode"])
+            data = path.read_bytes() if path.is_file() else b""
+            if hashlib.sha256(data).hexdigest() != entry["sha256"]:
+                raise CheckpointError(f"{path} is missing or damaged (its checksum is not the "
+                                      "checkpoint's); the run cannot be resumed")
+            rows = load_checkpoint(path)
+            if int(rows["task_index"].shape[0]) != entry["rows"]:
+                raise CheckpointError(f"{path} holds {rows['task_index'].shape[0]} rows, not "
+                                      f"the checkpoint's {entry['rows']}")
+            buffer.extend(rows)
+        return buffer, list(state["episode_files"])

@@ -7,12 +7,16 @@ leaves a truncated checkpoint where a good one was.
 
 from __future__ import annotations
 
+import hashlib
+import io
 import os
 import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
+
+from ghp_pyro.faults import crash_point
 
 FORMAT = "ghp-pyro-checkpoint"
 VERSION = 1
@@ -22,20 +26,24 @@ class CheckpointError(ValueError):
     """A missing, truncated or foreign checkpoint."""
 
 
-def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> None:
-    """Write ``payload`` atomically to ``path``."""
+def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> str:
+    """Write ``payload`` atomically to ``path``; returns the SHA-256 of the bytes written."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    data = io.BytesIO()
+    torch.save({"format": FORMAT, "version": VERSION, **payload}, data)
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
-            torch.save({"format": FORMAT, "version": VERSION, **payload}, f)
+            f.write(data.getbuffer())
             f.flush()
             os.fsync(f.fileno())
+        crash_point(f"replace:{path.name}")
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    return hashlib.sha256(data.getbuffer()).hexdigest()
 
 
 def load_checkpoint(path: str | os.PathLike, map_location: str | None = "cpu") -> dict[str, Any]:

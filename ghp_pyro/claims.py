@@ -93,10 +93,11 @@ def run_curves(rd: RunDir, key: str = "return") -> dict[str, Series]:
     for m in rd.read_metrics():
         if m["phase"] == "train":
             out["train"][seed, m["task"]].append(value(m))
+    done = rd.adaptations()  # an evaluation killed halfway is left out
     for split in ("eval_weak", "eval_holdout"):
-        path = rd.path / "adapt" / split / "metrics.jsonl"
-        if path.exists():
-            for m in sorted(rd.read_metrics(path), key=lambda m: m["episode"]):
+        if split in done:
+            for m in sorted(rd.read_metrics(done[split] / "metrics.jsonl"),
+                            key=lambda m: m["episode"]):
                 out[split][seed, m["task"]].append(value(m))
     return {p: dict(v) for p, v in out.items()}
 

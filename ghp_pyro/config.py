@@ -151,9 +151,6 @@ class Config:
     def to_yaml(self) -> str:
         return yaml.safe_dump(_plain(self.to_dict()), sort_keys=False)
 
-    def save(self, path: str | Path) -> None:
-        Path(path).write_text(self.to_yaml())
-
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Config:
         return _build(cls, data, "config")
@@ -166,7 +163,11 @@ class Config:
 def read_yaml(path: str | Path) -> dict[str, Any]:
     """A YAML mapping from ``path``, or a :class:`ConfigError` in one line."""
     try:
-        data = yaml.safe_load(Path(path).read_text()) or {}
+        data = yaml.safe_load(Path(path).read_text(encoding="utf-8")) or {}
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"cannot read config {path}: not UTF-8 text (byte "
+                          f"0x{e.object[e.start]:02x} at offset {e.start}); save it as UTF-8"
+                          ) from e
     except yaml.MarkedYAMLError as e:  # say where: line and column of the problem
         mark = e.problem_mark or e.context_mark
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""

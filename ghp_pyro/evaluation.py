@@ -66,6 +66,10 @@ class TestableRun:
             raise RunError(f"episodes must be at least 1, not {episodes}")
         out = self.rd.adapt_dir(out_name or self.family.canonical_spec(split))
         out.mkdir(parents=True, exist_ok=True)
+        self.rd.remove_stale_temp_files()
+        # summary.json marks a complete adaptation: gone first, written last, so that a killed
+        # one is never read as complete (plots leave such a directory out).
+        (out / "summary.json").unlink(missing_ok=True)
         metrics_path = out / "metrics.jsonl"
         self.rd.write_metrics([], metrics_path)
         lines: list[dict] = []

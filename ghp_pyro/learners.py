@@ -13,6 +13,7 @@ Two strategies behind one interface (:class:`Learner`):
 
 from __future__ import annotations
 
+import os
 from typing import Any, Protocol
 
 import numpy as np
@@ -30,6 +31,33 @@ from ghp_pyro.runs import RunError
 from ghp_pyro.structure import Structure
 
 SPECIALIST = "specialist"
+
+#: What a fit's checkpoint holds (``loop.fit`` writes it after every episode).
+FIT_CHECKPOINT_KEYS = ("env", "structure", "episode", "total_steps", "wall_s", "learner",
+                       "buffer")
+#: What a learner's state dict holds (:meth:`Learner.state_dict`).
+LEARNER_KEYS = ("structures", "optimizers")
+
+
+def check_fit_checkpoint(state: dict[str, Any], path: str | os.PathLike) -> None:
+    """A loaded checkpoint (``path``'s) must be a GHP-MDP fit's: not another algorithm's (a
+    PEARL checkpoint copied into a fit's run directory), and with every key a fit writes.
+
+    :raises CheckpointError: in one line, naming ``path`` and what is foreign or missing.
+    """
+    algorithm = state.get("algorithm")  # a fit's checkpoint names none; PEARL's says "pearl"
+    if algorithm is not None:
+        name = "PEARL" if algorithm == "pearl" else repr(algorithm)
+        raise CheckpointError(f"{path} is a {name} checkpoint, not a GHP-MDP fit's: a "
+                              "checkpoint belongs in the run directory that wrote it")
+    missing = [k for k in FIT_CHECKPOINT_KEYS if k not in state]
+    learner = state.get("learner")
+    if "learner" not in missing:
+        missing += [f"learner.{k}" for k in LEARNER_KEYS
+                    if not isinstance(learner, dict) or k not in learner]
+    if missing:
+        raise CheckpointError(f"{path} is not a complete checkpoint of a fit: it lacks "
+                              f"{', '.join(missing)}")
 
 
 class TestTimeModel(Protocol):
@@ -148,6 +176,22 @@ class Learner:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a :meth:`state_dict` (a checkpoint's ``learner``).
+
+        :raises CheckpointError: in one line, when it lacks a key, holds another number of
+            models, or does not fit the structure.
+        """
+        if not isinstance(state, dict) or (missing := [k for k in LEARNER_KEYS
+                                                       if k not in state]):
+            lacks = ", ".join(missing) if isinstance(state, dict) else ", ".join(LEARNER_KEYS)
+            raise CheckpointError(f"the checkpoint's learner lacks {lacks}")
+        n = len(self.structures)
+        for key in (*LEARNER_KEYS, *(["pyro_names"] if "pyro_names" in state else [])):
+            value = state[key]
+            if not isinstance(value, (list, tuple)) or len(value) != n:
+                held = len(value) if isinstance(value, (list, tuple)) else "no list of"
+                raise CheckpointError(f"the checkpoint's learner holds {held} {key}, not the "
+                                      f"{n} of structure {self.cfg.structure}")
         for s, sd in zip(self.structures, state["structures"], strict=True):
             try:
                 s.load_state_dict(sd)

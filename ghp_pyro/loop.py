@@ -18,15 +18,16 @@ import pyro
 import torch
 
 from ghp_pyro.agents import Agent, make_planner
-from ghp_pyro.buffer import ReplayBuffer
-from ghp_pyro.checkpoint import load_checkpoint, save_checkpoint
+from ghp_pyro.buffer import EpisodeStore, ReplayBuffer
+from ghp_pyro.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from ghp_pyro.config import Config
 from ghp_pyro.envs.families import Task, get_family
 from ghp_pyro.episodes import Progress, env_dims, reseed, run_episode, seed_for
+from ghp_pyro.faults import crash_point
 from ghp_pyro.inference import member_nll
-from ghp_pyro.learners import make_learner
+from ghp_pyro.learners import check_fit_checkpoint, make_learner
 from ghp_pyro.oracle import episode_line, oracle_return
-from ghp_pyro.runs import RunDir, RunError, point_latest, versions, write_summary
+from ghp_pyro.runs import RunDir, RunError, point_latest, versions, write_summary, write_text
 
 
 def schedule(cfg: Config, tasks: list[Task]) -> list[tuple[str, Task, int]]:
@@ -34,6 +35,28 @@ def schedule(cfg: Config, tasks: list[Task]) -> list[tuple[str, Task, int]]:
     plan = [("random", t, -1) for _ in range(cfg.loop.random_episodes) for t in tasks]
     plan += [("train", t, r) for r in range(cfg.loop.rounds) for t in tasks]
     return plan
+
+
+def resume_state(cfg: Config, rd: RunDir) -> dict:
+    """The checkpoint a fit of ``cfg`` in ``rd`` resumes from, checked before anything runs:
+    a fit's checkpoint of the same family, with ``metrics.jsonl`` holding a line for each of
+    its episodes (so that the resumed fit ends exactly as an uninterrupted one would).
+
+    :raises CheckpointError: when the checkpoint is missing, unreadable or foreign.
+    :raises RunError: when it belongs to another family or the metrics lost its episodes.
+    """
+    state = load_checkpoint(rd.checkpoint)
+    check_fit_checkpoint(state, rd.checkpoint)
+    if state.get("env") != cfg.env:
+        raise RunError(f"{rd.path} holds a run of {state.get('env')}, not {cfg.env}")
+    rd.check_summary(f"ghp-pyro fit --resume --run-dir {rd.path}")
+    done = state["episode"]
+    kept = [m["episode"] for m in rd.read_metrics() if m["episode"] < done]
+    if kept != list(range(done)):
+        raise RunError(f"{rd.metrics} holds {len(kept)} of the {done} episodes the checkpoint "
+                       "has done (lost or cut); the fit cannot continue exactly: start it over "
+                       "in a new --run-dir")
+    return state
 
 
 def fit(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
@@ -52,19 +75,23 @@ def fit(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
     reseed(seed_for(cfg, "init", 0))
     learner = make_learner(cfg, family, tasks, *env_dims(env))
     buffer = ReplayBuffer(family, tasks)
+    store, stored = EpisodeStore(rd.transitions), []  # the buffer on disk, episode by episode
     done, total_steps, wall_before, last_train = 0, 0, 0.0, {}
     if resume:
-        state = load_checkpoint(rd.checkpoint)
-        if state.get("env") != cfg.env:
-            raise RunError(f"{rd.path} holds a run of {state.get('env')}, not {cfg.env}")
-        learner.load_state_dict(state["learner"])
-        buffer = ReplayBuffer.from_state_dict(family, state["buffer"])
+        state = resume_state(cfg, rd)
+        try:
+            learner.load_state_dict(state["learner"])
+        except CheckpointError as e:  # name the file
+            raise CheckpointError(f"{rd.checkpoint}: {e}") from e
+        buffer, stored = store.load(family, state["buffer"])
         done, total_steps = state["episode"], state["total_steps"]
         wall_before, last_train = state["wall_s"], dict(state.get("last_train", {}))
+        rd.remove_stale_temp_files()
         rd.write_metrics([m for m in rd.read_metrics() if m["episode"] < done])
     else:
         rd.path.mkdir(parents=True, exist_ok=True)
-        cfg.save(rd.config)
+        rd.remove_stale_temp_files()
+        write_text(rd.config, cfg.to_yaml())  # atomically, as every file of a run
         rd.write_metrics([])
     point_latest(rd.path)  # now, so that a fit still running or killed is the latest too
     writer = _tensorboard(rd.path) if tensorboard else None
@@ -97,16 +124,21 @@ def fit(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
                 episode.add_to(held_out, task)
                 nll = member_nll(structure, held_out)
                 line.update(last_train, member_nll=[round(float(x), 4) for x in nll])
+            start = len(buffer)
             episode.add_to(buffer, task)
             total_steps = line["total_steps"]
-            # The line first: a kill between the two leaves a line the resume cuts away and an
-            # episode it reruns, never a completed episode without its line.
+            # The line first, then the episode's transitions, then the checkpoint that lists
+            # them: a kill in between leaves a line the resume cuts away and an episode it
+            # reruns, never a completed episode without its line.
             rd.append_metric(line)
+            crash_point("episode-logged")
+            if len(buffer) > start:
+                stored.append(store.write(index, buffer, start))
             save_checkpoint(rd.checkpoint, {
                 "env": cfg.env, "structure": cfg.structure, "episode": index + 1,
                 "total_steps": total_steps, "wall_s": line["wall_s"],
-                "learner": learner.state_dict(), "buffer": buffer.state_dict(),
-                "last_train": last_train,
+                "learner": learner.state_dict(),
+                "buffer": EpisodeStore.manifest(buffer, stored), "last_train": last_train,
             })
             if writer is not None:
                 writer.add_scalar(f"return/{phase}", line["return"], total_steps)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
 
 import matplotlib
@@ -18,6 +19,7 @@ import numpy as np  # noqa: E402
 
 from ghp_pyro import claims  # noqa: E402
 from ghp_pyro.claims import bootstrap_interval  # noqa: E402
+from ghp_pyro.config import read_yaml  # noqa: E402
 from ghp_pyro.envs.families import DEFAULT_ENV  # noqa: E402
 from ghp_pyro.runs import RunDir, RunError, structure_of  # noqa: E402
 
@@ -42,11 +44,14 @@ def learning_curves(runs: list[RunDir]) -> dict[str, list[tuple[float, float, fl
     return curves
 
 
-def plot_runs(run_dirs: list[Path], out: Path | None = None, tested: dict | None = None
-              ) -> list[Path]:
+def plot_runs(run_dirs: list[Path], out: Path | None = None, tested: dict | None = None,
+              notify: Callable[[str], None] = lambda message: None) -> list[Path]:
     """Write ``learning_curves.png``, ``adaptation.png`` and ``posteriors.png``; with runs of
     more than one structure also the claims' tests (``claims.png``, ``.json``, ``.md``, see
-    :mod:`ghp_pyro.claims`), from ``tested`` when the caller has already computed them."""
+    :mod:`ghp_pyro.claims`), from ``tested`` when the caller has already computed them.
+
+    :param notify: told, in one line each, what is left out (an adaptation that did not
+        finish)."""
     runs = [RunDir(d) for d in run_dirs]
     envs = {}
     for i, rd in enumerate(runs):
@@ -54,9 +59,15 @@ def plot_runs(run_dirs: list[Path], out: Path | None = None, tested: dict | None
             raise RunError(f"{rd.path} is not a run directory (no config.yaml)")
         if any(rd.path.resolve() == other.path.resolve() for other in runs[:i]):
             raise RunError(f"{rd.path} is given twice")
-        if not rd.read_metrics():
+        config = _read_run_config(rd)
+        if not _checked_metrics(rd.metrics, rd.read_metrics(), METRIC_KEYS):
             raise RunError(f"{rd.path} holds no episodes yet (no lines in metrics.jsonl)")
-        env = rd.read_config().get("env", DEFAULT_ENV)
+        for sub in _adapt_metrics_paths(rd):
+            _checked_metrics(sub, rd.read_metrics(sub), ADAPT_METRIC_KEYS)
+        for sub in rd.incomplete_adaptations():
+            notify(f"{rd.path}: adapt/{sub.name} did not finish (no summary.json: "
+                   "interrupted?); left out")
+        env = config.get("env", DEFAULT_ENV)
         envs.setdefault(env, rd.path)  # (a config without env is of the default family)
     if len(envs) > 1:
         raise RunError("runs of different families cannot share a plot: " + ", ".join(
@@ -67,12 +78,13 @@ def plot_runs(run_dirs: list[Path], out: Path | None = None, tested: dict | None
     several = len({structure_of(rd) for rd in runs}) > 1
     if several:  # first: it refuses two runs of one structure and seed before anything is written
         tested = tested or claims.report([rd.path for rd in runs])
+    posterior = _posterior_run(runs)  # and a checkpoint that does not load
     out.mkdir(parents=True, exist_ok=True)
     written = [_plot_learning(runs, out / "learning_curves.png")]
     adapt_png = _plot_adaptation(runs, out / "adaptation.png")
     if adapt_png:
         written.append(adapt_png)
-    post_png = _plot_posteriors(runs, out / "posteriors.png")
+    post_png = _plot_posteriors(posterior, out / "posteriors.png")
     if post_png:
         written.append(post_png)
     if several:
@@ -86,6 +98,35 @@ def plot_runs(run_dirs: list[Path], out: Path | None = None, tested: dict | None
         path.write_text(json.dumps(ratios, indent=2))
         written.append(path)
     return written
+
+
+def _read_run_config(rd: RunDir) -> dict:
+    """A run's ``config.yaml``, checked before anything is drawn: a YAML mapping that names
+    the run's structure and seed (else a one-line :class:`~ghp_pyro.config.ConfigError` or
+    :class:`~ghp_pyro.runs.RunError`)."""
+    config = read_yaml(rd.config)
+    missing = [k for k in ("structure", "seed") if k not in config]
+    if missing:
+        raise RunError(f"{rd.config} names no {' and no '.join(missing)}: not a run's config")
+    return config
+
+
+#: What the plots and claims read of each line of a run's ``metrics.jsonl``, and of an
+#: adaptation's (``adapt/*/metrics.jsonl``).
+METRIC_KEYS = ("phase", "task", "return", "total_steps")
+ADAPT_METRIC_KEYS = ("episode", "task", "return")
+
+
+def _checked_metrics(path: Path, lines: list, keys: tuple[str, ...]) -> list[dict]:
+    """``lines`` (of ``path``), each an episode's line with ``keys``, else a one-line
+    :class:`~ghp_pyro.runs.RunError` before anything is drawn."""
+    for number, line in enumerate(lines, 1):
+        missing = ([k for k in keys if k not in line] if isinstance(line, dict)
+                   else list(keys))
+        if missing:
+            raise RunError(f"{path} line {number} is not an episode's line (no "
+                           f"{', '.join(missing)})")
+    return lines
 
 
 #: Episodes that show what a method has learned: planned ones for a model, PEARL's with z
@@ -156,14 +197,17 @@ def _plot_learning(runs: list[RunDir], path: Path) -> Path:
     return path
 
 
+def _adapt_metrics_paths(rd: RunDir) -> list[Path]:
+    """The metrics of the run's adaptations that finished."""
+    return [sub / "metrics.jsonl" for sub in rd.adaptations().values()]
+
+
 def _adapt_metrics(rd: RunDir) -> dict[str, list[dict]]:
     out = {}
-    root = rd.path / "adapt"
-    if root.is_dir():
-        for sub in sorted(root.iterdir()):
-            metrics = rd.read_metrics(sub / "metrics.jsonl")
-            if metrics:
-                out[sub.name] = metrics
+    for path in _adapt_metrics_paths(rd):
+        metrics = rd.read_metrics(path)
+        if metrics:
+            out[path.parent.name] = metrics
     return out
 
 
@@ -201,15 +245,24 @@ def _plot_adaptation(runs: list[RunDir], path: Path) -> Path | None:
     return path
 
 
-def _plot_posteriors(runs: list[RunDir], path: Path) -> Path | None:
-    """The first latent model's trained per-value latents, and its test latents over adaptation."""
+def _posterior_run(runs: list[RunDir]):
+    """The first fitted run with a checkpoint, loaded (an :class:`~ghp_pyro.adaptation.Run`),
+    whose posteriors are drawn; ``None`` where there is none."""
     from ghp_pyro.adaptation import Run
 
     fitted = [r for r in runs if r.checkpoint.exists() and r.kind == "fit"]
     if not fitted:
         return None
-    rd = fitted[0]
-    run = Run.load(rd.path, device="cpu")  # reads the guide only; a cuda run plots anywhere
+    # reads the guide only: a cuda run plots anywhere, and its summary.json is not read
+    return Run.load(fitted[0].path, device="cpu", rewrites_summary=False)
+
+
+def _plot_posteriors(run, path: Path) -> Path | None:
+    """The first latent model's trained per-value latents, and its test latents over adaptation
+    (``run``: :func:`_posterior_run`'s)."""
+    if run is None:
+        return None
+    rd = run.rd
     structure = run.learner.structures[0]
     if not structure.has_latents:
         return None

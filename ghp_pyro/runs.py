@@ -22,6 +22,8 @@ import numpy as np
 import torch
 import yaml
 
+from ghp_pyro.faults import crash_point
+
 KINDS = ("fit", "pearl")
 
 
@@ -36,6 +38,9 @@ def write_text(path: str | os.PathLike, text: str) -> None:
     try:
         with os.fdopen(fd, "w") as f:
             f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        crash_point(f"replace:{path.name}")
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -58,6 +63,17 @@ class RunDir:
     summary = property(lambda self: self.path / "summary.json")
     oracle = property(lambda self: self.path / "oracle.json")
     evaluation = property(lambda self: self.path / "evaluation.json")
+    transitions = property(lambda self: self.path / "transitions")
+
+    def remove_stale_temp_files(self) -> list[Path]:
+        """Delete the temporary files an interrupted atomic write left (``*.tmp``: a write is
+        complete only once renamed), here and in ``transitions/`` and ``adapt/*/``; the run
+        directory must not be in use by another process."""
+        stale = [p for pattern in ("*.tmp", "transitions/*.tmp", "adapt/*/*.tmp")
+                 for p in self.path.glob(pattern)]
+        for p in stale:
+            p.unlink(missing_ok=True)
+        return stale
 
     def adapt_dir(self, split: str) -> Path:
         return self.path / "adapt" / split.replace("=", "-").replace(",", "_")
@@ -65,8 +81,8 @@ class RunDir:
     def read_config(self) -> dict[str, Any]:
         """``config.yaml`` as a dict (empty where it is missing or not a mapping)."""
         try:
-            data = yaml.safe_load(self.config.read_text())
-        except (OSError, yaml.YAMLError):
+            data = yaml.safe_load(self.config.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, yaml.YAMLError):
             return {}
         return data if isinstance(data, dict) else {}
 
@@ -74,6 +90,36 @@ class RunDir:
     def kind(self) -> str:
         """The kind of run the directory holds, from its config (``fit`` by default)."""
         return str(self.read_config().get("kind", "fit"))
+
+    def check_summary(self, rewrite: str) -> None:
+        """``summary.json``, where there is one, must be a JSON object (an evaluation rewrites
+        it at its end): else a one-line :class:`RunError`, before any work, saying how to
+        rewrite it (``rewrite``: the command that does)."""
+        if not self.summary.exists():
+            return
+        try:
+            summary = json.loads(self.summary.read_text(encoding="utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            problem = "is not valid JSON (truncated?)"
+        else:
+            if isinstance(summary, dict):
+                return
+            problem = "is not a JSON object"
+        raise RunError(f"{self.summary} {problem}; delete it and run `{rewrite}` to rewrite it")
+
+    def adaptations(self) -> dict[str, Path]:
+        """The run's complete adaptations by name (``adapt/<name>/``, sorted): those with a
+        ``summary.json``, which an adaptation writes last and removes first, so that one
+        killed halfway is not among them (:meth:`incomplete_adaptations`)."""
+        root = self.path / "adapt"
+        subs = sorted(p for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
+        return {p.name: p for p in subs if (p / "summary.json").is_file()}
+
+    def incomplete_adaptations(self) -> list[Path]:
+        """``adapt/<name>/`` directories of adaptations that did not finish (no summary)."""
+        root = self.path / "adapt"
+        subs = sorted(p for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
+        return [p for p in subs if not (p / "summary.json").is_file()]
 
     def read_metrics(self, path: Path | None = None) -> list[dict]:
         path = path or self.metrics

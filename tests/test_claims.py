@@ -34,6 +34,7 @@ def write_run(root, structure, seed, train, weak, holdout, rounds=3):
                      "oracle_fraction": None} for t, v in values.items() for e in range(2)]
         (d / "adapt" / split / "metrics.jsonl").write_text(
             "".join(json.dumps(m) + "\n" for m in episodes))
+        (d / "adapt" / split / "summary.json").write_text("{}")  # it finished
     return d
 
 

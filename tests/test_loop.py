@@ -107,6 +107,16 @@ def test_same_seed_same_metrics(tmp_path):
     assert a == b
 
 
+def fit_buffer(run_dir):
+    """The replay buffer a fit's checkpoint holds (its episode files)."""
+    from ghp_pyro.buffer import EpisodeStore
+    from ghp_pyro.config import Config
+
+    state = torch.load(Path(run_dir) / "checkpoint.pt", weights_only=True)
+    family = get_family(Config.load(Path(run_dir) / "config.yaml").env)
+    return EpisodeStore(Path(run_dir) / "transitions").load(family, state["buffer"])[0]
+
+
 def kill_and_resume(tmp_path, at_line=None):
     """SIGKILL a fit once ``at_line`` metric lines are written (default: inside the planned
     episodes), resume it, and check it ends exactly as an uninterrupted fit."""
@@ -143,10 +153,9 @@ def kill_and_resume(tmp_path, at_line=None):
     # a fit rerun from scratch would give the same lines but new timings: the finished ones
     # must be kept as they were, wall_s included
     assert metrics.read_text().splitlines()[: done["episode"]] == finished
-    a = torch.load(reference / "checkpoint.pt", weights_only=True)["buffer"]
-    b = torch.load(killed / "checkpoint.pt", weights_only=True)["buffer"]
+    a, b = fit_buffer(reference), fit_buffer(killed)
     for key in ("obs", "act", "next_obs", "reward", "task_index"):
-        assert torch.equal(a[key], b[key]), key
+        assert torch.equal(getattr(a, key), getattr(b, key)), key
 
 
 def test_sigkill_then_resume_continues_exactly(tmp_path):
@@ -418,13 +427,10 @@ def test_saving_a_run_after_another_cleared_the_store_is_a_clear_error(smoke_run
     import pyro
 
     from ghp_pyro.adaptation import Run
-    from ghp_pyro.buffer import ReplayBuffer
-    from ghp_pyro.checkpoint import load_checkpoint
     from ghp_pyro.runs import RunError
 
     run = Run.load(smoke_run)
-    state = load_checkpoint(smoke_run / "checkpoint.pt")
-    buffer = ReplayBuffer.from_state_dict(run.family, state["buffer"])
+    buffer = fit_buffer(smoke_run)
     run.learner.train(buffer, seed=0)
     assert None not in run.learner.state_dict()["optimizers"][0]
     pyro.clear_param_store()  # what loading another run does

@@ -94,7 +94,8 @@ def run_toy(
         "tasks": [{"pole_length", "episodes": [{"episode", "goal_x", "distance",
         "random", "eta_a": {"mean", "std", "true", ...}, "eta_l", "eta_x",
         "svi_loss"}, ...]}]}``; episode 0 is the prior (``distance`` ``None``).
-    :raises ~ghp_pyro.config.ConfigError: on an unknown or bad setting, or a diverged SVI.
+    :raises ~ghp_pyro.config.ConfigError: on an unknown or bad setting, an ``out`` that cannot
+        be a directory (checked before the computation), or a diverged SVI.
     """
     config = config if config is not None else ToyConfig()
     if overrides:
@@ -104,6 +105,8 @@ def run_toy(
             raise ConfigError(f"unknown toy settings: {', '.join(unknown)}")
         fields.update(overrides)
         config = ToyConfig(**fields)  # type: ignore[arg-type]
+    if out is not None:
+        _check_out(Path(out))
     pyro.clear_param_store()
     start = time.perf_counter()
     # Every tensor here has a few hundred rows: intra-op threads only add wake-up latency
@@ -144,6 +147,16 @@ def run_toy(
     if out is not None:
         write_outputs(result, Path(out))
     return result
+
+
+def _check_out(out: Path) -> None:
+    """``out`` must be a directory or able to become one: the first of it and its parents
+    that exists is a directory, not a file."""
+    for p in (out, *out.parents):
+        if p.exists():
+            if not p.is_dir():
+                raise ConfigError(f"out {out}: {p} is a file, not a directory")
+            return
 
 
 def _run_task(config: ToyConfig, index: int, pole_length: float, bar) -> dict:

@@ -22,7 +22,7 @@ import pyro
 import torch
 
 from ghp_pyro import nets
-from ghp_pyro.buffer import ReplayBuffer
+from ghp_pyro.buffer import EpisodeStore, ReplayBuffer
 from ghp_pyro.config import Config
 from ghp_pyro.envs.families import get_family
 from ghp_pyro.inference import Trainer, member_nll
@@ -49,7 +49,7 @@ def main(run_dir: str, steps: int) -> None:
     cfg = Config.load(f"{run_dir}/config.yaml")
     state = torch.load(f"{run_dir}/checkpoint.pt", weights_only=True)
     family = get_family(cfg.env)
-    train, held = split(ReplayBuffer.from_state_dict(family, state["buffer"]))
+    train, held = split(EpisodeStore(f"{run_dir}/transitions").load(family, state["buffer"])[0])
     members = cfg.model.ensemble_size
     penalty = nets.GaussianEnsemble.logvar_bound_penalty
     obs_dim, act_dim = train.obs.shape[1], train.act.shape[1]

@@ -54,6 +54,9 @@ from ghp_pyro.runs import (
 PHASES = ("initial", "prior", "posterior", "posterior_rl")
 #: The ``algorithm`` a PEARL checkpoint names.
 ALGORITHM = "pearl"
+#: What a PEARL checkpoint holds (:meth:`PearlRun.checkpoint`).
+CHECKPOINT_KEYS = ("algorithm", "env", "tasks", "structure", "iteration", "episode",
+                   "total_steps", "wall_s", "learner", "replay", "context")
 
 
 def training_tasks(cfg: PearlConfig, family: TaskFamily | None = None) -> list[Task]:
@@ -121,8 +124,13 @@ class PearlRun(TestableRun):
     def load(cls, run_dir: str | os.PathLike, device: str | None = None) -> PearlRun:
         """The run in ``run_dir`` at its last checkpoint (on ``device``, default: its own).
 
-        :raises RunError: when ``run_dir`` holds no PEARL run.
-        :raises CheckpointError: when its checkpoint is missing, unreadable or foreign.
+        Everything an evaluation reads or rewrites is checked here, before any episode: the
+        config, ``summary.json`` and the checkpoint.
+
+        :raises RunError: when ``run_dir`` holds no PEARL run, or its ``summary.json`` is
+            unreadable (:meth:`restore`).
+        :raises CheckpointError: when its checkpoint is missing, unreadable, foreign or lacks
+            what a PEARL checkpoint holds.
         """
         rd = RunDir(run_dir)
         if not rd.config.exists():
@@ -135,16 +143,40 @@ class PearlRun(TestableRun):
         return run
 
     def restore(self, state: dict[str, Any]) -> None:
-        """Load nets, optimizers and buffers from a checkpoint of this config."""
+        """Load nets, optimizers and buffers from a checkpoint of this config (of an
+        evaluation or a resumed fit: both rewrite ``summary.json``, checked here too).
+
+        :raises CheckpointError: in one line naming the file, when the checkpoint is not
+            PEARL's (a fit's copied in), lacks what a PEARL checkpoint holds, or belongs to
+            another family, task set or size of nets or buffers.
+        :raises RunError: when the run's ``summary.json`` is unreadable.
+        """
+        path = self.rd.checkpoint
         if state.get("algorithm") != ALGORITHM:
-            raise CheckpointError(f"{self.rd.checkpoint} is not a PEARL checkpoint")
+            fit = " (a GHP-MDP fit's)" if "algorithm" not in state and "buffer" in state else ""
+            raise CheckpointError(f"{path} is not a PEARL checkpoint{fit}")
+        missing = [k for k in CHECKPOINT_KEYS if k not in state]
+        for part, keys in (("learner", ("nets", "optimizers")),
+                           ("replay", ("capacity", "size", "pos", *TaskBuffers.FIELDS)),
+                           ("context", ("capacity", "size", "pos", *TaskBuffers.FIELDS))):
+            if part not in missing:
+                value = state[part]
+                missing += [f"{part}.{k}" for k in keys
+                            if not isinstance(value, dict) or k not in value]
+        if missing:
+            raise CheckpointError(f"{path} is not a complete PEARL checkpoint: it lacks "
+                                  f"{', '.join(missing)}")
         if state.get("env") != self.cfg.env or state.get("tasks") != self.cfg.tasks:
             raise CheckpointError(
-                f"{self.rd.checkpoint} belongs to {state.get('env')} ({state.get('tasks')} "
+                f"{path} belongs to {state.get('env')} ({state.get('tasks')} "
                 f"tasks), not {self.cfg.env} ({self.cfg.tasks} tasks)")
-        self.learner.load_state_dict(state["learner"])
-        self.replay.load_state_dict(state["replay"])
-        self.context.load_state_dict(state["context"])
+        try:
+            self.learner.load_state_dict(state["learner"])
+            self.replay.load_state_dict(state["replay"])
+            self.context.load_state_dict(state["context"])
+        except CheckpointError as e:  # name the file
+            raise CheckpointError(f"{path}: {e}") from e
+        self.rd.check_summary(f"ghp-pyro pearl --resume --run-dir {self.rd.path}")
 
     def checkpoint(self, iteration: int, episode: int, total_steps: int, wall: float,
                    last_train: dict[str, float]) -> None:
