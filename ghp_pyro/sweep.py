@@ -207,9 +207,7 @@ def execute_run(cfg: Config, run_dir: str, threads: int = 1) -> dict:
     if action in (FIT, RESUME):
         # A fit makes any older evaluation stale (and summarize_fit would carry it over).
         rd.evaluation.unlink(missing_ok=True)
-        rd.summary.unlink(missing_ok=True)
-        for tmp in rd.path.glob(rd.checkpoint.name + ".*.tmp"):  # left by a killed worker
-            tmp.unlink(missing_ok=True)
+        rd.summary.unlink(missing_ok=True)  # (fit removes what a killed worker left)
         loop.fit(cfg, run_dir, resume=action == RESUME)
     if action != SKIP:
         Run.load(run_dir).evaluate()

@@ -300,6 +300,7 @@ def fit_pearl(cfg: PearlConfig, run_dir: str | os.PathLike, resume: bool = False
         rd.path.mkdir(parents=True, exist_ok=True)
         cfg.save(rd.config)
         rd.write_metrics([])
+    rd.remove_stale_temp_files()  # left by a kill between a temporary file and its rename
     point_latest(rd.path)
     t_start = time.perf_counter() - wall_before
     progress.start(cfg.iterations, start, cfg.structure)
