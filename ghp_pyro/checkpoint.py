@@ -10,13 +10,12 @@ from __future__ import annotations
 import hashlib
 import io
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from ghp_pyro.faults import crash_point
+from ghp_pyro.files import write_atomically
 
 FORMAT = "ghp-pyro-checkpoint"
 VERSION = 1
@@ -32,17 +31,7 @@ def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> str:
     path.parent.mkdir(parents=True, exist_ok=True)
     data = io.BytesIO()
     torch.save({"format": FORMAT, "version": VERSION, **payload}, data)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data.getbuffer())
-            f.flush()
-            os.fsync(f.fileno())
-        crash_point(f"replace:{path.name}")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_atomically(path, data.getbuffer())
     return hashlib.sha256(data.getbuffer()).hexdigest()
 
 

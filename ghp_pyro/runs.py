@@ -13,7 +13,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 import warnings
 from pathlib import Path
 from typing import Any
@@ -22,7 +21,7 @@ import numpy as np
 import torch
 import yaml
 
-from ghp_pyro.faults import crash_point
+from ghp_pyro.files import write_atomically
 
 KINDS = ("fit", "pearl")
 
@@ -33,18 +32,7 @@ class RunError(ValueError):
 
 def write_text(path: str | os.PathLike, text: str) -> None:
     """Replace ``path``'s contents with ``text`` atomically (a temporary file, then a rename)."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        crash_point(f"replace:{path.name}")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_atomically(path, text.encode())
 
 
 def write_json(path: str | os.PathLike, data: Any) -> None:
