@@ -68,10 +68,7 @@ class Run(TestableRun):
         tasks = family.split("train", cfg.split_seed)
         env = family.make_env(tasks[0])
         learner = make_learner(cfg, family, tasks, *env_dims(env))
-        try:
-            learner.load_state_dict(state["learner"])
-        except CheckpointError as e:  # name the file
-            raise CheckpointError(f"{rd.checkpoint}: {e}") from e
+        learner.restore(state, rd.checkpoint)
         return cls(cfg, rd, family, env, learner)
 
     def agent(self, task: Task | None = None, phase: str = "test") -> Agent:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import io
 import os
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +34,19 @@ def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> str:
     torch.save({"format": FORMAT, "version": VERSION, **payload}, data)
     write_atomically(path, data.getbuffer())
     return hashlib.sha256(data.getbuffer()).hexdigest()
+
+
+def missing_keys(state: dict[str, Any], keys: Sequence[str],
+                 nested: Mapping[str, Sequence[str]] | None = None) -> list[str]:
+    """What a loaded checkpoint lacks: each of ``keys`` not in ``state``, then, for each part of
+    ``nested`` that ``state`` has, ``part.key`` for each of its keys the part lacks."""
+    missing = [k for k in keys if k not in state]
+    for part, part_keys in (nested or {}).items():
+        if part in state:
+            value = state[part]
+            missing += [f"{part}.{k}" for k in part_keys
+                        if not isinstance(value, dict) or k not in value]
+    return missing
 
 
 def load_checkpoint(path: str | os.PathLike, map_location: str | None = "cpu") -> dict[str, Any]:

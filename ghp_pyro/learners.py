@@ -21,7 +21,7 @@ import pyro
 import torch
 
 from ghp_pyro.buffer import Context, ReplayBuffer, task_context
-from ghp_pyro.checkpoint import CheckpointError
+from ghp_pyro.checkpoint import CheckpointError, missing_keys
 from ghp_pyro.config import Config
 from ghp_pyro.envs.families import Task, TaskFamily
 from ghp_pyro.episodes import reseed
@@ -50,11 +50,7 @@ def check_fit_checkpoint(state: dict[str, Any], path: str | os.PathLike) -> None
         name = "PEARL" if algorithm == "pearl" else repr(algorithm)
         raise CheckpointError(f"{path} is a {name} checkpoint, not a GHP-MDP fit's: a "
                               "checkpoint belongs in the run directory that wrote it")
-    missing = [k for k in FIT_CHECKPOINT_KEYS if k not in state]
-    learner = state.get("learner")
-    if "learner" not in missing:
-        missing += [f"learner.{k}" for k in LEARNER_KEYS
-                    if not isinstance(learner, dict) or k not in learner]
+    missing = missing_keys(state, FIT_CHECKPOINT_KEYS, {"learner": LEARNER_KEYS})
     if missing:
         raise CheckpointError(f"{path} is not a complete checkpoint of a fit: it lacks "
                               f"{', '.join(missing)}")
@@ -174,6 +170,13 @@ class Learner:
             "optimizers": optimizers,
             "pyro_names": [s._pyro_name for s in self.structures],
         }
+
+    def restore(self, checkpoint: dict[str, Any], path: str | os.PathLike) -> None:
+        """Load the ``learner`` of a fit's checkpoint read from ``path`` (errors name it)."""
+        try:
+            self.load_state_dict(checkpoint["learner"])
+        except CheckpointError as e:
+            raise CheckpointError(f"{path}: {e}") from e
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore a :meth:`state_dict` (a checkpoint's ``learner``).

@@ -19,7 +19,7 @@ import torch
 
 from ghp_pyro.agents import Agent, make_planner
 from ghp_pyro.buffer import EpisodeStore, ReplayBuffer
-from ghp_pyro.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from ghp_pyro.checkpoint import load_checkpoint, save_checkpoint
 from ghp_pyro.config import Config
 from ghp_pyro.envs.families import Task, get_family
 from ghp_pyro.episodes import Progress, env_dims, reseed, run_episode, seed_for
@@ -79,10 +79,7 @@ def fit(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
     done, total_steps, wall_before, last_train = 0, 0, 0.0, {}
     if resume:
         state = resume_state(cfg, rd)
-        try:
-            learner.load_state_dict(state["learner"])
-        except CheckpointError as e:  # name the file
-            raise CheckpointError(f"{rd.checkpoint}: {e}") from e
+        learner.restore(state, rd.checkpoint)
         buffer, stored = store.load(family, state["buffer"])
         done, total_steps = state["episode"], state["total_steps"]
         wall_before, last_train = state["wall_s"], dict(state.get("last_train", {}))

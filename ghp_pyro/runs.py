@@ -99,15 +99,15 @@ class RunDir:
         """The run's complete adaptations by name (``adapt/<name>/``, sorted): those with a
         ``summary.json``, which an adaptation writes last and removes first, so that one
         killed halfway is not among them (:meth:`incomplete_adaptations`)."""
-        root = self.path / "adapt"
-        subs = sorted(p for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
-        return {p.name: p for p in subs if (p / "summary.json").is_file()}
+        return {p.name: p for p in self._adapt_dirs() if (p / "summary.json").is_file()}
 
     def incomplete_adaptations(self) -> list[Path]:
         """``adapt/<name>/`` directories of adaptations that did not finish (no summary)."""
+        return [p for p in self._adapt_dirs() if not (p / "summary.json").is_file()]
+
+    def _adapt_dirs(self) -> list[Path]:
         root = self.path / "adapt"
-        subs = sorted(p for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
-        return [p for p in subs if not (p / "summary.json").is_file()]
+        return sorted(p for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
 
     def read_metrics(self, path: Path | None = None) -> list[dict]:
         path = path or self.metrics

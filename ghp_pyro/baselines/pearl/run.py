@@ -37,7 +37,12 @@ from ghp_pyro import oracle
 from ghp_pyro.baselines.pearl.buffers import TaskBuffers, context_of
 from ghp_pyro.baselines.pearl.config import KIND, PearlConfig
 from ghp_pyro.baselines.pearl.learner import PearlLearner
-from ghp_pyro.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from ghp_pyro.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    missing_keys,
+    save_checkpoint,
+)
 from ghp_pyro.envs.families import Task, TaskFamily, get_family
 from ghp_pyro.episodes import Episode, Progress, env_dims, reseed, run_episode, seed_for
 from ghp_pyro.evaluation import TestableRun, TestClock
@@ -155,14 +160,10 @@ class PearlRun(TestableRun):
         if state.get("algorithm") != ALGORITHM:
             fit = " (a GHP-MDP fit's)" if "algorithm" not in state and "buffer" in state else ""
             raise CheckpointError(f"{path} is not a PEARL checkpoint{fit}")
-        missing = [k for k in CHECKPOINT_KEYS if k not in state]
-        for part, keys in (("learner", ("nets", "optimizers")),
-                           ("replay", ("capacity", "size", "pos", *TaskBuffers.FIELDS)),
-                           ("context", ("capacity", "size", "pos", *TaskBuffers.FIELDS))):
-            if part not in missing:
-                value = state[part]
-                missing += [f"{part}.{k}" for k in keys
-                            if not isinstance(value, dict) or k not in value]
+        buffer_keys = ("capacity", "size", "pos", *TaskBuffers.FIELDS)
+        missing = missing_keys(state, CHECKPOINT_KEYS, {"learner": ("nets", "optimizers"),
+                                                        "replay": buffer_keys,
+                                                        "context": buffer_keys})
         if missing:
             raise CheckpointError(f"{path} is not a complete PEARL checkpoint: it lacks "
                                   f"{', '.join(missing)}")
