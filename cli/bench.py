@@ -1,6 +1,6 @@
 """``ghp-pyro bench``: benchmarks of the hot paths, each measured in one process
-(:mod:`ghp_pyro.bench_planner`, :mod:`ghp_pyro.bench_svi`, :mod:`ghp_pyro.bench_storage`;
-numbers in docs/BENCHMARKS.md)."""
+(:mod:`ghp_pyro.bench_fit`, :mod:`ghp_pyro.bench_planner`, :mod:`ghp_pyro.bench_mbrl`,
+:mod:`ghp_pyro.bench_svi`, :mod:`ghp_pyro.bench_storage`; numbers in docs/BENCHMARKS.md)."""
 
 from __future__ import annotations
 
@@ -177,3 +177,77 @@ def storage(episodes: int, steps: int, obs_dim: int, act_dim: int, directory: st
     a = result["append_s"]
     click.echo(f"appending in memory: {a['doubling']:.2f} s (doubling) vs "
                f"{a['concatenate']:.2f} s (concatenating)")
+
+
+@bench.command("fit")
+@click.option("--env", default="cartpole-swingup", show_default=True,
+              help="Task family of the round.")
+@click.option("--structure", default="structured", show_default=True,
+              help="joint, structured, generalist or specialist.")
+@click.option("--preset", "preset_name", type=click.Choice(["smoke", "cpu", "paper"]),
+              default="cpu", show_default=True, help="Sizes of the round.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Run seed.")
+@threads_option
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def fit_round(env: str, structure: str, preset_name: str, seed: int, as_json: bool) -> None:
+    """One round of a fit: training, then one planned episode of every training task in
+    lockstep, with the time of each part, tasks per second and the planner's GFLOP/s."""
+    from ghp_pyro.config import STRUCTURE_NAMES
+    from ghp_pyro.envs.families import FAMILIES
+
+    if env not in FAMILIES:
+        raise click.UsageError(f"unknown env {env!r}; valid: {', '.join(FAMILIES)}")
+    if structure not in STRUCTURE_NAMES:
+        raise click.UsageError(f"unknown structure {structure!r}; valid: "
+                               f"{', '.join(STRUCTURE_NAMES)}")
+    from ghp_pyro.bench_fit import bench_fit
+
+    click.echo(f"one {preset_name}-preset round of {structure} on {env} ...", err=True)
+    r = bench_fit(env, structure, preset_name, seed)
+    if as_json:
+        click.echo(json.dumps(r))
+        return
+    click.echo(f"{structure} on {env}, {preset_name} preset, {r['tasks']} tasks "
+               f"({r['cpu']}, {r['threads']} threads)")
+    click.echo(f"  training     {r['train_s']:8.2f} s  ({r['train_ms_per_step']:.1f} ms per "
+               f"SVI step, {r['train_steps']} steps)")
+    click.echo(f"  planning     {r['plan_s']:8.2f} s  ({r['plan_ms_per_step']:.1f} ms per "
+               f"lockstep step of all tasks, {r['planning_steps']} steps)")
+    click.echo(f"  env steps    {r['env_s']:8.2f} s  ({r['env_steps']} steps)")
+    click.echo(f"  other        {r['other_s']:8.2f} s")
+    click.echo(f"  round        {r['round_s']:8.2f} s  ({r['tasks_per_s']:.3f} tasks/s)")
+    click.echo(f"  planner {r['planner_gflop_per_s']:.1f} GFLOP/s; roofline matmul "
+               f"{r['roofline_gflop_per_s']:.1f} GFLOP/s at {r['roofline_shape']}; fraction "
+               f"{r['roofline_fraction']:.2f}")
+
+
+@bench.command("mbrl")
+@click.option("--repeats", type=COUNT, default=3, show_default=True,
+              help="Timed rounds (one step of each), after a warm-up.")
+@click.option("--propagation", type=click.Choice(["fixed_model", "random_model"]),
+              default="fixed_model", show_default=True,
+              help="mbrl-lib's particle propagation: fixed_model is TS-infinity (as ours); "
+                   "random_model (TS-1) is their PETS config's value.")
+@click.option("--mbrl-ensemble-size", type=COUNT, default=None,
+              help="Members of mbrl-lib's ensemble (default: their 7, of which 5 elites plan).")
+@threads_option
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def mbrl(repeats: int, propagation: str, mbrl_ensemble_size: int | None, as_json: bool) -> None:
+    """Our planner against mbrl-lib 0.2.0's own PETS planner (CEM, TS-infinity) at its
+    cartpole sizes, in one process; needs mbrl-lib installed beside ghp-pyro."""
+    from ghp_pyro.bench_mbrl import bench_mbrl
+
+    try:
+        r = bench_mbrl(repeats, propagation=propagation, mbrl_ensemble_size=mbrl_ensemble_size)
+    except ImportError as e:
+        raise click.UsageError(str(e).splitlines()[0]) from None
+    if as_json:
+        click.echo(json.dumps(r))
+        return
+    click.echo(f"PETS cartpole sizes: {r['hidden']} x {r['members_planning']} members, "
+               f"population {r['population']}, {r['particles']} particles, horizon "
+               f"{r['horizon']}, {r['iterations']} iterations ({r['cpu']}, {r['threads']} "
+               f"threads)")
+    click.echo(f"  ours      {r['ours_seconds_per_step']:8.3f} s/step")
+    click.echo(f"  mbrl-lib  {r['mbrl_seconds_per_step']:8.3f} s/step")
+    click.echo(f"  speedup   {r['speedup']:8.2f}x")

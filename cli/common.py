@@ -189,15 +189,20 @@ def announced(progress: Progress, line: str) -> Progress:
     return Progress(start, progress.advance, progress.close)
 
 
-def _set_threads(ctx: click.Context, param: click.Parameter, value: int | None) -> None:
-    if value is not None:
-        import torch
+def _set_threads(ctx: click.Context, param: click.Parameter, value: int | None) -> int | None:
+    """Set torch's threads: the given count, else the cores idle now (at least one)."""
+    import torch
 
-        torch.set_num_threads(value)
+    from ghp_pyro.machine import default_threads
 
+    torch.set_num_threads(value if value is not None else default_threads())
+    return value
+
+
+THREADS_HELP = ("Torch CPU threads (default: the cores idle when the command starts, at "
+                "least 1: threads competing for cores that other programs hold slow every "
+                "step many times over).")
 
 threads_option = click.option(
     "--threads", type=click.IntRange(min=1), default=None, expose_value=False,
-    callback=_set_threads,
-    help="Torch CPU threads (default: torch's, one per core). Use 1 on a machine busy with "
-         "other work: threads competing for busy cores slow every step many times over.")
+    callback=_set_threads, help=THREADS_HELP)

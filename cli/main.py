@@ -15,6 +15,7 @@ from ghp_pyro.cli.common import (
     ENV_HELP,
     PRESET_CHOICE,
     STRUCTURE_HELP,
+    THREADS_HELP,
     OneLineErrorGroup,
     announced,
     check_dir,
@@ -117,15 +118,19 @@ def _latest_run(run_dir: str | None) -> Path:
 @click.option("--resume", is_flag=True,
               help="Continue the run in --run-dir from its last completed episode.")
 @click.option("--tensorboard", is_flag=True, help="Also write TensorBoard scalars.")
-@threads_option
+@click.option("--threads", type=click.IntRange(min=1), default=None,
+              help=THREADS_HELP + " Recorded in the run's config.yaml; --resume reuses it "
+                   "unless given.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, resume,
-        tensorboard, quiet):
+        tensorboard, threads, quiet):
     """Train a GHP-MDP on the training tasks of a family (the paper's Algorithm 1).
 
     Random-policy data on every training task first, then rounds of: train nets and guide on
     all data so far, one MPC episode per training task. The run directory gets config.yaml,
-    metrics.jsonl, a checkpoint after every episode and summary.json.
+    metrics.jsonl, a checkpoint after every round and summary.json. A round's episodes run
+    in lockstep (one planning step plans every task); a fit killed mid-round reruns that round
+    on --resume.
     """
     import torch
 
@@ -187,8 +192,12 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
                          "to continue it, or --run-dir for a new one")
         if cfg.device == "cuda" and not torch.cuda.is_available():
             fail("device cuda: CUDA is not available here; valid: cpu")
-        banner = (f"fit {cfg.structure} on {cfg.env} ({cfg.preset} preset, seed {cfg.seed}) "
-                  f"-> {run_dir}")
+        if threads is not None or cfg.threads is None:  # given, else the run's own count
+            from ghp_pyro.machine import default_threads
+
+            cfg = dataclasses.replace(cfg, threads=threads or default_threads())
+        banner = (f"fit {cfg.structure} on {cfg.env} ({cfg.preset} preset, seed {cfg.seed}, "
+                  f"{cfg.threads} thread{'s' if cfg.threads > 1 else ''}) -> {run_dir}")
         try:
             summary = loop.fit(cfg, run_dir, resume=resume,
                                progress=announced(progress_bar(quiet), banner),

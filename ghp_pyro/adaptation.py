@@ -22,10 +22,10 @@ from ghp_pyro.buffer import Context, ReplayBuffer
 from ghp_pyro.checkpoint import CheckpointError, load_checkpoint
 from ghp_pyro.config import Config
 from ghp_pyro.envs.families import Task, TaskFamily, get_family
-from ghp_pyro.episodes import Episode, env_dims, reseed, run_episode, seed_for
+from ghp_pyro.episodes import Episode, env_dims, reseed, run_tasks, seed_for
 from ghp_pyro.evaluation import TestableRun, TestClock
 from ghp_pyro.learners import Learner, check_fit_checkpoint, make_learner
-from ghp_pyro.oracle import episode_line, oracle_return
+from ghp_pyro.oracle import episode_line, oracle_returns
 from ghp_pyro.runs import RunDir, RunError, on_device
 
 
@@ -83,58 +83,78 @@ class Run(TestableRun):
     def test_episodes(self, evaluation: bool) -> int:
         return self.cfg.adapt.eval_episodes if evaluation else self.cfg.adapt.episodes
 
-    def adapt_task(self, task_index: int, task: Task, episodes: int, clock: TestClock
-                   ) -> Iterator[dict]:
+    def adapt_tasks(self, tasks: list[Task], episodes: int, clock: TestClock
+                    ) -> Iterator[dict]:
+        """Meet every task of ``tasks`` at once: their episodes run in lockstep, each task with
+        its own test latents (or fresh model), data and adaptation rounds; lines come episode
+        by episode, in the order of ``tasks``."""
         cfg = self.cfg
-        reseed(seed_for(cfg, "adapt", task_index * 1000 + 999))  # a Specialist's fresh weights
-        learner = TestTimeLearner(self, task)
-        data = ReplayBuffer(self.family, [task])
+        reseed(seed_for(cfg, "adapt", 999))  # a Specialist's fresh weights
+        learner = TestTimeLearner(self, tasks)
+        data = [ReplayBuffer(self.family, [task]) for task in tasks]
+        envs = [self.family.make_env(task) for task in tasks]
+        oracles = oracle_returns(cfg, self.env, tasks, "test", self.rd.oracle)
         for ep in range(episodes):
-            seed = seed_for(cfg, "adapt", task_index * 1000 + ep)
-            reseed(seed)
+            reseed(seed_for(cfg, "adapt", ep))
             learner.agent.reset()
 
-            def on_step(episode: Episode) -> None:
-                if len(episode) % cfg.adapt.every == 0:
-                    so_far = data.copy()  # earlier episodes plus this one up to now
-                    episode.add_to(so_far, task)
-                    learner.update(so_far)
+            def on_step(episodes_so_far: list[Episode], stepped: list[int]) -> None:
+                # Tasks in lockstep have taken the same number of steps.
+                if len(episodes_so_far[stepped[0]]) % cfg.adapt.every == 0:
+                    so_far = {}
+                    for i in stepped:  # earlier episodes plus this one up to now
+                        so_far[i] = data[i].copy()
+                        episodes_so_far[i].add_to(so_far[i], tasks[i])
+                    learner.update_tasks(so_far)
 
-            episode = run_episode(self.env, self.family, task, learner.agent.act,
-                                  cfg.loop.episode_steps, seed, on_step)
-            episode.add_to(data, task)
-            line = episode_line(ep, "adapt", task, episode, clock.total_steps, clock.wall(),
-                                oracle_return(cfg, self.env, task, "test", self.rd.oracle))
-            line["adapt_rounds"] = learner.rounds
-            line["posterior"] = learner.posterior()
-            line["posterior_trace"], learner.trace = learner.trace, []
-            yield line
+            seeds = [seed_for(cfg, "adapt", ti * 1000 + ep) for ti in range(len(tasks))]
+            played = run_tasks(envs, self.family, tasks, learner.agent.act_tasks,
+                               cfg.loop.episode_steps, seeds, on_step)
+            total = clock.total_steps
+            for i, (task, episode) in enumerate(zip(tasks, played)):
+                episode.add_to(data[i], task)
+                line = episode_line(ep, "adapt", task, episode, total, clock.wall(), oracles[i])
+                total = line["total_steps"]
+                line["adapt_rounds"] = learner.rounds[i]
+                line["posterior"] = learner.posterior(i)
+                line["posterior_trace"], learner.trace[i] = learner.trace[i], []
+                yield line
 
 
 class TestTimeLearner:
-    """What a run does on an unseen task: infer its latents, or (Specialist) learn from scratch.
+    """What a run does on unseen tasks met together: infer each one's latents, or (Specialist)
+    learn a model of each from scratch; one agent plans them all in lockstep.
 
     :param run: the trained run.
-    :param task: the unseen task.
+    :param tasks: the unseen tasks (or one task).
     """
 
-    def __init__(self, run: Run, task: Task) -> None:
+    def __init__(self, run: Run, tasks: Task | list[Task]) -> None:
         self.run = run
-        self.model = run.learner.for_test_task(task)
-        self.structure, self.context = self.model.structure, self.model.context
-        self.agent = make_agent(self.structure, run.env, run.cfg, "test", self.context)
-        self.rounds = 0
-        self.trace: list[dict[str, list]] = []  # the test latent's mean after each round
+        self.tasks = list(tasks) if isinstance(tasks, list) else [tasks]
+        self.model = run.learner.for_test_tasks(self.tasks)
+        self.contexts = self.model.contexts
+        self.agent = make_agent(self.model.structures, run.env, run.cfg, "test", self.contexts)
+        self.rounds = [0] * len(self.tasks)
+        # each task's test latent means after each of its rounds
+        self.trace: list[list[dict[str, list]]] = [[] for _ in self.tasks]
 
-    def update(self, data: ReplayBuffer) -> None:
-        """One round of test-time learning on the task's data so far."""
+    def update_tasks(self, data: dict[int, ReplayBuffer]) -> None:
+        """One round of test-time learning of the tasks ``data`` names (index -> its data so
+        far), together."""
         cfg = self.run.cfg
         self.model.update(data, cfg.adapt.iterations, cfg.train.batch_size)
-        self.rounds += 1
-        snapshot = self.posterior()
-        if snapshot:
-            self.trace.append({site: loc for site, (loc, _) in snapshot.items()})
+        for i in data:
+            self.rounds[i] += 1
+            snapshot = self.posterior(i)
+            if snapshot:
+                self.trace[i].append({site: loc for site, (loc, _) in snapshot.items()})
 
-    def posterior(self) -> dict[str, list]:
-        """``{site: [mean, std]}`` of the test latents (nothing for a model without)."""
-        return self.model.posterior()
+    def update(self, data: ReplayBuffer) -> None:
+        """One round of test-time learning of the (first) task on its data so far."""
+        self.update_tasks({0: data})
+
+    def posterior(self, index: int = 0) -> dict[str, list]:
+        """``{site: [mean, std]}`` of task ``index``'s test latents (nothing for a model
+        without)."""
+        return self.model.posterior(index)

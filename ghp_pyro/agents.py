@@ -1,6 +1,6 @@
 """Acting by model-predictive control: an :class:`Agent` plans every step with a structure's
 nets, each particle of the CEM planner with its own sample of the task's latents (TS-infinity,
-Chua et al. 2018, as the GHP-MDP paper does).
+Chua et al. 2018, as the GHP-MDP paper does), for all the tasks of a round in lockstep.
 
 The planner's settings of a phase are chosen here and nowhere else: ``train`` plans with
 ``planner.done_penalty`` (0 in the paper's training episodes), ``test`` with
@@ -10,6 +10,7 @@ The planner's settings of a phase are chosen here and nowhere else: ``train`` pl
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 
 import gymnasium as gym
 import numpy as np
@@ -37,33 +38,50 @@ def planner_config(cfg: Config, phase: str, **overrides: object) -> CEMConfig:
 
 
 class Agent:
-    """A model acting on one task by MPC: per step, fresh guide latents for every particle.
+    """Models acting by MPC on one task or several in lockstep: per step, fresh guide latents
+    for every particle of every task, and one planning step for all.
 
-    :param structure: the trained structure.
-    :param planner: the planner, planning with ``structure``'s nets.
-    :param context: the task's context (a training task's, or ``Context.test`` when adapting).
+    :param structures: the trained structure shared by the tasks, or one per task (the
+        Specialist's models, which have no latents).
+    :param planner: the planner, planning with the structures' nets.
+    :param contexts: each task's context (a training task's, or ``Context.test(...)`` when
+        adapting).
     """
 
-    def __init__(self, structure: Structure, planner: CEMPlanner, context: Context) -> None:
-        self.structure = structure
+    def __init__(self, structures: Structure | Sequence[Structure], planner: CEMPlanner,
+                 contexts: Context | Sequence[Context]) -> None:
+        self.structure = structures if isinstance(structures, Structure) else structures[0]
         self.planner = planner
-        self.context = context
+        self.contexts = [contexts] if isinstance(contexts, Context) else list(contexts)
 
     def reset(self) -> None:
-        self.planner.reset()
+        self.planner.reset(len(self.contexts))
 
-    def act(self, obs: np.ndarray) -> np.ndarray:
+    def act_tasks(self, obs: np.ndarray, active: list[int]) -> np.ndarray:
+        """Actions ``[A, da]`` of the tasks ``active`` (indices into the contexts) from their
+        observations ``[A, ds]``."""
         latents = None
         if self.structure.has_latents:
-            latents = self.structure.latents(self.context, self.planner.num_latent_samples)
-        obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.planner.device)
-        return self.planner.plan(obs_t, latents).cpu().numpy()
+            latents = self.structure.latents_of([self.contexts[i] for i in active],
+                                                self.planner.num_latent_samples)
+        obs_t = torch.as_tensor(np.asarray(obs), dtype=torch.float32, device=self.planner.device)
+        return self.planner.plan_tasks(obs_t, latents, active).cpu().numpy()
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """The action of the first (or only) task."""
+        return self.act_tasks(np.asarray(obs)[None], [0])[0]
 
 
-def make_planner(structure: Structure, env: gym.Env, cfg: Config, phase: str) -> CEMPlanner:
-    """A CEM planner on ``structure``'s nets with the settings of ``phase``."""
+def make_planner(structures: Structure | Sequence[Structure], env: gym.Env, cfg: Config,
+                 phase: str) -> CEMPlanner:
+    """A CEM planner on the nets of a structure (or of one structure per task) with the
+    settings of ``phase``."""
+    if isinstance(structures, Structure):
+        model = LearnedModel(structures.dynamics, structures.reward)
+    else:
+        model = LearnedModel([s.dynamics for s in structures], [s.reward for s in structures])
     return CEMPlanner(
-        LearnedModel(structure.dynamics, structure.reward),
+        model,
         torch.as_tensor(env.action_space.low, dtype=torch.float32),
         torch.as_tensor(env.action_space.high, dtype=torch.float32),
         planner_config(cfg, phase),
@@ -72,7 +90,8 @@ def make_planner(structure: Structure, env: gym.Env, cfg: Config, phase: str) ->
     )
 
 
-def make_agent(structure: Structure, env: gym.Env, cfg: Config, phase: str, context: Context
-               ) -> Agent:
-    """An :class:`Agent` planning with the settings of ``phase`` on the task of ``context``."""
-    return Agent(structure, make_planner(structure, env, cfg, phase), context)
+def make_agent(structures: Structure | Sequence[Structure], env: gym.Env, cfg: Config,
+               phase: str, contexts: Context | Sequence[Context]) -> Agent:
+    """An :class:`Agent` planning with the settings of ``phase`` on the tasks of
+    ``contexts``."""
+    return Agent(structures, make_planner(structures, env, cfg, phase), contexts)

@@ -26,7 +26,14 @@ import torch
 import torch.nn.functional as F
 
 from ghp_pyro.nets import GaussianEnsemble
-from ghp_pyro.planning import CEMConfig, CEMPlanner, LearnedModel, PlanningModel, Rollout
+from ghp_pyro.planning import (
+    CEMConfig,
+    CEMPlanner,
+    LearnedModel,
+    PlanningModel,
+    Rollout,
+    RowLayout,
+)
 
 REWARD_HIDDEN = (32,)  # the paper's reward net: 1 hidden layer of 32 units
 
@@ -56,34 +63,36 @@ class StraightforwardModel(PlanningModel):
 
     def start_rollout(
         self,
+        layout: RowLayout,
         actions: torch.Tensor,
         z_dynamics: torch.Tensor,
         z_reward: torch.Tensor,
+        tasks: torch.Tensor,
         sample_reward: bool,
         generator: torch.Generator | None = None,
     ) -> Rollout:
-        return _StraightforwardRollout(self, actions, z_dynamics, z_reward)
+        return _StraightforwardRollout(self, layout, actions, z_dynamics, z_reward)
 
 
 class _StraightforwardRollout:
     def __init__(
         self,
         model: StraightforwardModel,
+        layout: RowLayout,
         actions: torch.Tensor,
         z_dynamics: torch.Tensor,
         z_reward: torch.Tensor,
     ) -> None:
-        self.model = model
-        e, k = z_dynamics.shape[:2]
-        self.e, self.k, self.pop = e, k, actions.shape[0]
-        self.actions = actions
-        rows = e * self.pop * k
+        self.model, self.layout = model, layout
+        self.e = layout.members
+        self.actions = layout.actions(actions)  # [H, M, C, da]
+        rows = layout.members * layout.rows
         # TS-infinity as mbrl-lib does it: a random assignment of flat rows to members, fixed
         # for the rollout, applied by a gather before and a scatter after every model call.
         self.perm = torch.randperm(rows, device=actions.device)
 
         def flat_rows(z: torch.Tensor) -> torch.Tensor:
-            return z.unsqueeze(1).expand(e, self.pop, k, z.shape[-1]).reshape(rows, -1)
+            return layout.row_latents(layout.slot_latents(z)).reshape(rows, -1)
 
         self.z_dynamics, self.z_reward = flat_rows(z_dynamics), flat_rows(z_reward)
 
@@ -97,10 +106,10 @@ class _StraightforwardRollout:
         return out
 
     def step(self, t: int, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        e, k, pop = self.e, self.k, self.pop
+        m, c, da = self.actions.shape[1:]
+        k = self.layout.per_member
         flat_obs = obs.reshape(-1, obs.shape[-1])
-        act = self.actions[:, t]
-        act = act[None, :, None].expand(e, pop, k, act.shape[-1]).reshape(flat_obs.shape[0], -1)
+        act = self.actions[t][:, :, None].expand(m, c, k, da).reshape(flat_obs.shape[0], -1)
         delta = self._call(
             self.model.dynamics_net, torch.cat((flat_obs, act, self.z_dynamics), -1), True
         )

@@ -8,6 +8,7 @@ timed in one process, interleaved step by step, so machine noise hits both alike
 from __future__ import annotations
 
 import copy
+import dataclasses
 import statistics
 import time
 
@@ -16,16 +17,17 @@ import torch
 from torch.distributions import Normal
 
 from ghp_pyro.buffer import ReplayBuffer, TransitionBatch
+from ghp_pyro.config import preset
 from ghp_pyro.envs.families import get_family
 from ghp_pyro.inference import Trainer
 from ghp_pyro.models import Structured
-from ghp_pyro.structure import ModelConfig
 
 
 class HandWrittenELBO:
     """The structured model's negative ELBO in plain torch, with its own copy of the nets."""
 
-    def __init__(self, structure: Structured, lr: float = 1e-3, num_particles: int = 2) -> None:
+    def __init__(self, structure: Structured, lr: float = 1e-3, weight_decay: float = 0.0,
+                 num_particles: int = 2) -> None:
         self.family = structure.family
         self.num_particles = num_particles
         self.dynamics = copy.deepcopy(structure.dynamics)
@@ -34,9 +36,12 @@ class HandWrittenELBO:
         for site, (loc, scale) in structure.posterior().items():
             self.locs[site] = loc.clone().requires_grad_()
             self.log_scales[site] = scale.log().requires_grad_()
-        params = [*self.dynamics.parameters(), *self.reward.parameters(),
-                  *self.locs.values(), *self.log_scales.values()]
-        self.optim = torch.optim.Adam(params, lr=lr)
+        nets = [*self.dynamics.parameters(), *self.reward.parameters()]
+        guide = [*self.locs.values(), *self.log_scales.values()]
+        # The decay on the nets alone, as the Trainer's (L2 added to the gradient, as Adam's
+        # weight_decay does); one multi-tensor Adam for everything.
+        self.optim = torch.optim.Adam([{"params": nets, "weight_decay": weight_decay},
+                                       {"params": guide, "weight_decay": 0.0}], lr=lr)
 
     def loss(self, batch: TransitionBatch) -> torch.Tensor:
         p = self.num_particles
@@ -94,11 +99,15 @@ def bench_svi(
     for t in tasks:
         buffer.add(t, torch.randn(per_task, obs_dim), torch.rand(per_task, act_dim) * 2 - 1,
                    torch.randn(per_task, obs_dim), torch.randn(per_task))
-    structure = Structured(family, tasks, obs_dim, act_dim,
-                           ModelConfig(ensemble_size=ensemble, dynamics_hidden=tuple(hidden)))
-    trainer = Trainer(structure, weight_decay=0.0)
+    # The family's cpu-preset model (its reward net, e.g. the cartpole's 2x64 with one
+    # variance), with the dynamics net of the given sizes; the preset's training settings.
+    cfg = preset(env, "cpu")
+    model = dataclasses.replace(cfg.model, ensemble_size=ensemble, dynamics_hidden=tuple(hidden))
+    structure = Structured(family, tasks, obs_dim, act_dim, model)
+    trainer = Trainer(structure, cfg.train.lr, cfg.train.weight_decay, cfg.train.num_particles)
     svi = trainer.svi_for(len(buffer))
-    hand = HandWrittenELBO(structure)
+    hand = HandWrittenELBO(structure, cfg.train.lr, cfg.train.weight_decay,
+                           cfg.train.num_particles)
     boot = buffer.bootstrap(ensemble)
     batches = [buffer.batch(boot, torch.randint(0, len(buffer), (batch_size,)))
                for _ in range(8)]
@@ -115,7 +124,9 @@ def bench_svi(
             torch_ms.append(1e3 * (t2 - t1))
     pyro_med, torch_med = statistics.median(pyro_ms), statistics.median(torch_ms)
     return {
-        "env": env, "hidden": list(hidden), "ensemble": ensemble, "batch_size": batch_size,
+        "env": env, "hidden": list(hidden), "reward_hidden": list(model.reward_hidden),
+        "heteroscedastic_reward": model.heteroscedastic_reward,
+        "ensemble": ensemble, "batch_size": batch_size,
         "num_particles": 2, "repeats": repeats, "threads": torch.get_num_threads(),
         "torch_version": torch.__version__, "pyro_version": pyro.__version__,
         "pyro_ms": round(pyro_med, 3), "torch_ms": round(torch_med, 3),

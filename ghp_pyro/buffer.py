@@ -29,10 +29,11 @@ class Context:
     is_test: bool = False
 
     @staticmethod
-    def test(family: TaskFamily) -> Context:
-        """The context of a test task: fresh latents, one per plate."""
+    def test(family: TaskFamily, index: int = 0, count: int = 1) -> Context:
+        """The context of test task ``index`` of ``count`` adapted together: fresh latents of
+        its own, one per plate (each test task is its own context of every plate)."""
         names = [TASK_CONTEXT] + [f.name for f in family.factors]
-        return Context({n: 0 for n in names}, {n: 1 for n in names}, is_test=True)
+        return Context({n: index for n in names}, {n: count for n in names}, is_test=True)
 
 
 def context_sizes(family: TaskFamily, tasks: list[Task]) -> dict[str, int]:
@@ -55,6 +56,9 @@ class TransitionBatch:
         the ``transitions`` plate scales by ``num_data / B`` from them.
     :param contexts: per plate name, the context index of every row ``[E, B]``.
     :param num_contexts: per plate name, the plate's size.
+    :param row_weight: ``[B]``, each row's weight in the likelihood, or ``None`` (all 1): a
+        batch of several test tasks' minibatches weighs each task's rows by its own
+        ``N_t / B_t``, so that each task's ELBO is what it would be alone.
     """
 
     obs: torch.Tensor
@@ -66,6 +70,7 @@ class TransitionBatch:
     num_data: int
     positions: torch.Tensor
     probe: bool = False
+    row_weight: torch.Tensor | None = None
 
     def select(self, z: torch.Tensor, name: str) -> torch.Tensor:
         """Each row's latent from per-context latents ``z [..., n, d]`` -> ``[..., E, B, d]``.
@@ -92,6 +97,7 @@ class TransitionBatch:
             self.obs.to(device), self.act.to(device), self.next_obs.to(device),
             self.reward.to(device), {k: v.to(device) for k, v in self.contexts.items()},
             self.num_contexts, self.num_data, self.positions.to(device), self.probe,
+            None if self.row_weight is None else self.row_weight.to(device),
         )
 
     @property
@@ -99,17 +105,21 @@ class TransitionBatch:
         return self.obs.shape[0]
 
     @staticmethod
-    def probe_for(context: Context, obs_dim: int, act_dim: int) -> TransitionBatch:
-        """A one-row batch that carries only ``context``, to read a model's latents."""
-        zeros = torch.zeros
+    def probe_for(context: Context | list[Context], obs_dim: int, act_dim: int
+                  ) -> TransitionBatch:
+        """A batch of one row per context (of one set of plates) that carries only the
+        contexts, to read a model's latents."""
+        contexts = context if isinstance(context, list) else [context]
+        if any(c.sizes != contexts[0].sizes for c in contexts):
+            raise ValueError("contexts probed together must have the same plates")
+        zeros, n = torch.zeros, len(contexts)
         return TransitionBatch(
-            obs=zeros(1, 1, obs_dim), act=zeros(1, 1, act_dim), next_obs=zeros(1, 1, obs_dim),
-            reward=zeros(1, 1),
-            contexts={k: torch.full((1, 1), v, dtype=torch.long)
-                      for k, v in context.indices.items()},
-            num_contexts=dict(context.sizes), num_data=1, positions=torch.zeros(1,
-                                                                                 dtype=torch.long),
-            probe=True,
+            obs=zeros(1, n, obs_dim), act=zeros(1, n, act_dim), next_obs=zeros(1, n, obs_dim),
+            reward=zeros(1, n),
+            contexts={k: torch.tensor([[c.indices[k] for c in contexts]], dtype=torch.long)
+                      for k in contexts[0].indices},
+            num_contexts=dict(contexts[0].sizes), num_data=n,
+            positions=torch.arange(n, dtype=torch.long), probe=True,
         )
 
 

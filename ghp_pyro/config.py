@@ -118,7 +118,9 @@ def check_structure_name(name: str) -> None:
 @dataclass
 class Config:
     """Everything a fit, adaptation and evaluation need (``kind``: what its run directory
-    holds, see :mod:`ghp_pyro.runs`)."""
+    holds, see :mod:`ghp_pyro.runs`; ``threads``: the torch CPU threads the fit runs with,
+    ``None`` for the command's default, :func:`ghp_pyro.machine.default_threads`: the fit
+    records the count it chose, so that ``--resume`` reuses it)."""
 
     kind: str = "fit"
     env: str = DEFAULT_ENV
@@ -127,6 +129,7 @@ class Config:
     seed: int = 0
     split_seed: int = 0
     device: str = "cpu"
+    threads: int | None = None
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     planner: CEMConfig = field(default_factory=CEMConfig)
@@ -137,6 +140,8 @@ class Config:
         validation.one_of(self, "kind", ("fit",))
         validation.one_of(self, "device", DEVICES)
         validation.at_least(self, 0, "seed", "split_seed")
+        if self.threads is not None:
+            validation.at_least(self, 1, "threads")
         if not is_structure_name(self.structure):
             raise ValueError(f"structure must be one of {', '.join(STRUCTURE_NAMES)} or a .py "
                              f"file, got {self.structure!r}")

@@ -8,7 +8,7 @@ history, so a run resumed after episode k draws exactly what an uninterrupted ru
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -86,6 +86,64 @@ class Episode:
                 "next_obs": f32(np.stack(self.next_obs)), "reward": f32(self.reward)}
 
 
+#: A policy for tasks in lockstep: ``(obs [A, ds], active [A]) -> actions [A, da]``, where
+#: ``active`` are the indices (into the envs) of the tasks still running.
+TaskPolicy = Callable[[np.ndarray, list[int]], np.ndarray]
+
+
+def play_tasks(
+    envs: Sequence[gym.Env],
+    policy: TaskPolicy | None,
+    steps: int,
+    seeds: Sequence[int],
+    reset_options: Sequence[dict | None] | None = None,
+    on_step: Callable[[list[Episode], list[int]], None] | None = None,
+) -> list[Episode]:
+    """One episode of at most ``steps`` steps on each of ``envs``, stepped together: every step
+    the policy acts on all tasks still running, and a task whose episode ends (terminated or
+    truncated) drops out. ``policy=None`` acts uniformly at random (each env's own draws).
+
+    :param seeds: each env's reset (and action-space) seed.
+    :param reset_options: passed to each ``env.reset`` (a family's task settings).
+    :param on_step: called after every step with all episodes so far and the indices of the
+        tasks that stepped.
+    """
+    options = list(reset_options) if reset_options is not None else [None] * len(envs)
+    obs = []
+    for env, seed, opts in zip(envs, seeds, options, strict=True):
+        first, _ = env.reset(seed=seed, options=opts)
+        env.action_space.seed(seed)
+        obs.append(first)
+    episodes = [Episode() for _ in envs]
+    active = list(range(len(envs)))
+    for _ in range(steps):
+        if not active:
+            break
+        if policy is None:
+            actions = [envs[i].action_space.sample() for i in active]
+        else:
+            actions = list(policy(np.stack([obs[i] for i in active]), active))
+        running = []
+        for i, action in zip(active, actions, strict=True):
+            env, episode = envs[i], episodes[i]
+            action = np.asarray(action, dtype=np.float32).reshape(env.action_space.shape)
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            episode.obs.append(obs[i])
+            episode.act.append(action)
+            episode.next_obs.append(next_obs)
+            episode.reward.append(float(reward))
+            episode.info.append(info)
+            obs[i] = next_obs
+            if terminated or truncated:
+                episode.terminated = bool(terminated)
+            else:
+                running.append(i)
+        if on_step is not None:
+            on_step(episodes, active)
+        active = running
+    return episodes
+
+
 def play(
     env: gym.Env,
     policy: Callable[[np.ndarray], np.ndarray] | None,
@@ -94,30 +152,29 @@ def play(
     reset_options: dict | None = None,
     on_step: Callable[[Episode], None] | None = None,
 ) -> Episode:
-    """One episode of at most ``steps`` steps; ``policy=None`` acts uniformly at random.
+    """One episode of at most ``steps`` steps on one env (:func:`play_tasks` of one task);
+    ``policy=None`` acts uniformly at random.
 
     :param reset_options: passed to ``env.reset`` (a family's task settings).
     :param on_step: called after every step with the episode so far.
     """
-    obs, _ = env.reset(seed=seed, options=reset_options)
-    env.action_space.seed(seed)
-    episode = Episode()
-    for _ in range(steps):
-        action = env.action_space.sample() if policy is None else policy(obs)
-        action = np.asarray(action, dtype=np.float32).reshape(env.action_space.shape)
-        next_obs, reward, terminated, truncated, info = env.step(action)
-        episode.obs.append(obs)
-        episode.act.append(action)
-        episode.next_obs.append(next_obs)
-        episode.reward.append(float(reward))
-        episode.info.append(info)
-        if on_step is not None:
-            on_step(episode)
-        obs = next_obs
-        if terminated or truncated:
-            episode.terminated = bool(terminated)
-            break
-    return episode
+    task_policy = None if policy is None else (lambda obs, active: [policy(obs[0])])
+    step_hook = None if on_step is None else (lambda episodes, active: on_step(episodes[0]))
+    return play_tasks([env], task_policy, steps, [seed], [reset_options], step_hook)[0]
+
+
+def run_tasks(
+    envs: Sequence[gym.Env],
+    family: TaskFamily,
+    tasks: Sequence[Task],
+    policy: TaskPolicy | None,
+    steps: int,
+    seeds: Sequence[int],
+    on_step: Callable[[list[Episode], list[int]], None] | None = None,
+) -> list[Episode]:
+    """One episode on each of ``tasks`` of ``family``, in lockstep (see :func:`play_tasks`)."""
+    return play_tasks(envs, policy, steps, seeds, [family.env_task_kwargs(t) for t in tasks],
+                      on_step)
 
 
 def run_episode(

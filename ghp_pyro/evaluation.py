@@ -37,7 +37,8 @@ class TestClock:
 class TestableRun:
     """A loaded run that can meet unseen tasks. Subclasses have ``cfg`` (with ``env``,
     ``structure``, ``seed``, ``split_seed``), ``rd`` (:class:`~ghp_pyro.runs.RunDir`) and
-    ``family``, and define :meth:`adapt_task` and :meth:`test_episodes`."""
+    ``family``, and define :meth:`adapt_task` (or :meth:`adapt_tasks`) and
+    :meth:`test_episodes`."""
 
     cfg: Any
     rd: RunDir
@@ -54,6 +55,14 @@ class TestableRun:
         """Meet ``task`` (the ``task_index``-th of its split) for ``episodes`` episodes, yielding
         each episode's metrics line (``clock`` gives its ``total_steps`` and ``wall_s``)."""
         raise NotImplementedError
+
+    def adapt_tasks(self, tasks: list[Task], episodes: int, clock: TestClock
+                    ) -> Iterator[dict]:
+        """Meet every task of a split, yielding the metrics lines in a fixed order. By
+        default one task after another (:meth:`adapt_task`); a run kind that can meet them
+        together (a GHP-MDP fit, in lockstep) overrides this instead."""
+        for ti, task in enumerate(tasks):
+            yield from self.adapt_task(ti, task, episodes, clock)
 
     def adapt(self, split: str = "holdout", episodes: int | None = None,
               progress: Progress | None = None, out_name: str | None = None) -> dict:
@@ -76,12 +85,11 @@ class TestableRun:
         clock = TestClock()
         progress.start(len(tasks) * episodes, 0, f"{self.progress_name} {split}")
         try:
-            for ti, task in enumerate(tasks):
-                for line in self.adapt_task(ti, task, episodes, clock):
-                    clock.total_steps = line["total_steps"]
-                    lines.append(line)
-                    self.rd.append_metric(line, metrics_path)
-                    progress.advance(line)
+            for line in self.adapt_tasks(tasks, episodes, clock):
+                clock.total_steps = line["total_steps"]
+                lines.append(line)
+                self.rd.append_metric(line, metrics_path)
+                progress.advance(line)
         finally:
             progress.close()
         summary = summarize_adapt(self.cfg, split, lines)

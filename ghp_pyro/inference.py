@@ -13,13 +13,12 @@ import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
-import pyro
-import pyro.optim
 import torch
 from pyro import poutine
 from pyro.infer import SVI, Trace_ELBO
 
-from ghp_pyro.buffer import Context, ReplayBuffer
+from ghp_pyro.buffer import Context, ReplayBuffer, TransitionBatch
+from ghp_pyro.optim import MultiTensorAdam
 from ghp_pyro.structure import Structure
 
 
@@ -70,7 +69,7 @@ class Trainer:
             decay = 0.0 if param_name.startswith(guide_prefix) else weight_decay
             return {"lr": lr, "weight_decay": decay}
 
-        self.optim = pyro.optim.Adam(optim_args)
+        self.optim = MultiTensorAdam(optim_args)
         self.elbo = make_elbo(structure, num_particles)
 
     def svi_for(self, num_data: int) -> SVI:
@@ -160,24 +159,32 @@ def frozen_nets(structure: Structure) -> Iterator[None]:
 
 
 class Adapter:
-    """Test-time inference of a fresh test-task latent, with the nets frozen.
+    """Test-time inference of fresh test-task latents, with the nets frozen, for one test task
+    or several adapted together.
 
     Construction resets the test latents to the prior; each :meth:`step` is one adaptation
-    round (``iterations`` SVI steps on the task's transitions so far), and the posterior
-    carries over between rounds.
+    round (``iterations`` SVI steps on each task's transitions so far), and the posterior
+    carries over between rounds. Test task ``i`` of ``num_tasks`` is context ``i`` of every
+    plate (``Context.test(family, i, num_tasks)``), with a guide of its own. The ELBO is a
+    sum over the tasks, each term depending on its task's guide alone, and Adam is elementwise:
+    so with the same minibatches and guide draws, each task's posterior follows exactly the
+    path it would alone (a test checks it). One SVI step serves every task.
 
     :param structure: a trained structure.
     :param lr: learning rate (the paper uses 5x the training rate).
     :param num_particles: latent samples per step.
+    :param num_tasks: test tasks adapted together.
     """
 
-    def __init__(self, structure: Structure, lr: float = 5e-3, num_particles: int = 2) -> None:
+    def __init__(self, structure: Structure, lr: float = 5e-3, num_particles: int = 2,
+                 num_tasks: int = 1) -> None:
         self.structure = structure
-        structure.reset_test_latents()
-        self.context = Context.test(structure.family)
+        structure.reset_test_latents(num_tasks)
+        self.contexts = [Context.test(structure.family, i, num_tasks) for i in range(num_tasks)]
+        self.context = self.contexts[0]
         # Blocking the nets' param sites keeps them out of the optimizer.
         model = poutine.block(structure.model, hide_types=["param"])
-        self.svi = SVI(model, structure.test_guide, pyro.optim.Adam({"lr": lr}),
+        self.svi = SVI(model, structure.test_guide, MultiTensorAdam({"lr": lr}),
                        loss=make_elbo(structure, num_particles))
 
     def step(
@@ -187,27 +194,69 @@ class Adapter:
         batch_size: int = 256,
         generator: torch.Generator | None = None,
     ) -> list[float]:
-        """One adaptation round on the test task's transitions ``buffer``."""
-        if not self.structure.has_latents or len(buffer) == 0:
+        """One adaptation round on the (first) test task's transitions ``buffer``."""
+        return self.step_tasks({0: buffer}, iterations, batch_size,
+                               None if generator is None else {0: generator})
+
+    def step_tasks(
+        self,
+        data: dict[int, ReplayBuffer],
+        iterations: int = 100,
+        batch_size: int = 256,
+        generators: dict[int, torch.Generator] | None = None,
+    ) -> list[float]:
+        """One adaptation round of the test tasks ``data`` names (index -> its transitions so
+        far), all in each SVI step: each task's minibatches are its own (of ``batch_size``
+        transitions, or all of them when fewer; from ``generators[i]`` where given), weighed
+        by its ``N_t / B_t``.
+
+        :returns: the loss per transition of every step.
+        """
+        data = {i: b for i, b in data.items() if len(b)}
+        if not self.structure.has_latents or not data:
             return []
-        data = buffer.to(self.structure.dynamics.input_loc.device)
+        device = self.structure.dynamics.input_loc.device
+        gens = generators or {}
+        columns: dict[str, list[torch.Tensor]] = {"obs": [], "act": [], "next_obs": [],
+                                                  "reward": []}
+        schedule, tasks, weights, offset = [], [], [], 0
+        for i, buffer in data.items():
+            n = len(buffer)
+            for key in columns:
+                columns[key].append(getattr(buffer, key).to(device))
+            steps = torch.stack(list(_minibatches(n, batch_size, iterations, gens.get(i))))
+            schedule.append(steps.to(device) + offset)
+            b = steps.shape[1]
+            tasks.append(torch.full((b,), i, dtype=torch.long, device=device))
+            weights.append(torch.full((b,), n / b, device=device))
+            offset += n
+        rows = {k: torch.cat(v) for k, v in columns.items()}
+        positions = torch.cat(schedule, dim=1)  # [iterations, sum of B_t]
         members = self.structure.config.ensemble_size
-        # Every member sees all of the test task's data: it is the evidence about z.
-        everything = torch.arange(len(buffer), device=data.device).expand(members, -1)
+        width = positions.shape[1]
+        # Every member sees all of each test task's data: it is the evidence about z.
+        context = torch.cat(tasks).expand(members, width)
+        num_contexts = dict(self.context.sizes)
+        row_weight, everything = torch.cat(weights), torch.arange(width, device=device)
+        total = sum(len(b) for b in data.values())
         losses = []
         with frozen_nets(self.structure):
-            for step, positions in enumerate(
-                _minibatches(len(buffer), batch_size, iterations, generator)
-            ):
-                batch = data.batch(everything, positions, context=self.context)
-                loss = self.svi.step(batch) / len(buffer)
+            for step in range(iterations):
+                idx = positions[step].expand(members, width)
+                batch = TransitionBatch(
+                    obs=rows["obs"][idx], act=rows["act"][idx], next_obs=rows["next_obs"][idx],
+                    reward=rows["reward"][idx],
+                    contexts={name: context for name in num_contexts},
+                    num_contexts=num_contexts, num_data=width, positions=everything,
+                    row_weight=row_weight)
+                loss = self.svi.step(batch) / total
                 if not math.isfinite(loss):
                     raise NonFiniteLossError(f"adaptation loss is {loss} at SVI step {step}")
                 losses.append(loss)
         return losses
 
     def latents(self, num_particles: int) -> dict[str, torch.Tensor]:
-        """Samples of the adapted test-task latents for the planner."""
+        """Samples of the adapted (first) test task's latents for the planner."""
         return self.structure.latents(self.context, num_particles)
 
 

@@ -16,15 +16,17 @@ from __future__ import annotations
 import os
 from typing import Any, Protocol
 
+import gymnasium as gym
 import numpy as np
 import pyro
 import torch
 
+from ghp_pyro.agents import Agent, make_agent
 from ghp_pyro.buffer import Context, ReplayBuffer, task_context
 from ghp_pyro.checkpoint import CheckpointError, missing_keys
 from ghp_pyro.config import Config
 from ghp_pyro.envs.families import Task, TaskFamily
-from ghp_pyro.episodes import reseed
+from ghp_pyro.episodes import TaskPolicy, reseed
 from ghp_pyro.inference import Adapter, Trainer
 from ghp_pyro.models import Generalist, load_structure
 from ghp_pyro.runs import RunError
@@ -57,53 +59,61 @@ def check_fit_checkpoint(state: dict[str, Any], path: str | os.PathLike) -> None
 
 
 class TestTimeModel(Protocol):
-    """What a learner brings to one unseen task: a structure to plan with, the task's context,
-    and a round of test-time learning on the task's data so far."""
+    """What a learner brings to unseen tasks met together: the structure (or one per task) to
+    plan with, each task's context, and a round of test-time learning on the data so far of
+    the tasks that ask for one (by their index in the list of tasks)."""
 
-    structure: Structure
-    context: Context
+    structures: Structure | list[Structure]
+    contexts: list[Context]
 
-    def update(self, data: ReplayBuffer, iterations: int, batch_size: int) -> None: ...
+    def update(self, data: dict[int, ReplayBuffer], iterations: int, batch_size: int
+               ) -> None: ...
 
-    def posterior(self) -> dict[str, list]: ...
+    def posterior(self, index: int) -> dict[str, list]: ...
 
 
 class LatentInference:
-    """Infer a fresh test latent, starting at the prior, with the trained nets frozen."""
+    """Infer fresh test latents, starting at the prior, with the trained nets frozen: one
+    guide per test task, all fitted by the same SVI steps (:class:`~ghp_pyro.inference.Adapter`).
+    """
 
     def __init__(self, structure: Structure, family: TaskFamily, lr: float,
-                 num_particles: int) -> None:
-        self.structure = structure
-        self.context = Context.test(family)
-        self.adapter = Adapter(structure, lr, num_particles)
+                 num_particles: int, num_tasks: int = 1) -> None:
+        self.structures = structure
+        self.adapter = Adapter(structure, lr, num_particles, num_tasks)
+        self.contexts = self.adapter.contexts
 
-    def update(self, data: ReplayBuffer, iterations: int, batch_size: int) -> None:
-        self.adapter.step(data, iterations, batch_size)
+    def update(self, data: dict[int, ReplayBuffer], iterations: int, batch_size: int) -> None:
+        self.adapter.step_tasks(data, iterations, batch_size)
 
-    def posterior(self) -> dict[str, list]:
-        """``{site: [mean, std]}`` of the test latents (nothing for a structure without)."""
-        if not self.structure.has_latents:
+    def posterior(self, index: int) -> dict[str, list]:
+        """``{site: [mean, std]}`` of test task ``index``'s latents (nothing without)."""
+        if not self.structures.has_latents:
             return {}
-        return {site: [loc[0].tolist(), scale[0].tolist()]
-                for site, (loc, scale) in self.structure.posterior(test=True).items()}
+        return {site: [loc[index].tolist(), scale[index].tolist()]
+                for site, (loc, scale) in self.structures.posterior(test=True).items()}
 
 
-class FreshModel:
-    """Learn a new Generalist on the unseen task's data alone (the Specialist's test time)."""
+class FreshModels:
+    """Learn a new Generalist per unseen task on its data alone (the Specialist's test time);
+    they plan together, stacked (:class:`~ghp_pyro.planning.LearnedModel` with one pair of
+    nets per task)."""
 
-    def __init__(self, cfg: Config, family: TaskFamily, task: Task, obs_dim: int, act_dim: int,
-                 lr: float) -> None:
+    def __init__(self, cfg: Config, family: TaskFamily, tasks: list[Task], obs_dim: int,
+                 act_dim: int, lr: float) -> None:
         pyro.get_param_store().clear()  # the trained specialists are not used here
-        self.structure = Generalist(family, [task], obs_dim, act_dim, cfg.model,
-                                    name="specialist_test").to(cfg.device)
-        self.trainer = Trainer(self.structure, lr, cfg.train.weight_decay,
-                               cfg.train.num_particles)
-        self.context = task_context(family, [task], task)
+        self.structures = [Generalist(family, [t], obs_dim, act_dim, cfg.model,
+                                      name=f"specialist_test{i}").to(cfg.device)
+                           for i, t in enumerate(tasks)]
+        self.trainers = [Trainer(s, lr, cfg.train.weight_decay, cfg.train.num_particles)
+                         for s in self.structures]
+        self.contexts = [task_context(family, [t], t) for t in tasks]
 
-    def update(self, data: ReplayBuffer, iterations: int, batch_size: int) -> None:
-        self.trainer.fit(data, iterations, batch_size)
+    def update(self, data: dict[int, ReplayBuffer], iterations: int, batch_size: int) -> None:
+        for i, buffer in data.items():
+            self.trainers[i].fit(buffer, iterations, batch_size)
 
-    def posterior(self) -> dict[str, list]:
+    def posterior(self, index: int) -> dict[str, list]:
         return {}
 
 
@@ -142,8 +152,19 @@ class Learner:
         """One training round on all data so far."""
         raise NotImplementedError
 
-    def for_test_task(self, task: Task) -> TestTimeModel:
-        """What the run brings to the unseen ``task``, learning at the test learning rate."""
+    def agent(self, env: gym.Env, phase: str) -> Agent:
+        """An agent planning all training tasks in lockstep (task slot ``i``: ``tasks[i]``)."""
+        raise NotImplementedError
+
+    def policy(self, agent: Agent, tasks: list[Task]) -> TaskPolicy:
+        """The lockstep policy of ``agent`` on ``tasks`` (some of the training tasks, in the
+        order of the envs that play them)."""
+        slots = [self.tasks.index(t) for t in tasks]
+        return lambda obs, active: agent.act_tasks(obs, [slots[i] for i in active])
+
+    def for_test_tasks(self, tasks: list[Task]) -> TestTimeModel:
+        """What the run brings to the unseen ``tasks``, met together, learning at the test
+        learning rate."""
         raise NotImplementedError
 
     def test_lr(self) -> float:
@@ -232,9 +253,13 @@ class SharedLearner(Learner):
         gen = torch.Generator().manual_seed(seed)
         return {"train_loss": self._fit(self.trainers[0], buffer, self.cfg.train.steps, gen)}
 
-    def for_test_task(self, task: Task) -> TestTimeModel:
+    def agent(self, env: gym.Env, phase: str) -> Agent:
+        contexts = [task_context(self.family, self.tasks, t) for t in self.tasks]
+        return make_agent(self.structures[0], env, self.cfg, phase, contexts)
+
+    def for_test_tasks(self, tasks: list[Task]) -> TestTimeModel:
         return LatentInference(self.structures[0], self.family, self.test_lr(),
-                               self.cfg.train.num_particles)
+                               self.cfg.train.num_particles, len(tasks))
 
 
 class SpecialistLearner(Learner):
@@ -261,9 +286,13 @@ class SpecialistLearner(Learner):
                   for task, trainer in zip(self.tasks, self.trainers)]
         return {"train_loss": float(np.mean(losses))}
 
-    def for_test_task(self, task: Task) -> TestTimeModel:
-        return FreshModel(self.cfg, self.family, task, self.obs_dim, self.act_dim,
-                          self.test_lr())
+    def agent(self, env: gym.Env, phase: str) -> Agent:
+        contexts = [task_context(self.family, [t], t) for t in self.tasks]
+        return make_agent(self.structures, env, self.cfg, phase, contexts)
+
+    def for_test_tasks(self, tasks: list[Task]) -> TestTimeModel:
+        return FreshModels(self.cfg, self.family, tasks, self.obs_dim, self.act_dim,
+                           self.test_lr())
 
 
 def make_learner(cfg: Config, family: TaskFamily, tasks: list[Task], obs_dim: int,

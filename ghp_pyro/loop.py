@@ -3,9 +3,11 @@
 Perez, Such, Karaletsos, AAAI 2020, Algorithm 1. A *fit* first collects random-policy data on
 every training task, then runs rounds of: train nets and guide on all data so far, run one MPC
 episode per training task (the planner's settings of the ``train`` phase: done penalty 0), add
-its transitions to the replay buffer. The checkpoint is written atomically after every episode
-and every draw is seeded from (run seed, purpose, index), so a resumed fit continues exactly
-where it stopped. Test-time adaptation is :mod:`ghp_pyro.adaptation`.
+its transitions to the replay buffer. Within a round the model is fixed, so the round's episodes
+run in lockstep: one planning step plans every task still running. The checkpoint is written
+atomically after every round and every draw is seeded from (run seed, purpose, index), so a
+resumed fit reruns an interrupted round and ends exactly as an uninterrupted one. Test-time
+adaptation is :mod:`ghp_pyro.adaptation`.
 """
 
 from __future__ import annotations
@@ -17,16 +19,15 @@ from pathlib import Path
 import pyro
 import torch
 
-from ghp_pyro.agents import Agent, make_planner
 from ghp_pyro.buffer import EpisodeStore, ReplayBuffer
 from ghp_pyro.checkpoint import load_checkpoint, save_checkpoint
 from ghp_pyro.config import Config
 from ghp_pyro.envs.families import Task, get_family
-from ghp_pyro.episodes import Progress, env_dims, reseed, run_episode, seed_for
+from ghp_pyro.episodes import Progress, env_dims, reseed, run_tasks, seed_for
 from ghp_pyro.faults import crash_point
 from ghp_pyro.inference import member_nll
 from ghp_pyro.learners import check_fit_checkpoint, make_learner
-from ghp_pyro.oracle import episode_line, oracle_return
+from ghp_pyro.oracle import episode_line, oracle_returns
 from ghp_pyro.runs import RunDir, RunError, point_latest, versions, write_summary, write_text
 
 
@@ -59,19 +60,38 @@ def resume_state(cfg: Config, rd: RunDir) -> dict:
     return state
 
 
+def batches(cfg: Config, plan: list[tuple[str, Task, int]], start: int) -> list[range]:
+    """The episodes of ``plan`` from ``start`` on, in the batches that run in lockstep: each
+    pass of the random episodes over the tasks, and each round (a batch cut by ``start``, a
+    resume of a checkpoint written mid-round by an older version, runs its remaining
+    episodes)."""
+    size = len({task for _, task, _ in plan}) or 1
+    out, at = [], start
+    while at < len(plan):
+        end = (at // size + 1) * size
+        out.append(range(at, min(end, len(plan))))
+        at = end
+    return out
+
+
 def fit(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
         progress: Progress | None = None, tensorboard: bool = False) -> dict:
     """Run (or resume) Algorithm 1 with learning; returns the summary.
 
-    The checkpoint is written atomically after every episode; a resumed fit reruns the
-    interrupted episode and cuts ``metrics.jsonl`` back to the checkpoint.
+    The episodes of a round run in lockstep (one planning step for all tasks); the checkpoint
+    is written atomically after every round, so a resumed fit reruns an interrupted round and
+    cuts ``metrics.jsonl`` back to the checkpoint. ``cfg.threads`` (where set) is torch's
+    thread count for the fit.
     """
     progress = progress or Progress()
     rd = RunDir(run_dir)
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
     pyro.clear_param_store()
     family = get_family(cfg.env)
     tasks = family.split("train", cfg.split_seed)
-    env = family.make_env(tasks[0])
+    envs = {task: family.make_env(task) for task in tasks}
+    env = envs[tasks[0]]
     reseed(seed_for(cfg, "init", 0))
     learner = make_learner(cfg, family, tasks, *env_dims(env))
     buffer = ReplayBuffer(family, tasks)
@@ -93,53 +113,60 @@ def fit(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
     point_latest(rd.path)  # now, so that a fit still running or killed is the latest too
     writer = _tensorboard(rd.path) if tensorboard else None
     plan = schedule(cfg, tasks)
-    planners = {}  # one per structure, kept between its episodes
+    agent = None  # planning all training tasks in lockstep, kept between rounds
     t_start = time.perf_counter() - wall_before
     progress.start(len(plan), done, "fit")
     try:
-        for index in range(done, len(plan)):
-            phase, task, rnd = plan[index]
-            if phase == "train" and (index == 0 or plan[index - 1][2] != rnd):
+        for batch in batches(cfg, plan, done):
+            phase, rnd = plan[batch[0]][0], plan[batch[0]][2]
+            if phase == "train" and (batch[0] == 0 or plan[batch[0] - 1][2] != rnd):
                 last_train = learner.train(buffer, seed_for(cfg, "train", rnd))
-            reseed(seed_for(cfg, "episode", index))
-            structure = learner.structure_for(task)
+            reseed(seed_for(cfg, "episode", batch[0]))
+            batch_tasks = [plan[i][1] for i in batch]
             policy = None
             if phase == "train":
-                if id(structure) not in planners:
-                    planners[id(structure)] = make_planner(structure, env, cfg, "train")
-                agent = Agent(structure, planners[id(structure)], learner.context_for(task))
+                agent = agent or learner.agent(env, "train")
                 agent.reset()
-                policy = agent.act
-            episode = run_episode(env, family, task, policy, cfg.loop.episode_steps,
-                                  seed_for(cfg, "episode", index))
-            line = episode_line(index, phase, task, episode, total_steps,
-                                time.perf_counter() - t_start,
-                                oracle_return(cfg, env, task, "train", rd.oracle))
-            if phase == "train":
-                # The episode's transitions are held out from the model that planned it.
-                held_out = ReplayBuffer(family, structure.tasks)
-                episode.add_to(held_out, task)
-                nll = member_nll(structure, held_out)
-                line.update(last_train, member_nll=[round(float(x), 4) for x in nll])
-            start = len(buffer)
-            episode.add_to(buffer, task)
-            total_steps = line["total_steps"]
-            # The line first, then the episode's transitions, then the checkpoint that lists
-            # them: a kill in between leaves a line the resume cuts away and an episode it
-            # reruns, never a completed episode without its line.
-            rd.append_metric(line)
-            crash_point("episode-logged")
-            if len(buffer) > start:
-                stored.append(store.write(index, buffer, start))
+                policy = learner.policy(agent, batch_tasks)
+            episodes = run_tasks([envs[t] for t in batch_tasks], family, batch_tasks, policy,
+                                 cfg.loop.episode_steps, [seed_for(cfg, "episode", i)
+                                                          for i in batch])
+            oracles = oracle_returns(cfg, env, batch_tasks, "train", rd.oracle)
+            wall = time.perf_counter() - t_start
+            lines = []
+            for index, task, episode, oracle in zip(batch, batch_tasks, episodes, oracles):
+                line = episode_line(index, phase, task, episode, total_steps, wall, oracle)
+                if phase == "train":
+                    # The episode's transitions are held out from the model that planned it.
+                    structure = learner.structure_for(task)
+                    held_out = ReplayBuffer(family, structure.tasks)
+                    episode.add_to(held_out, task)
+                    nll = member_nll(structure, held_out)
+                    line.update(last_train, member_nll=[round(float(x), 4) for x in nll])
+                total_steps = line["total_steps"]
+                lines.append(line)
+            # Lines first, then the episodes' transitions, then the checkpoint that lists
+            # them: a kill in between leaves lines the resume cuts away and a round it reruns,
+            # never a completed round without its lines.
+            for line in lines:
+                rd.append_metric(line)
+                crash_point("episode-logged")
+            for index, task, episode in zip(batch, batch_tasks, episodes):
+                at = len(buffer)
+                episode.add_to(buffer, task)
+                if len(buffer) > at:
+                    stored.append(store.write(index, buffer, at))
             save_checkpoint(rd.checkpoint, {
-                "env": cfg.env, "structure": cfg.structure, "episode": index + 1,
-                "total_steps": total_steps, "wall_s": line["wall_s"],
+                "env": cfg.env, "structure": cfg.structure, "episode": batch[-1] + 1,
+                "total_steps": total_steps, "wall_s": lines[-1]["wall_s"],
                 "learner": learner.state_dict(),
                 "buffer": EpisodeStore.manifest(buffer, stored), "last_train": last_train,
             })
-            if writer is not None:
-                writer.add_scalar(f"return/{phase}", line["return"], total_steps)
-            progress.advance(line)
+            for line in lines:
+                if writer is not None:
+                    writer.add_scalar(f"return/{line['phase']}", line["return"],
+                                      line["total_steps"])
+                progress.advance(line)
     finally:
         progress.close()
         if writer is not None:

@@ -236,6 +236,12 @@ class FoldedEnsemble:
         self.widths = net.hidden
         self.groups = 1
         self._grouped: list[tuple[torch.Tensor, torch.Tensor]] = []
+        self._reset_caches()
+
+    def _reset_caches(self) -> None:
+        self._input_weight: torch.Tensor | None = None
+        self._head_t: tuple[torch.Tensor, torch.Tensor] | None = None
+        self._std_constants: tuple[torch.Tensor, torch.Tensor] | None = None
 
     def first_layer(
         self, parts: Sequence[torch.Tensor], latent: torch.Tensor | None
@@ -256,12 +262,46 @@ class FoldedEnsemble:
             return self.bias.expand(e, k, -1).contiguous()
         return torch.baddbmm(self.bias, latent, self.latent_weight)
 
+    @classmethod
+    def concat(cls, folds: Sequence[FoldedEnsemble]) -> FoldedEnsemble:
+        """One view whose members are those of ``folds`` in order (e.g. one ensemble per task,
+        stacked so that all tasks' rows go through one batched matmul per layer)."""
+        if len(folds) == 1:
+            return folds[0]
+        out = cls.__new__(cls)
+        first = folds[0]
+
+        def cat(tensors: Sequence[torch.Tensor]) -> torch.Tensor:
+            e = [f.bias.shape[0] for f in folds]
+            return torch.cat([t.expand(n, *t.shape[1:]) for t, n in zip(tensors, e)])
+
+        out.bias = cat([f.bias for f in folds])
+        out.parts = [cat(ps) for ps in zip(*(f.parts for f in folds))]
+        out.latent_weight = (None if first.latent_weight is None
+                             else cat([f.latent_weight for f in folds]))
+        out.hidden = [(cat([f.hidden[i][0] for f in folds]), cat([f.hidden[i][1] for f in folds]))
+                      for i in range(len(first.hidden))]
+        out.head_weight = _column_major(cat([f.head_weight for f in folds]))
+        out.head_bias = cat([f.head_bias for f in folds])
+        d = first.output_dim
+        out.max_logvar = cat([f.max_logvar.expand(-1, 1, d) for f in folds])
+        out.min_logvar = cat([f.min_logvar.expand(-1, 1, d) for f in folds])
+        out.log_target_scale = cat([f.log_target_scale.expand(f.bias.shape[0], 1, d)
+                                    for f in folds])
+        out.output_dim, out.widths = d, first.widths
+        out.groups, out._grouped = 1, []
+        out._reset_caches()
+        return out
+
     def split_rows(self, groups: int) -> None:
         """Evaluate each member's rows as ``groups`` matmuls of one batch (see ``groups``).
 
         With 5 members on 2 threads a batched matmul of 5 splits unevenly; 10 half-size
-        matrices split evenly. The weights are repeated per group once, here.
+        matrices split evenly. The weights are repeated per group once, here (a cached view
+        is split once for all its rollouts).
         """
+        if groups == self.groups and (groups == 1 or self._grouped):
+            return
         self.groups = groups
         self._grouped = [
             (w.repeat_interleave(groups, 0), b.repeat_interleave(groups, 0))
@@ -302,6 +342,74 @@ class FoldedEnsemble:
             return torch.baddbmm(b, h, w)
         torch.baddbmm(b, h, w, out=out.view(e, n, out.shape[-1]))
         return out
+
+    # The rollout's kernels -------------------------------------------------------------------
+    @property
+    def input_weight(self) -> torch.Tensor:
+        """The whole first layer ``[E, sum(d_i) + dz, H0]``: the parts' blocks, then the
+        latent's, for inputs laid out ``[x_1, ..., x_k, z]`` in one buffer."""
+        if self._input_weight is None:
+            blocks = [*self.parts, *([] if self.latent_weight is None else [self.latent_weight])]
+            self._input_weight = torch.cat(blocks, dim=1)
+        return self._input_weight
+
+    def trunk(self, pre: torch.Tensor, buffers: tuple[torch.Tensor, torch.Tensor]
+              ) -> torch.Tensor:
+        """The hidden layers from the first-layer pre-activation ``pre [E, n, H0]`` (a
+        contiguous buffer, overwritten), in the two flat ``buffers``: returns the last hidden
+        activation ``[E, n, H]``, a view of one of them."""
+        e, n, _ = pre.shape
+        g = self.groups if n % self.groups == 0 else 1
+        layers = self._grouped[:-1] if g > 1 else self.hidden
+        h = F.silu(pre.view(e * g, n // g, pre.shape[-1]), inplace=True)
+        for i, (w, b) in enumerate(layers):
+            dst = buffers[i % 2][: e * n * w.shape[-1]].view(e * g, n // g, w.shape[-1])
+            h = F.silu(torch.baddbmm(b, h, w, out=dst), inplace=True)
+        return h.view(e, n, h.shape[-1])
+
+    @property
+    def head_feature_major(self) -> bool:
+        """Whether :meth:`head` writes ``[E, 2d, n]`` (weights on the left): MKL's GEMM with a
+        few output columns is slow, with few rows it is not (2 cores, 64 hidden units: 0.70 ms
+        -> 0.20 ms for the 10 columns of a 5-dimensional state; 0.25 -> 0.55 ms for 2 columns,
+        so narrower heads stay row-major)."""
+        return 2 * self.output_dim >= 8
+
+    def head(self, h: torch.Tensor, out: torch.Tensor, columns: int | None = None
+             ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The head on the last hidden activation ``h [E, n, H]``, into the flat buffer
+        ``out``: returns ``(mean, raw log-variance)`` as ``[E, n, d]`` views (strided when
+        :attr:`head_feature_major`). ``columns=1`` computes the mean's first column alone
+        (the reward's mean; the log-variance returned is then empty)."""
+        e, n, _ = h.shape
+        d = self.output_dim
+        if columns == 1:
+            rows = out[: e * n].view(e, n, 1)
+            torch.baddbmm(self.head_bias[..., :1], h, self.head_weight[..., :1], out=rows)
+            return rows, rows[..., :0]
+        if self.head_feature_major:
+            if self._head_t is None:
+                self._head_t = (self.head_weight.transpose(1, 2).contiguous(),
+                                self.head_bias.transpose(1, 2).contiguous())
+            w_t, b_t = self._head_t
+            features = out[: e * n * 2 * d].view(e, 2 * d, n)
+            torch.baddbmm(b_t, w_t, h.transpose(1, 2), out=features)
+            return features[:, :d].transpose(1, 2), features[:, d:].transpose(1, 2)
+        rows = out[: e * n * 2 * d].view(e, n, 2 * d)
+        torch.baddbmm(self.head_bias, h, self.head_weight, out=rows)
+        return rows[..., :d], rows[..., d:]
+
+    def std_of_raw(self, raw: torch.Tensor) -> torch.Tensor:
+        """:meth:`std` from the raw log-variance alone, in 6 elementwise kernels instead of 9:
+        ``exp(0.5 * bounded + log scale)`` with the bounds' constants gathered."""
+        if self._std_constants is None:
+            span = self.max_logvar - self.min_logvar
+            offset = 0.5 * self.min_logvar + self.log_target_scale
+            self._std_constants = (span, offset)
+        span, offset = self._std_constants
+        upper = F.softplus(self.max_logvar - raw)  # max - bounded-above = softplus(max - raw)
+        lower = F.softplus(span - upper)  # bounded - min
+        return torch.add(offset, lower, alpha=0.5).exp_()
 
     def bounded_logvar(self, raw: torch.Tensor) -> torch.Tensor:
         """The soft log-variance bounds (:func:`soft_bound_logvar`), in standardized units."""

@@ -14,39 +14,54 @@ import torch
 from ghp_pyro.agents import done_penalty, planner_config
 from ghp_pyro.config import Config
 from ghp_pyro.envs.families import Task, get_family
-from ghp_pyro.episodes import Episode, reseed, run_episode, seed_for
+from ghp_pyro.episodes import Episode, reseed, run_tasks, seed_for
 from ghp_pyro.planning import CEMPlanner, FunctionModel
 from ghp_pyro.runs import fraction, rounded, write_text
 
 
+def oracle_returns(cfg: Config, env: gym.Env, tasks: list[Task], phase: str,
+                   cache_path: Path | None) -> list[float | None]:
+    """Returns of the planner, with the settings of ``phase``, on each task's true dynamics and
+    reward; ``None`` where the family's model is not known. Cached in ``cache_path``; the
+    tasks not cached yet are planned together, in lockstep."""
+    family = get_family(cfg.env)
+    if not family.has_known_model:
+        return [None] * len(tasks)
+    penalty = done_penalty(cfg, phase)
+
+    def key(task: Task) -> str:
+        return f"{task}|{cfg.loop.episode_steps}|{penalty}"
+
+    cache = json.loads(cache_path.read_text()) if cache_path and cache_path.exists() else {}
+    missing = list(dict.fromkeys(t for t in tasks if key(t) not in cache))
+    if missing:
+        planner = CEMPlanner(FunctionModel(*family.known_models(missing, env),
+                                           num_tasks=len(missing)),
+                             torch.as_tensor(env.action_space.low),
+                             torch.as_tensor(env.action_space.high),
+                             planner_config(cfg, phase, particles=1),
+                             termination_fn=family.termination)
+        seed = seed_for(cfg, "oracle", 0)
+        reseed(seed)
+        planner.reset(len(missing))
+
+        def act(obs, active):
+            return planner.plan_tasks(torch.as_tensor(obs, dtype=torch.float32),
+                                      tasks=active).numpy()
+
+        envs = [family.make_env(t) for t in missing]
+        episodes = run_tasks(envs, family, missing, act, cfg.loop.episode_steps,
+                             [seed] * len(missing))
+        cache.update({key(t): e.ret for t, e in zip(missing, episodes)})
+        if cache_path is not None:
+            write_text(cache_path, json.dumps(cache, indent=1))
+    return [cache[key(t)] for t in tasks]
+
+
 def oracle_return(cfg: Config, env: gym.Env, task: Task, phase: str,
                   cache_path: Path | None) -> float | None:
-    """Return of the planner, with the settings of ``phase``, on ``task``'s true dynamics and
-    reward; ``None`` where the family's model is not known. Cached in ``cache_path``."""
-    family = get_family(cfg.env)
-    known = family.known_model(task, env)
-    if known is None:
-        return None
-    penalty = done_penalty(cfg, phase)
-    key = f"{task}|{cfg.loop.episode_steps}|{penalty}"
-    cache = json.loads(cache_path.read_text()) if cache_path and cache_path.exists() else {}
-    if key in cache:
-        return cache[key]
-    planner = CEMPlanner(FunctionModel(*known), torch.as_tensor(env.action_space.low),
-                         torch.as_tensor(env.action_space.high),
-                         planner_config(cfg, phase, particles=1),
-                         termination_fn=family.termination)
-    seed = seed_for(cfg, "oracle", 0)
-    reseed(seed)
-
-    def act(obs):
-        return planner.plan(torch.as_tensor(obs, dtype=torch.float32)).numpy()
-
-    value = run_episode(env, family, task, act, cfg.loop.episode_steps, seed).ret
-    if cache_path is not None:
-        cache[key] = value
-        write_text(cache_path, json.dumps(cache, indent=1))
-    return value
+    """:func:`oracle_returns` of one task."""
+    return oracle_returns(cfg, env, [task], phase, cache_path)[0]
 
 
 def episode_line(index: int, phase: str, task: Task, episode: Episode, total_before: int,

@@ -25,6 +25,7 @@ from __future__ import annotations
 import gc
 import weakref
 from abc import abstractmethod
+from contextlib import nullcontext
 from dataclasses import dataclass
 
 import pyro
@@ -132,6 +133,7 @@ class Structure(PyroModule):
         )
         self.guide = AutoNormal(self.model, init_scale=c.guide_init_scale)
         self._captured: dict[str, torch.Tensor | None] | None = None
+        self.test_tasks = 1  # test tasks adapted together, each its own context
         self._build_test_guide()
         self._setup_guides()
 
@@ -171,10 +173,14 @@ class Structure(PyroModule):
                                + self.reward.logvar_bound_penalty()),
         )
         members = batch.ensemble_size
+        # Rows of several test tasks weigh by their own task's N_t / B_t (see TransitionBatch).
+        row_weight = (nullcontext() if batch.row_weight is None
+                      else poutine.scale(scale=batch.row_weight))
         with (
             pyro.plate("members", members, dim=-2),
             poutine.scale(scale=1.0 / members),
             pyro.plate("transitions", batch.num_data, subsample=batch.positions, dim=-1),
+            row_weight,
         ):
             mean, logvar = self.dynamics((batch.obs, batch.act), z_dynamics)
             pyro.sample(
@@ -218,7 +224,7 @@ class Structure(PyroModule):
         frozen_model = poutine.block(self.model, hide_types=["param"])
         self.test_guide = AutoNormal(frozen_model, init_loc_fn=init_to_mean, init_scale=1.0)
 
-    def _probe(self, context: Context) -> TransitionBatch:
+    def _probe(self, context: Context | list[Context]) -> TransitionBatch:
         return TransitionBatch.probe_for(context, self.obs_dim, self.act_dim).to(
             self.dynamics.input_loc.device
         )
@@ -235,7 +241,7 @@ class Structure(PyroModule):
         self._captured = None
         try:
             self.guide(self._probe(train_ctx))
-            self.test_guide(self._probe(Context.test(self.family)))
+            self.test_guide(self._probe(Context.test(self.family, count=self.test_tasks)))
         except KeyError as e:
             if e.args and e.args[0] not in train_ctx.sizes:
                 raise StructureError(
@@ -249,12 +255,15 @@ class Structure(PyroModule):
                                  "z_dynamics, z_reward), so nothing is observed")
         self._captured = None
 
-    def reset_test_latents(self) -> None:
-        """Put the test task's latents back at the prior (the start of test-time inference)."""
+    def reset_test_latents(self, num_tasks: int = 1) -> None:
+        """Put the test tasks' latents back at the prior (the start of test-time inference),
+        for ``num_tasks`` test tasks adapted together (``Context.test(family, i, num_tasks)``
+        is the ``i``-th one's context)."""
         store = pyro.get_param_store()
         prefix = self.test_guide._pyro_name + "."
         for name in [n for n in store.keys() if n.startswith(prefix)]:
             del store[name]
+        self.test_tasks = int(num_tasks)
         self._build_test_guide()
         self._setup_guides()
 
@@ -266,23 +275,41 @@ class Structure(PyroModule):
             adapted test task.
         :returns: ``{"dynamics": [P, d_dyn], "reward": [P, d_rew]}`` plain tensors.
         """
-        probe = self._probe(context)
-        guide = self.test_guide if context.is_test else self.guide
+        return {k: v[0] for k, v in self.latents_of([context], num_particles).items()}
+
+    @torch.no_grad()
+    def latents_of(self, contexts: list[Context], num_particles: int
+                   ) -> dict[str, torch.Tensor]:
+        """Independent guide samples for several tasks at once (one trace of guide and model
+        for all), ``num_particles`` per task, keyed by the net.
+
+        Each task's samples are its own: tasks that share a factor value get independent
+        draws of its latent, as if each had been sampled alone.
+
+        :param contexts: training tasks' contexts, or test tasks' (one guide each).
+        :returns: ``{"dynamics": [T, P, d_dyn], "reward": [T, P, d_rew]}`` plain tensors.
+        """
+        probe = self._probe(contexts)
+        guide = self.test_guide if contexts[0].is_test else self.guide
+        tasks, n = len(contexts), len(contexts) * num_particles
 
         def sample() -> None:
-            with pyro.plate("particles", num_particles, dim=-(self.max_plate_nesting + 1)):
+            with pyro.plate("particles", n, dim=-(self.max_plate_nesting + 1)):
                 guide_trace = poutine.trace(guide).get_trace(probe)
                 poutine.replay(self.model, trace=guide_trace)(probe)
 
         poutine.block(sample)()  # invisible to any enclosing trace
         captured, self._captured = self._captured, None
         out = {}
+        own = torch.arange(tasks)
         for part, d in zip(("dynamics", "reward"), self.latent_dims()):
             z = captured[part]
             if z is None or d == 0:
-                out[part] = probe.obs.new_zeros(num_particles, 0)
+                out[part] = probe.obs.new_zeros(tasks, num_particles, 0)
             else:
-                out[part] = z.expand(num_particles, *z.shape[1:]).reshape(num_particles, d)
+                # Task t takes particles t * P ... (t + 1) * P - 1 of its own row.
+                z = z.expand(n, *z.shape[1:]).reshape(tasks, num_particles, tasks, d)
+                out[part] = z[own, :, own]
         return out
 
     def posterior(self, test: bool = False) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:

@@ -197,12 +197,14 @@ def test_a_run_on_a_read_only_file_system_is_one_line_and_kept(smoke_run, monkey
 
 def test_a_full_disk_during_fit_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
     run = tmp_path / "run"
-    state = disk_full(monkeypatch, run / "checkpoint.pt", after=1)  # the second episode's
+    state = disk_full(monkeypatch, run / "checkpoint.pt", after=1)  # the second round's
     r = invoke("fit", "--preset", "smoke", "--run-dir", run, "--quiet")
     assert_one_line(r, 1, "disk full", "No space left on device", "--resume", banner=True)
     monkeypatch.undo()
     assert_untouched(run, state["at_failure"])
-    assert load_checkpoint(run / "checkpoint.pt")["episode"] == 1
+    # checkpoints come after each round: the random episodes of all training tasks
+    tasks = len(get_family("cartpole-swingup").split("train"))
+    assert load_checkpoint(run / "checkpoint.pt")["episode"] == tasks
 
 
 def test_a_full_disk_during_adapt_is_one_line(smoke_run, monkeypatch):

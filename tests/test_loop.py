@@ -16,7 +16,7 @@ from click.testing import CliRunner
 from ghp_pyro.cli.main import main
 from ghp_pyro.config import resolve
 from ghp_pyro.envs.families import get_family
-from ghp_pyro.loop import schedule
+from ghp_pyro.loop import batches, schedule
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
@@ -482,3 +482,32 @@ def test_a_structure_file_named_by_a_config_is_recorded_absolute(tmp_path, monke
     # and --resume refuses a preset other than the run's, as it refuses another seed
     r = CliRunner().invoke(main, ["fit", "--resume", "--run-dir", "run", "--preset", "paper"])
     assert r.exit_code == 2 and "holds a run with preset smoke, not paper" in r.output, r.output
+
+
+def test_a_fit_plays_each_round_in_lockstep_batches_from_where_it_resumes():
+    cfg = resolve("cartpole-swingup", "smoke")
+    tasks = get_family("cartpole-swingup").split("train")
+    plan = schedule(cfg, tasks)
+    assert [(b.start, b.stop) for b in batches(cfg, plan, 0)] == [(0, 10), (10, 20)]
+    # a checkpoint an older version wrote mid-round: the round's remaining episodes first
+    assert [(b.start, b.stop) for b in batches(cfg, plan, 14)] == [(14, 20)]
+    assert batches(cfg, plan, 20) == []
+
+
+def test_one_and_two_threads_give_identical_metrics_and_the_count_is_recorded(tmp_path):
+    import yaml
+
+    runs = {n: tmp_path / f"threads{n}" for n in (1, 2)}
+    for n, run in runs.items():
+        r = invoke("fit", "--preset", "smoke", "--threads", n, "--run-dir", run, "--quiet")
+        assert r.exit_code == 0, r.output
+        assert yaml.safe_load((run / "config.yaml").read_text())["threads"] == n
+        assert json.loads((run / "summary.json").read_text())["threads"] == n
+    one, two = (strip_timing(read_jsonl(run / "metrics.jsonl")) for run in runs.values())
+    assert one == two and len(one) == 20
+    # --resume reuses the recorded count (here: 2, whatever the machine's default)
+    torch.set_num_threads(1)
+    (runs[2] / "summary.json").unlink()
+    r = invoke("fit", "--resume", "--run-dir", runs[2], "--quiet")
+    assert r.exit_code == 0 and "2 threads" in r.output, r.output
+    assert json.loads((runs[2] / "summary.json").read_text())["threads"] == 2

@@ -111,3 +111,40 @@ def test_adaptation_closes_most_of_the_gap_on_an_unseen_combination(trained):
     closed = (prior_nll - adapted_nll) / (prior_nll - trained_nll)
     assert prior_nll > trained_nll
     assert closed >= 0.7, (prior_nll, trained_nll, adapted_nll)
+
+
+def test_test_tasks_adapted_together_each_follow_their_path_alone(trained, monkeypatch):
+    # Two unseen tasks in one SVI (one guide each, one batch of both tasks' minibatches)
+    # against the second alone: given the same minibatches and the same guide draws, the
+    # second task's posterior is the same after several steps.
+    structure = use(trained, "structured")
+    a, b = SYNTHETIC.splits()["weak"][:2]
+    data = {0: buffer_of([a], 60, seed=400), 1: buffer_of([b], 90, seed=500)}
+    ids: list[int] = []  # the task of each context in the next draws
+
+    def same_draws(shape, dtype, device):  # each (particle, task, dim) its own fixed value
+        *lead, n, d = shape
+        p = int(torch.tensor(lead).prod()) if lead else 1
+        tasks = torch.tensor(ids) if n == len(ids) else torch.arange(n)  # (the guide's setup)
+        grid = torch.stack(torch.meshgrid(torch.arange(p), tasks, torch.arange(d),
+                                          indexing="ij")).to(dtype)
+        eps = torch.sin(1.3 + 0.7 * grid[0] + 2.1 * grid[1] + 0.37 * grid[2])
+        return eps.reshape(shape).to(device)
+
+    monkeypatch.setattr(torch.distributions.normal, "_standard_normal", same_draws)
+
+    def adapted(tasks: list[int]) -> dict[str, torch.Tensor]:
+        ids[:] = tasks
+        adapter = Adapter(structure, lr=2e-2, num_tasks=len(tasks))
+        gens = {i: torch.Generator().manual_seed(10 + t) for i, t in enumerate(tasks)}
+        adapter.step_tasks({i: data[t] for i, t in enumerate(tasks)}, iterations=6,
+                           batch_size=32, generators=gens)
+        return structure.posterior(test=True)
+
+    together, alone = adapted([0, 1]), adapted([1])
+    for site in together:
+        loc2, scale2 = together[site]
+        loc1, scale1 = alone[site]
+        torch.testing.assert_close(loc2[1], loc1[0], rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(scale2[1], scale1[0], rtol=1e-5, atol=1e-6)
+        assert not torch.allclose(loc2[0], loc2[1])  # the first task went its own way

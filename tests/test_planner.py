@@ -292,3 +292,104 @@ def test_actions_stay_within_bounds_and_config_is_checked() -> None:
         CEMConfig(smoothing="var")
     assert CEMConfig.paper().population == 512
     assert np.isclose(CEMConfig().num_elites, 10)
+
+
+# --------------------------------------------------------------------------------------------
+# Tasks in lockstep
+
+
+def _double_nets(seed: int, latent_dim: int = 4):
+    dynamics, reward = _random_nets(latent_dim=latent_dim, seed=seed)
+    return dynamics.double(), reward.double()
+
+
+def _injected_noise(config: CEMConfig, tasks: int, seed: int = 1) -> list[torch.Tensor]:
+    gen = torch.Generator().manual_seed(seed)
+    return [torch.randn(tasks, config.population, config.horizon, 2, dtype=torch.float64,
+                        generator=gen) for _ in range(config.iterations)]
+
+
+@pytest.mark.parametrize("per_task", [False, True])
+def test_a_task_planned_alone_and_in_a_batch_of_ten_gets_the_same_plan(per_task: bool) -> None:
+    # Float64 and injected sampling noise: any difference is the batching's, not rounding's.
+    # Shared nets with per-task latents (a GHP-MDP), or one model per task (the Specialist).
+    config = CEMConfig(horizon=4, population=30, iterations=2, particles=10)
+    tasks = 10
+    if per_task:
+        nets = [_double_nets(seed, latent_dim=0) for seed in range(tasks)]
+        batch_model = LearnedModel([d for d, _ in nets], [r for _, r in nets],
+                                   sample_dynamics=False)
+        latents = None
+    else:
+        dynamics, reward = _double_nets(0)
+        batch_model = LearnedModel(dynamics, reward, sample_dynamics=False)
+        gen = torch.Generator().manual_seed(2)
+        z = torch.randn(tasks, config.iterations * 10, 4, dtype=torch.float64, generator=gen)
+        latents = {"dynamics": z, "reward": z.flip(-1)}
+    obs = torch.randn(tasks, 3, dtype=torch.float64)
+    noise = _injected_noise(config, tasks)
+    batch = CEMPlanner(batch_model, [-1, -1], [1, 1], config, dtype=torch.float64)
+    batch.reset(tasks)
+    together = batch.plan_tasks(obs, latents, noise=noise)
+    assert together.shape == (tasks, 2)
+    for t in (0, 3, 9):
+        if per_task:
+            alone_model = LearnedModel(*nets[t], sample_dynamics=False)
+            alone_latents = None
+        else:
+            alone_model = batch_model
+            alone_latents = {k: v[t] for k, v in latents.items()}
+        alone = CEMPlanner(alone_model, [-1, -1], [1, 1], config, dtype=torch.float64)
+        alone.reset(1)
+        action = alone.plan_tasks(obs[t:t + 1], None if alone_latents is None else
+                                  {k: v[None] for k, v in alone_latents.items()},
+                                  noise=[n[t:t + 1] for n in noise])
+        torch.testing.assert_close(action[0], together[t], rtol=1e-12, atol=1e-12)
+        # The final CEM mean (what the elites refitted) is the same, not just its first step.
+        torch.testing.assert_close(alone._previous_plans[0], batch._previous_plans[t],
+                                   rtol=1e-12, atol=1e-12)
+        if not per_task:  # the single-task API plans the same
+            alone.reset()
+            single = alone.plan(obs[t], alone_latents)
+            assert single.shape == (2,)
+
+
+def test_a_task_that_drops_out_leaves_the_others_their_plans() -> None:
+    config = CEMConfig(horizon=4, population=30, iterations=2, particles=10)
+    dynamics, reward = _double_nets(0)
+    model = LearnedModel(dynamics, reward, sample_dynamics=False)
+    gen = torch.Generator().manual_seed(3)
+    z = torch.randn(4, config.iterations * 10, 4, dtype=torch.float64, generator=gen)
+    latents = {"dynamics": z, "reward": z}
+    obs = torch.randn(4, 3, dtype=torch.float64)
+    steps = [_injected_noise(config, 4, seed) for seed in (5, 6)]
+    full, dropped = (CEMPlanner(model, [-1, -1], [1, 1], config, dtype=torch.float64)
+                     for _ in range(2))
+    for planner in (full, dropped):
+        planner.reset(4)
+        planner.plan_tasks(obs, latents, noise=steps[0])
+    # Step 2: task 1 has terminated and drops out of one batch; the others get the same.
+    a_full = full.plan_tasks(obs, latents, noise=steps[1])
+    keep = [0, 2, 3]
+    a_kept = dropped.plan_tasks(obs[keep], {k: v[keep] for k, v in latents.items()},
+                                tasks=keep, noise=[n[keep] for n in steps[1]])
+    torch.testing.assert_close(a_kept, a_full[keep], rtol=1e-12, atol=1e-12)
+    # Its warm start is untouched: the slot still holds its step-1 plan.
+    assert not torch.equal(dropped._previous_plans[1], full._previous_plans[1])
+
+
+def test_per_task_known_models_plan_each_task_on_its_own_dynamics() -> None:
+    # The oracle's lockstep model: every task's true dynamics, selected by task index.
+    goals = torch.tensor([-0.5, 0.3, 0.8])
+
+    def reward(o, a, o2, z, tasks):
+        return -(o2[..., 0] - goals[tasks][:, None]).square()
+
+    model = FunctionModel(lambda o, a, z, tasks: o + a, reward, num_tasks=3)
+    config = CEMConfig(horizon=3, population=200, iterations=4, particles=1)
+    planner = CEMPlanner(model, [-1.0], [1.0], config)
+    torch.manual_seed(0)
+    planner.reset(3)
+    actions = planner.plan_tasks(torch.zeros(2, 1), tasks=[0, 2])
+    assert actions[0].item() == pytest.approx(-0.5, abs=0.1)
+    assert actions[1].item() == pytest.approx(0.8, abs=0.15)

@@ -67,9 +67,10 @@ def test_a_fit_killed_before_its_first_checkpoint_starts_over(tmp_path, smoke_ru
 def test_a_kill_between_a_checkpoints_temp_file_and_its_rename_resumes_exactly(tmp_path,
                                                                                smoke_run):
     run = tmp_path / "killed"
-    killed_at("replace:checkpoint.pt@4", "fit", *SMOKE, "--run-dir", run)
-    assert torch.load(run / "checkpoint.pt", weights_only=True)["episode"] == 3
-    assert list(run.glob("checkpoint.pt.*.tmp"))  # the fourth, complete but not in place
+    # a checkpoint after each round (random episodes, then round 0): killed in the second
+    killed_at("replace:checkpoint.pt@2", "fit", *SMOKE, "--run-dir", run)
+    assert torch.load(run / "checkpoint.pt", weights_only=True)["episode"] == 10
+    assert list(run.glob("checkpoint.pt.*.tmp"))  # the second, complete but not in place
     r = invoke("fit", "--resume", "--run-dir", run, "--quiet")
     assert r.exit_code == 0, r.output
     assert_same_fit(run, smoke_run)
@@ -123,9 +124,9 @@ def test_a_checkpoint_of_before_episode_files_still_resumes(tmp_path, smoke_run)
     from ghp_pyro.envs.families import get_family
 
     run = tmp_path / "old"
-    killed_at("episode-logged@15", "fit", *SMOKE, "--run-dir", run)
+    killed_at("episode-logged@15", "fit", *SMOKE, "--run-dir", run)  # inside the round
     state = torch.load(run / "checkpoint.pt", weights_only=True)
-    assert state["episode"] == 14
+    assert state["episode"] == 10
     buffer, _ = EpisodeStore(run / "transitions").load(get_family("cartpole-swingup"),
                                                        state["buffer"])
     state["buffer"] = buffer.state_dict()  # the old layout: every column inside

@@ -119,8 +119,11 @@ class TaskFamily:
     :param num_train: size of the ``train`` split.
     :param num_weak: size of the ``weak`` split.
     :param num_holdout: size of the ``holdout`` split (``None``: every combination).
-    :param true_model: ``(task, env) -> KnownModel`` where the family's dynamics and reward are
-        known in closed form (the oracle plans with them), else ``None``.
+    :param true_model: ``(tasks, env) -> KnownModel`` where the family's dynamics and reward are
+        known in closed form (the oracle plans with them), else ``None``: each task's, as
+        functions ``(obs, act, z, tasks)`` and ``(obs, act, next_obs, z, tasks)`` on rows whose
+        leading dimension is the tasks ``tasks`` (indices into the list) name, so that all of
+        them plan in lockstep (:class:`~ghp_pyro.planning.FunctionModel` with ``num_tasks``).
     :param preset_overrides: per preset name (``smoke``, ``cpu``, ``paper``), the values this
         family sets over the preset's shared base (nested mappings of
         :class:`ghp_pyro.config.Config` sections), so that a family's settings live with it.
@@ -135,7 +138,7 @@ class TaskFamily:
     num_weak: int = 5
     num_holdout: int | None = None
     max_episode_steps: int = 1000
-    true_model: Callable[[Task, gym.Env], KnownModel] | None = None
+    true_model: Callable[[list[Task], gym.Env], KnownModel] | None = None
     preset_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     # Tasks --------------------------------------------------------------------------------
@@ -263,9 +266,21 @@ class TaskFamily:
         """Whether the family's true model is known, so that an oracle can score returns."""
         return self.true_model is not None
 
+    def known_models(self, tasks: list[Task], env: gym.Env) -> KnownModel | None:
+        """The true dynamics and reward of each of ``tasks`` (on ``env``'s settings), taking
+        the planned tasks' indices last (see ``true_model``), or ``None``."""
+        return None if self.true_model is None else self.true_model(list(tasks), env)
+
     def known_model(self, task: Task, env: gym.Env) -> KnownModel | None:
-        """The true dynamics and reward of ``task`` (on ``env``'s settings), or ``None``."""
-        return None if self.true_model is None else self.true_model(task, env)
+        """The true dynamics and reward of ``task`` alone, as functions ``(obs, act, z)`` and
+        ``(obs, act, next_obs, z)``, or ``None``."""
+        known = self.known_models([task], env)
+        if known is None:
+            return None
+        dynamics, reward = known
+        only = torch.zeros(1, dtype=torch.long)
+        return (lambda o, a, z: dynamics(o, a, z, only),
+                lambda o, a, o2, z: reward(o, a, o2, z, only))
 
     def env_task_kwargs(self, task: Task) -> dict[str, Any]:
         """The env keywords (and ``reset`` options) that select ``task``."""
@@ -335,11 +350,12 @@ def _direction_factor() -> Factor:
     )
 
 
-def _cartpole_model(task: Task, env: gym.Env) -> KnownModel:
-    eta = torch.tensor([task["action_scale"], task["pole_length"], task["goal_x"]])
+def _cartpole_models(tasks: list[Task], env: gym.Env) -> KnownModel:
+    # eta [T, 1, 3]: one row of parameters per task, broadcast over that task's rows.
+    eta = torch.tensor([[[t["action_scale"], t["pole_length"], t["goal_x"]]] for t in tasks])
     mode = env.unwrapped.reward_mode
-    return (lambda o, a, z: cartpole_dynamics(o, a, eta),
-            lambda o, a, o2, z: cartpole_reward(o, a, o2, eta, mode=mode))
+    return (lambda o, a, z, chosen: cartpole_dynamics(o, a, eta[chosen]),
+            lambda o, a, o2, z, chosen: cartpole_reward(o, a, o2, eta[chosen], mode=mode))
 
 
 # The Ant families' presets (shared by both): the cpu preset a reduced budget, a smoke test of
@@ -370,7 +386,7 @@ CARTPOLE = TaskFamily(
     num_weak=5,
     num_holdout=3,
     max_episode_steps=200,
-    true_model=_cartpole_model,
+    true_model=_cartpole_models,
     preset_overrides={
         # The swing-up's reward is a narrow bump, zero almost everywhere: a reward net with a
         # constant variance (and two layers) fits it; a heteroscedastic one explains it away

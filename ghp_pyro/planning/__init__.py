@@ -15,7 +15,13 @@ Probabilistic Dynamics Models", NeurIPS 2018). No Pyro inside: latents arrive as
 """
 
 from ghp_pyro.planning.cem import CEMConfig, CEMPlanner, LatentSamples
-from ghp_pyro.planning.models import FunctionModel, LearnedModel, PlanningModel, Rollout
+from ghp_pyro.planning.models import (
+    FunctionModel,
+    LearnedModel,
+    PlanningModel,
+    Rollout,
+    RowLayout,
+)
 from ghp_pyro.planning.rollout import RolloutResult, TerminationFn, evaluate_action_sequences
 
 __all__ = [
@@ -27,6 +33,7 @@ __all__ = [
     "PlanningModel",
     "Rollout",
     "RolloutResult",
+    "RowLayout",
     "TerminationFn",
     "evaluate_action_sequences",
 ]

@@ -19,6 +19,14 @@ Latents
     supply for the configured ``CEMConfig.latents``. A key may be absent (or ``latents`` be
     ``None``) when the model's latent dimension is 0.
 
+Tasks in lockstep
+    :meth:`CEMPlanner.plan_tasks` plans ``T`` tasks in one step: observations ``[T, ds]``,
+    latents ``[T, N, d]``, one sampling distribution and warm start per task, every task's
+    candidates rolled out by the same batched matmuls (see :mod:`ghp_pyro.planning.models`),
+    one elite selection for all. Its ``tasks`` argument names the task slots planned, so that
+    a task whose episode has ended drops out of the batch and the others keep their own warm
+    starts. :meth:`CEMPlanner.plan` is the case of one task.
+
 The planner knows nothing about Pyro: latent samples arrive as plain tensors.
 """
 
@@ -116,16 +124,18 @@ class CEMConfig:
 
 
 class CEMPlanner:
-    """MPC by CEM over action sequences with TS-infinity particles (Algorithm 1).
+    """MPC by CEM over action sequences with TS-infinity particles (Algorithm 1), for one task
+    or several in lockstep.
 
     :param model: the model to plan with (see :mod:`ghp_pyro.planning.models`).
     :param action_low: lower action bounds ``[da]``.
     :param action_high: upper action bounds ``[da]``.
     :param config: CEM settings.
-    :param termination_fn: ``next_obs [E, R, ds] -> bool [E, R]``, or ``None`` for none (see
+    :param termination_fn: ``next_obs [M, R, ds] -> bool [M, R]``, or ``None`` for none (see
         :mod:`ghp_pyro.planning.rollout` for the termination rule).
     :param device: where planning runs; the model must live there too.
     :param generator: random number generator (on ``device``) for CEM and model noise.
+    :param dtype: floating type of the planning (the model's; float64 in exactness tests).
     """
 
     def __init__(
@@ -137,13 +147,15 @@ class CEMPlanner:
         termination_fn: TerminationFn | None = None,
         device: str | torch.device = "cpu",
         generator: torch.Generator | None = None,
+        dtype: torch.dtype = torch.float32,
     ) -> None:
         self.model = model
         self.config = config if config is not None else CEMConfig()
         self.termination_fn = termination_fn
         self.device = torch.device(device)
         self.generator = generator
-        kw = dict(dtype=torch.float32, device=self.device)
+        self.dtype = dtype
+        kw = dict(dtype=dtype, device=self.device)
         self.action_low = torch.as_tensor(action_low, **kw).reshape(-1)
         self.action_high = torch.as_tensor(action_high, **kw).reshape(-1)
         if self.action_low.shape != self.action_high.shape or not bool(
@@ -153,7 +165,8 @@ class CEMPlanner:
         e, p = model.ensemble_size, self.config.particles
         if p % e:
             raise ValueError(f"particles ({p}) must be a multiple of the ensemble size ({e})")
-        self._previous_plan: Tensor | None = None
+        self._previous_plans: Tensor | None = None  # [task slots, H, da] or None
+        self._planned = torch.zeros(0, dtype=torch.bool)  # slots that have a previous plan
 
     @property
     def action_dim(self) -> int:
@@ -161,26 +174,58 @@ class CEMPlanner:
 
     @property
     def num_latent_samples(self) -> int:
-        """Latent samples :meth:`plan` expects per key: ``iterations * P`` or ``P``."""
+        """Latent samples :meth:`plan` expects per key (and task): ``iterations * P`` or ``P``."""
         cfg = self.config
         return cfg.iterations * cfg.particles if cfg.latents == "iteration" else cfg.particles
 
-    def reset(self) -> None:
-        """Forget the warm start (call at the start of an episode)."""
-        self._previous_plan = None
+    def reset(self, num_tasks: int = 1) -> None:
+        """Forget the warm starts (call at the start of an episode) of ``num_tasks`` task
+        slots (the tasks :meth:`plan_tasks` will plan)."""
+        self._previous_plans = torch.zeros(num_tasks, self.config.horizon, self.action_dim,
+                                           dtype=self.dtype, device=self.device)
+        self._planned = torch.zeros(num_tasks, dtype=torch.bool, device=self.device)
 
-    def initial_mean(self) -> Tensor:
-        """The CEM mean the next :meth:`plan` starts from, ``[H, da]``: the previous plan
-        shifted by one step, padded with the middle of the action range."""
+    @property
+    def _previous_plan(self) -> Tensor | None:
+        """The last plan of task slot 0 (one task's planner), ``None`` before one."""
+        if self._previous_plans is None or not bool(self._planned[0]):
+            return None
+        return self._previous_plans[0]
+
+    def initial_mean(self, tasks: Tensor | None = None) -> Tensor:
+        """The CEM means the next planning step starts from: each task's previous plan shifted
+        by one step, padded with the middle of the action range (the middle throughout before
+        a task's first plan); ``[H, da]`` for one task (``tasks=None``), else ``[T, H, da]``."""
+        single = tasks is None
+        tasks = self._slots(tasks)
         middle = 0.5 * (self.action_low + self.action_high)
         horizon = self.config.horizon
-        if self._previous_plan is None or not self.config.warm_start:
-            return middle.expand(horizon, -1).clone()
-        return torch.cat((self._previous_plan[1:], middle[None]), dim=0)
+        mean = middle.expand(len(tasks), horizon, -1).clone()
+        if self.config.warm_start and self._previous_plans is not None:
+            warm = self._planned[tasks]
+            shifted = self._previous_plans[tasks, 1:]
+            mean[:, :-1] = torch.where(warm[:, None, None], shifted, mean[:, :-1])
+        return mean[0] if single else mean
+
+    def _slots(self, tasks: Tensor | Sequence[int] | None) -> Tensor:
+        if tasks is None:
+            tasks = [0]
+        tasks = torch.as_tensor(tasks, dtype=torch.long, device=self.device).reshape(-1)
+        slots = 0 if self._previous_plans is None else len(self._previous_plans)
+        if self._previous_plans is None or (len(tasks) and int(tasks.max()) >= slots):
+            size = max(slots, int(tasks.max()) + 1 if len(tasks) else 1)
+            plans = torch.zeros(size, self.config.horizon, self.action_dim, dtype=self.dtype,
+                                device=self.device)
+            planned = torch.zeros(size, dtype=torch.bool, device=self.device)
+            if self._previous_plans is not None:
+                plans[:slots], planned[:slots] = self._previous_plans, self._planned
+            self._previous_plans, self._planned = plans, planned
+        return tasks
 
     # Latents ------------------------------------------------------------------------------
-    def _latent_slots(self, latents: LatentSamples | None) -> tuple[list[Tensor], list[Tensor]]:
-        """Per CEM iteration, the ``[E, P / E, d]`` latents of the particle slots."""
+    def _latent_slots(self, latents: LatentSamples | None, num_tasks: int,
+                      batched: bool) -> tuple[list[Tensor], list[Tensor]]:
+        """Per CEM iteration, the ``[T, E, P / E, d]`` latents of the particle slots."""
         cfg, e = self.config, self.model.ensemble_size
         p = cfg.particles
         draws: dict[str, list[Tensor]] = {}
@@ -190,24 +235,30 @@ class CEMPlanner:
         ):
             z = None if latents is None else latents.get(key)
             if dim == 0 and (z is None or z.shape[-1] == 0):
-                empty = torch.zeros(e, p // e, 0, device=self.device)
+                empty = torch.zeros(num_tasks, e, p // e, 0, dtype=self.dtype, device=self.device)
                 draws[key] = [empty]
                 continue
             if z is None:
                 raise ValueError(f"the model needs {key!r} latents of dimension {dim}")
-            z = torch.as_tensor(z, dtype=torch.float32, device=self.device)
-            n = z.shape[0]
-            if z.dim() != 2 or z.shape[1] != dim or n not in (p, cfg.iterations * p):
+            z = torch.as_tensor(z, dtype=self.dtype, device=self.device)
+            if not batched:
+                z = z[None]
+            n = z.shape[1] if z.dim() == 3 else -1
+            if (z.dim() != 3 or z.shape[0] != num_tasks or z.shape[2] != dim
+                    or n not in (p, cfg.iterations * p)):
+                want = f"[{num_tasks}, N, {dim}]" if batched else f"[N, {dim}]"
+                got = tuple(z.shape[1:]) if not batched else tuple(z.shape)
                 raise ValueError(
-                    f"latents[{key!r}] must be [N, {dim}] with N = {p} or "
-                    f"{cfg.iterations * p}, got {tuple(z.shape)}"
+                    f"latents[{key!r}] must be {want} with N = {p} or "
+                    f"{cfg.iterations * p}, got {got}"
                 )
-            draws[key] = list(z.view(n // p, e, p // e, dim).unbind(0))
+            draws[key] = list(z.view(num_tasks, n // p, e, p // e, dim).unbind(1))
         return draws["dynamics"], draws["reward"]
 
     # Rollouts -----------------------------------------------------------------------------
     def _rollout(
-        self, obs: Tensor, actions: Tensor, z_dyn: Tensor, z_rew: Tensor, record: bool
+        self, obs: Tensor, actions: Tensor, z_dyn: Tensor, z_rew: Tensor, tasks: Tensor,
+        record: bool
     ) -> RolloutResult:
         cfg = self.config
         return evaluate_action_sequences(
@@ -216,6 +267,7 @@ class CEMPlanner:
             actions,
             z_dyn,
             z_rew,
+            tasks=tasks,
             termination_fn=self.termination_fn,
             termination_rule=cfg.termination_rule,
             done_penalty=cfg.done_penalty,
@@ -232,61 +284,109 @@ class CEMPlanner:
         latents: LatentSamples | None = None,
         record: bool = True,
     ) -> RolloutResult:
-        """Predict the outcome of given action sequences (for inspection and tests).
+        """Predict the outcome of given action sequences of one task (for inspection and
+        tests).
 
         :param obs: current observation ``[ds]``.
         :param actions: ``[population, H, da]`` (any population and horizon).
         :param latents: as for :meth:`plan` with ``N = P`` (the first ``P`` rows are used).
         :param record: keep the trajectories and rewards.
         """
-        z_dyn, z_rew = self._latent_slots(latents)
-        actions = torch.as_tensor(actions, dtype=torch.float32, device=self.device)
-        return self._rollout(obs, actions, z_dyn[0], z_rew[0], record)
+        z_dyn, z_rew = self._latent_slots(latents, 1, batched=False)
+        actions = torch.as_tensor(actions, dtype=self.dtype, device=self.device)
+        obs = torch.as_tensor(obs, dtype=self.dtype, device=self.device).reshape(1, -1)
+        tasks = torch.zeros(1, dtype=torch.long, device=self.device)
+        return self._rollout(obs, actions[None], z_dyn[0], z_rew[0], tasks, record).task(0)
 
     # CEM ----------------------------------------------------------------------------------
-    def _sample(self, mean: Tensor, std: Tensor) -> Tensor:
+    def _sample(self, mean: Tensor, std: Tensor, noise: Tensor | None) -> Tensor:
+        """Candidates ``[T, population, H, da]`` around ``mean, std [T, H, da]``; ``noise``
+        (standard normal, same shape) replaces the draws where given (exactness tests)."""
         cfg = self.config
-        shape = (cfg.population, *mean.shape)
+        shape = (mean.shape[0], cfg.population, *mean.shape[1:])
         low, high = self.action_low, self.action_high
+        mean, std = mean[:, None], std[:, None]
         if cfg.sampling == "truncated":
-            eps = torch.empty(shape, device=self.device)
-            torch.nn.init.trunc_normal_(eps, a=-2.0, b=2.0, generator=self.generator)
+            if noise is None:
+                eps = torch.empty(shape, dtype=self.dtype, device=self.device)
+                torch.nn.init.trunc_normal_(eps, a=-2.0, b=2.0, generator=self.generator)
+            else:
+                eps = noise
             std = torch.minimum(std, torch.minimum(mean - low, high - mean).clamp_min(0) / 2)
+        elif noise is None:
+            eps = torch.randn(shape, dtype=self.dtype, device=self.device,
+                              generator=self.generator)
         else:
-            eps = torch.randn(shape, device=self.device, generator=self.generator)
+            eps = noise
         return torch.clamp(mean + std * eps, low, high)
 
     def refit(self, mean: Tensor, std: Tensor, elites: Tensor) -> tuple[Tensor, Tensor]:
-        """One CEM update of the sampling distribution ``(mean, std) [H, da]`` towards the
-        ``elites [num_elites, H, da]``, smoothed by ``alpha`` (see :class:`CEMConfig`)."""
+        """One CEM update of the sampling distributions ``(mean, std) [..., H, da]`` towards
+        the ``elites [..., num_elites, H, da]``, smoothed by ``alpha`` (see :class:`CEMConfig`)."""
         a = self.config.alpha
-        mean = a * mean + (1 - a) * elites.mean(0)
+        mean = a * mean + (1 - a) * elites.mean(-3)
         if self.config.smoothing == "variance":
-            std = (a * std.square() + (1 - a) * elites.var(0, unbiased=False)).sqrt()
+            std = (a * std.square() + (1 - a) * elites.var(-3, unbiased=False)).sqrt()
         else:
-            std = a * std + (1 - a) * elites.std(0, unbiased=False)
+            std = a * std + (1 - a) * elites.std(-3, unbiased=False)
         return mean, std
 
     @torch.inference_mode()
     def plan(self, obs: Tensor, latents: LatentSamples | None = None) -> Tensor:
-        """Plan from ``obs [ds]`` and return the first action ``[da]`` (on ``device``).
+        """Plan one task from ``obs [ds]`` and return the first action ``[da]`` (on
+        ``device``); the task's warm start is slot 0.
 
         :param latents: ``{"dynamics": [N, d_dyn], "reward": [N, d_rew]}`` guide samples with
             ``N = iterations * P`` (fresh per CEM iteration) or ``N = P`` (reused by every
             iteration); see :attr:`num_latent_samples`. ``None`` or absent keys for
             latent-free models.
         """
+        obs = torch.as_tensor(obs, dtype=self.dtype, device=self.device).reshape(1, -1)
+        z_dyn, z_rew = self._latent_slots(latents, 1, batched=False)
+        return self._plan(obs, z_dyn, z_rew, self._slots(None), None)[0].clone()
+
+    @torch.inference_mode()
+    def plan_tasks(
+        self,
+        obs: Tensor,
+        latents: LatentSamples | None = None,
+        tasks: Tensor | Sequence[int] | None = None,
+        noise: Sequence[Tensor] | None = None,
+    ) -> Tensor:
+        """Plan ``T`` tasks at once from ``obs [T, ds]``; returns their first actions
+        ``[T, da]``.
+
+        :param latents: ``{"dynamics": [T, N, d_dyn], "reward": [T, N, d_rew]}``: each task's
+            guide samples, as for :meth:`plan`.
+        :param tasks: the task slot of each row (default ``0 ... T - 1``): its warm start, and
+            a per-task model's ensemble. Slots not named keep their warm starts untouched.
+        :param noise: per CEM iteration, the standard normal draws ``[T, population, H, da]``
+            of the candidates (default: drawn from ``generator``); for exactness tests.
+        """
+        obs = torch.as_tensor(obs, dtype=self.dtype, device=self.device)
+        num = obs.shape[0]
+        slots = self._slots(range(num) if tasks is None else tasks)
+        if len(slots) != num:
+            raise ValueError(f"tasks names {len(slots)} slots for {num} observations")
+        z_dyn, z_rew = self._latent_slots(latents, num, batched=True)
+        return self._plan(obs, z_dyn, z_rew, slots, noise).clone()
+
+    def _plan(self, obs: Tensor, z_dyn: list[Tensor], z_rew: list[Tensor], slots: Tensor,
+              noise: Sequence[Tensor] | None) -> Tensor:
         cfg = self.config
-        z_dyn, z_rew = self._latent_slots(latents)
-        mean = self.initial_mean()
+        mean = self.initial_mean(slots)
         half_range = 0.5 * (self.action_high - self.action_low)
         std = (cfg.init_std * half_range).expand_as(mean).clone()
         for i in range(cfg.iterations):
-            candidates = self._sample(mean, std)
+            candidates = self._sample(mean, std, None if noise is None else noise[i])
             returns = self._rollout(
-                obs, candidates, z_dyn[i % len(z_dyn)], z_rew[i % len(z_rew)], record=False
-            ).returns
-            elites = candidates[torch.topk(returns, cfg.num_elites).indices]
+                obs, candidates, z_dyn[i % len(z_dyn)], z_rew[i % len(z_rew)], slots,
+                record=False,
+            ).returns  # [T, population]
+            best = torch.topk(returns, cfg.num_elites, dim=1).indices  # [T, elites]
+            elites = candidates.gather(
+                1, best[:, :, None, None].expand(-1, -1, *candidates.shape[2:]))
             mean, std = self.refit(mean, std, elites)
-        self._previous_plan = mean
-        return mean[0].clone()
+        self._previous_plans[slots] = mean
+        self._planned[slots] = True
+        return mean[:, 0]
