@@ -116,7 +116,7 @@ def _latest_run(run_dir: str | None) -> Path:
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
               help="YAML file overriding any value of the preset (see `ghp-pyro config`).")
 @click.option("--resume", is_flag=True,
-              help="Continue the run in --run-dir from its last completed episode.")
+              help="Continue the run in --run-dir from its last completed round.")
 @click.option("--tensorboard", is_flag=True, help="Also write TensorBoard scalars.")
 @click.option("--threads", type=click.IntRange(min=1), default=None,
               help=THREADS_HELP + " Recorded in the run's config.yaml; --resume reuses it "
@@ -168,7 +168,7 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
                 fail("--resume continues a run with its own config.yaml; drop --config")
             if _interrupted_before_first_episode(run_dir):
                 click.echo(f"{run_dir} holds no checkpoint (interrupted before its first "
-                           "episode was saved): starting it over", err=True)
+                           "round was saved): starting it over", err=True)
                 resume = False
         else:
             cfg = resolve(env_name, preset_name, config_file,
@@ -183,7 +183,7 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
             check_dir(run_dir, "--run-dir")
             if _interrupted_before_first_episode(run_dir):
                 click.echo(f"{run_dir} holds no checkpoint (interrupted before its first "
-                           "episode was saved): starting it over", err=True)
+                           "round was saved): starting it over", err=True)
             else:
                 held = [n for n in ("checkpoint.pt", "metrics.jsonl", "summary.json",
                                     "evaluation.json") if (Path(run_dir) / n).exists()]
@@ -204,10 +204,10 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
                                tensorboard=tensorboard)
         except KeyboardInterrupt:
             if (Path(run_dir) / "checkpoint.pt").exists():
-                click.echo(f"interrupted; the last completed episode is saved. Continue with: "
+                click.echo(f"interrupted; the last completed round is saved. Continue with: "
                            f"ghp-pyro fit --resume --run-dir {run_dir}", err=True)
             else:
-                click.echo(f"interrupted before the first episode was saved; `ghp-pyro fit "
+                click.echo(f"interrupted before the first round was saved; `ghp-pyro fit "
                            f"--run-dir {run_dir}` starts it over", err=True)
             sys.exit(130)
     train = summary["train"]

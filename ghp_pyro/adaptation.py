@@ -72,10 +72,11 @@ class Run(TestableRun):
         return cls(cfg, rd, family, env, learner)
 
     def agent(self, task: Task | None = None, phase: str = "test") -> Agent:
-        """An agent for a training task, or (``task=None``) for the adapted test task,
+        """An agent for a training task, or (``task=None``) for the (first) adapted test task,
         planning with the settings of ``phase``."""
         if task is None:
-            structure, context = self.learner.structures[0], Context.test(self.family)
+            structure = self.learner.structures[0]
+            context = Context.test(self.family, 0, structure.test_tasks)
         else:
             structure, context = self.learner.structure_for(task), self.learner.context_for(task)
         return make_agent(structure, self.env, self.cfg, phase, context)

@@ -13,6 +13,7 @@ import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
+import pyro
 import torch
 from pyro import poutine
 from pyro.infer import SVI, Trace_ELBO
@@ -24,6 +25,21 @@ from ghp_pyro.structure import Structure
 
 class NonFiniteLossError(RuntimeError):
     """The ELBO became NaN or infinite."""
+
+
+class CheckedOnceSVI(SVI):
+    """:class:`pyro.infer.SVI` whose steps skip Pyro's argument validation.
+
+    A structure's model is validated once, when its guides are set up at construction (that
+    run raises a :class:`~ghp_pyro.structure.StructureError` for a model that does not follow
+    the interface); per step the checks of every distribution's arguments cost about 10% of an
+    SVI step at the ``cpu`` preset's sizes, and a NaN or infinite loss is still caught by the
+    callers (:class:`NonFiniteLossError`).
+    """
+
+    def step(self, *args, **kwargs) -> float:
+        with pyro.validation_enabled(False):
+            return super().step(*args, **kwargs)
 
 
 def make_elbo(structure: Structure, num_particles: int = 2) -> Trace_ELBO:
@@ -84,8 +100,9 @@ class Trainer:
         held-out transitions worse, not better, on both seeds tried (``docs/RESULTS.md``).
         """
         scale = 1.0 / max(1, num_data)
-        return SVI(poutine.scale(self.structure.model, scale),
-                   poutine.scale(self.structure.guide, scale), self.optim, loss=self.elbo)
+        return CheckedOnceSVI(poutine.scale(self.structure.model, scale),
+                              poutine.scale(self.structure.guide, scale), self.optim,
+                              loss=self.elbo)
 
     def fit(
         self,
@@ -107,15 +124,8 @@ class Trainer:
         svi = self.svi_for(len(buffer))
         losses = []
         for step, positions in enumerate(_minibatches(len(buffer), batch_size, steps, generator)):
-            try:
-                loss = svi.step(data.batch(boot, positions))
-            except ValueError as e:
-                # The distributions' argument checks are the first to see NaN predictions.
-                if "Expected parameter" not in str(e):
-                    raise
-                raise NonFiniteLossError(f"training diverged (non-finite predictions) at SVI "
-                                         f"step {step}") from e
-            if not math.isfinite(loss):
+            loss = svi.step(data.batch(boot, positions))
+            if not math.isfinite(loss):  # NaN predictions make a NaN loss
                 raise NonFiniteLossError(f"training loss is {loss} at SVI step {step}")
             losses.append(loss)
             if callback is not None:
@@ -184,8 +194,8 @@ class Adapter:
         self.context = self.contexts[0]
         # Blocking the nets' param sites keeps them out of the optimizer.
         model = poutine.block(structure.model, hide_types=["param"])
-        self.svi = SVI(model, structure.test_guide, MultiTensorAdam({"lr": lr}),
-                       loss=make_elbo(structure, num_particles))
+        self.svi = CheckedOnceSVI(model, structure.test_guide, MultiTensorAdam({"lr": lr}),
+                                  loss=make_elbo(structure, num_particles))
 
     def step(
         self,

@@ -34,7 +34,7 @@ from ghp_pyro.structure import Structure
 
 SPECIALIST = "specialist"
 
-#: What a fit's checkpoint holds (``loop.fit`` writes it after every episode).
+#: What a fit's checkpoint holds (``loop.fit`` writes it after every round).
 FIT_CHECKPOINT_KEYS = ("env", "structure", "episode", "total_steps", "wall_s", "learner",
                        "buffer")
 #: What a learner's state dict holds (:meth:`Learner.state_dict`).

@@ -148,3 +148,14 @@ def test_test_tasks_adapted_together_each_follow_their_path_alone(trained, monke
         torch.testing.assert_close(loc2[1], loc1[0], rtol=1e-5, atol=1e-6)
         torch.testing.assert_close(scale2[1], scale1[0], rtol=1e-5, atol=1e-6)
         assert not torch.allclose(loc2[0], loc2[1])  # the first task went its own way
+
+
+def test_a_non_finite_loss_stops_training_naming_the_step():
+    from ghp_pyro.inference import NonFiniteLossError
+
+    train = SYNTHETIC.splits()["train"]
+    data = buffer_of(train, 20, seed=0)
+    data.reward[3] = float("nan")  # one bad transition: the loss of any batch holding it
+    structure = STRUCTURES["structured"](SYNTHETIC, train, 2, 1, CONFIG)
+    with pytest.raises(NonFiniteLossError, match="training loss is nan at SVI step 0"):
+        Trainer(structure).fit(data, steps=3, batch_size=256)
