@@ -14,14 +14,12 @@ import collections
 import sys
 from pathlib import Path
 
-import torch
 from torch.profiler import ProfilerActivity, profile
 
 sys.path.insert(0, str(Path(__file__).parent))
-from planner_ab import old_package  # noqa: E402
+from planner_ab import planners  # noqa: E402
 
-from ghp_pyro.nets import GaussianEnsemble  # noqa: E402
-from ghp_pyro.planning import CEMConfig, CEMPlanner, LearnedModel  # noqa: E402
+from ghp_pyro.planning import CEMConfig  # noqa: E402
 
 NO_WORK = {"aten::view", "aten::as_strided", "aten::slice", "aten::expand", "aten::select",
            "aten::alias", "aten::transpose", "aten::reshape", "aten::unsqueeze", "aten::empty",
@@ -45,25 +43,7 @@ def kernels(plan) -> collections.Counter:
 
 
 def main(worktree: Path, tasks: int = 10) -> None:
-    import tempfile
-
-    tmp = Path(tempfile.mkdtemp())
-    old_package(worktree, tmp)
-    sys.path.insert(0, str(tmp))
-    from oldghp.nets import GaussianEnsemble as OldEnsemble
-    from oldghp.planning import CEMConfig as OldConfig
-    from oldghp.planning import CEMPlanner as OldPlanner
-    from oldghp.planning import LearnedModel as OldModel
-
-    torch.manual_seed(0)
-    dyn = GaussianEnsemble((5, 1), 8, 5, (64, 64), 5)
-    rew = GaussianEnsemble((5, 1, 5), 4, 1, (64, 64), 5, heteroscedastic=False)
-    old = OldPlanner(OldModel(OldEnsemble((5, 1), 8, 5, (64, 64), 5),
-                              OldEnsemble((5, 1, 5), 4, 1, (64, 64), 5, heteroscedastic=False)),
-                     [-1.0], [1.0], OldConfig())
-    new = CEMPlanner(LearnedModel(dyn, rew), [-1.0], [1.0], CEMConfig())
-    z = {"dynamics": torch.randn(tasks, 30, 8), "reward": torch.randn(tasks, 30, 4)}
-    obs = torch.randn(tasks, 5)
+    old, new, obs, z = planners(worktree, tasks)
     new.reset(tasks)
 
     def before() -> None:

@@ -38,7 +38,9 @@ def old_package(worktree: Path, into: Path) -> None:
         f.write_text(re.sub(r"\bghp_pyro\b", "oldghp", f.read_text()))
 
 
-def main(worktree: Path, tasks: int = 10, rounds: int = 5) -> None:
+def planners(worktree: Path, tasks: int = 10) -> tuple:
+    """The old and the new planner on the same random nets, with every task's observation
+    and latents: ``(old, new, obs [T, ds], latents {key: [T, N, d]})``."""
     tmp = Path(tempfile.mkdtemp())
     old_package(worktree, tmp)
     sys.path.insert(0, str(tmp))
@@ -60,6 +62,11 @@ def main(worktree: Path, tasks: int = 10, rounds: int = 5) -> None:
     obs = torch.randn(tasks, 5)
     new = CEMPlanner(LearnedModel(dyn, rew), [-1.0], [1.0], CEMConfig())
     old = OldPlanner(OldModel(old_dyn, old_rew), [-1.0], [1.0], OldConfig())
+    return old, new, obs, z
+
+
+def main(worktree: Path, tasks: int = 10, rounds: int = 5) -> None:
+    old, new, obs, z = planners(worktree, tasks)
     times: dict[str, list[float]] = {"before, one task at a time": [],
                                      "after, one task at a time": [],
                                      "after, all tasks in lockstep": []}
@@ -81,7 +88,6 @@ def main(worktree: Path, tasks: int = 10, rounds: int = 5) -> None:
         print(f"{key:30} {1000 * statistics.median(values):7.1f} ms")
     first, last = (statistics.median(v) for v in (times[k] for k in list(times)[::2]))
     print(f"speedup {first / last:.2f}x ({torch.get_num_threads()} threads)")
-    shutil.rmtree(tmp)
 
 
 if __name__ == "__main__":
