@@ -60,7 +60,7 @@ def resume_state(cfg: Config, rd: RunDir) -> dict:
     return state
 
 
-def batches(cfg: Config, plan: list[tuple[str, Task, int]], start: int) -> list[range]:
+def batches(plan: list[tuple[str, Task, int]], start: int) -> list[range]:
     """The episodes of ``plan`` from ``start`` on, in the batches that run in lockstep: each
     pass of the random episodes over the tasks, and each round (a batch cut by ``start``, a
     resume of a checkpoint written mid-round by an older version, runs its remaining
@@ -117,7 +117,7 @@ def fit(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
     t_start = time.perf_counter() - wall_before
     progress.start(len(plan), done, "fit")
     try:
-        for batch in batches(cfg, plan, done):
+        for batch in batches(plan, done):
             phase, rnd = plan[batch[0]][0], plan[batch[0]][2]
             if phase == "train" and (batch[0] == 0 or plan[batch[0] - 1][2] != rnd):
                 last_train = learner.train(buffer, seed_for(cfg, "train", rnd))

@@ -5,7 +5,7 @@ diagonal Gaussian over its target, each trained on its own bootstrap of the data
 estimates of the weights (no priors). Here an ensemble is one :class:`~pyro.nn.PyroModule`
 whose weights carry a leading member dimension ``[E, in, out]``, so one batched matmul per
 layer evaluates every member. Latent inputs enter the first layer through their own weight
-block, so a latent can be projected once and reused (the planner does so).
+block (unstandardized).
 
 Inputs are standardized and targets de-standardized with data statistics kept as buffers; the
 predicted log-variance is softly bounded by learned limits (:func:`soft_bound_logvar`), as in
@@ -185,8 +185,9 @@ class FoldedEnsemble:
     Input standardization is folded into the first layer (``((x - m) / s) W = x (W / s) -
     (m / s) W``) and the target's de-standardization into the mean columns of the head, so
     neither costs a pass over the rows. The first layer is kept as one block per input part
-    and one for the latent: parts are applied by separate matmuls instead of concatenating
-    them, and the latent's block can be applied once per particle, not once per row and step.
+    and one for the latent (:meth:`first_layer` applies them by separate matmuls), and as one
+    whole (:attr:`input_weight`) for inputs laid out in one buffer, as the planner's rollout
+    keeps them.
     A snapshot: fold again after the ensemble's weights change.
 
     :param net: the ensemble.
@@ -254,13 +255,6 @@ class FoldedEnsemble:
         if self.latent_weight is not None:
             pre.baddbmm_(latent, self.latent_weight)
         return pre
-
-    def latent_preactivation(self, latent: torch.Tensor) -> torch.Tensor:
-        """``bias + z W_z`` for each particle slot: ``[E, k, dz] -> [E, k, H0]``."""
-        e, k = latent.shape[:2]
-        if self.latent_weight is None:
-            return self.bias.expand(e, k, -1).contiguous()
-        return torch.baddbmm(self.bias, latent, self.latent_weight)
 
     @classmethod
     def concat(cls, folds: Sequence[FoldedEnsemble]) -> FoldedEnsemble:

@@ -488,10 +488,10 @@ def test_a_fit_plays_each_round_in_lockstep_batches_from_where_it_resumes():
     cfg = resolve("cartpole-swingup", "smoke")
     tasks = get_family("cartpole-swingup").split("train")
     plan = schedule(cfg, tasks)
-    assert [(b.start, b.stop) for b in batches(cfg, plan, 0)] == [(0, 10), (10, 20)]
+    assert [(b.start, b.stop) for b in batches(plan, 0)] == [(0, 10), (10, 20)]
     # a checkpoint an older version wrote mid-round: the round's remaining episodes first
-    assert [(b.start, b.stop) for b in batches(cfg, plan, 14)] == [(14, 20)]
-    assert batches(cfg, plan, 20) == []
+    assert [(b.start, b.stop) for b in batches(plan, 14)] == [(14, 20)]
+    assert batches(plan, 20) == []
 
 
 def test_one_and_two_threads_give_identical_metrics_and_the_count_is_recorded(tmp_path):

@@ -115,8 +115,8 @@ class RowLayout:
         return by_step.reshape(h, 1, t * pop, da).expand(h, self.ensemble_size, t * pop, da)
 
     def slot_latents(self, z: Tensor) -> Tensor:
-        """Latents of the particle slots ``[T, E, k, d]`` as ``[M, T / ... k, d]``: ``[E, T * k,
-        d]`` for a shared model, ``[T * E, k, d]`` for a per-task one."""
+        """Latents of the particle slots ``[T, E, k, d]`` per member: ``[E, T * k, d]`` for a
+        shared model, ``[T * E, k, d]`` for a per-task one."""
         t, e, k, d = z.shape
         if self.per_task:
             return z.reshape(t * e, k, d)
