@@ -146,7 +146,8 @@ def svi(env: str, hidden: str, ensemble: int, batch_size: int, repeats: int,
     click.echo(f"structured model on {env}, {ensemble} x {hidden}, batch {batch_size}/member")
     click.echo(f"pyro SVI step   {result['pyro_ms']:8.2f} ms")
     click.echo(f"hand-written    {result['torch_ms']:8.2f} ms")
-    click.echo(f"ratio           {result['ratio']:8.3f}")
+    click.echo(f"ratio           {result['ratio']:8.3f}  (of the medians)")
+    click.echo(f"pair ratio      {result['pair_ratio']:8.3f}  (median of back-to-back pairs)")
 
 
 @bench.command()

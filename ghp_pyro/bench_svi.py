@@ -1,8 +1,10 @@
 """Benchmark: one SVI step of the structured model against a hand-written torch step.
 
 Both compute the same 2-sample ELBO (Perez et al. 2020, Eq. loss-plated) on the same data with
-the same batched nets (the torch side uses a copy of them and a single ``torch.optim.Adam``),
-timed in one process, interleaved step by step, so machine noise hits both alike.
+the same batched nets (the torch side uses a copy of them and a single ``torch.optim.Adam`` with
+the same fused kernel as the Trainer's :class:`~ghp_pyro.optim.MultiTensorAdam`, and skips the
+distributions' argument checks as the Trainer's SVI does), timed in one process, interleaved
+step by step, so machine noise hits both alike: the ratio is the cost of Pyro's machinery.
 """
 
 from __future__ import annotations
@@ -39,9 +41,10 @@ class HandWrittenELBO:
         nets = [*self.dynamics.parameters(), *self.reward.parameters()]
         guide = [*self.locs.values(), *self.log_scales.values()]
         # The decay on the nets alone, as the Trainer's (L2 added to the gradient, as Adam's
-        # weight_decay does); one multi-tensor Adam for everything.
+        # weight_decay does); one fused Adam for everything.
         self.optim = torch.optim.Adam([{"params": nets, "weight_decay": weight_decay},
-                                       {"params": guide, "weight_decay": 0.0}], lr=lr)
+                                       {"params": guide, "weight_decay": 0.0}], lr=lr,
+                                      fused=True)
 
     def loss(self, batch: TransitionBatch) -> torch.Tensor:
         p = self.num_particles
@@ -52,17 +55,19 @@ class HandWrittenELBO:
             loc, scale = self.locs[site], self.log_scales[site].exp()
             z = loc + scale * torch.randn(p, *loc.shape)
             log_p_minus_q = log_p_minus_q + (
-                Normal(0.0, 1.0).log_prob(z) - Normal(loc, scale).log_prob(z)
+                Normal(0.0, 1.0, validate_args=False).log_prob(z)
+                - Normal(loc, scale, validate_args=False).log_prob(z)
             ).sum((-2, -1))
             rows[factor.name] = z[:, batch.contexts[factor.name]]  # [P, E, B, d]
         z_dyn = torch.cat([rows[f.name] for f in self.family.factors_affecting("dynamics")], -1)
         z_rew = torch.cat([rows[f.name] for f in self.family.factors_affecting("reward")], -1)
         scale = batch.num_data / (batch.positions.numel() * batch.ensemble_size)
         mean, logvar = self.dynamics((batch.obs, batch.act), z_dyn)
-        log_lik = Normal(mean, (0.5 * logvar).exp()).log_prob(batch.next_obs - batch.obs).sum(-1)
+        log_lik = Normal(mean, (0.5 * logvar).exp(), validate_args=False).log_prob(
+            batch.next_obs - batch.obs).sum(-1)
         r_mean, r_logvar = self.reward((batch.obs, batch.act, batch.next_obs), z_rew)
-        log_lik = log_lik + Normal(r_mean.squeeze(-1), (0.5 * r_logvar.squeeze(-1)).exp()
-                                   ).log_prob(batch.reward)
+        log_lik = log_lik + Normal(r_mean.squeeze(-1), (0.5 * r_logvar.squeeze(-1)).exp(),
+                                   validate_args=False).log_prob(batch.reward)
         elbo = scale * log_lik.sum((-2, -1)) + log_p_minus_q
         penalty = batch.num_data * (self.dynamics.logvar_bound_penalty()
                                     + self.reward.logvar_bound_penalty())
@@ -86,7 +91,11 @@ def bench_svi(
     warmup: int = 5,
     seed: int = 0,
 ) -> dict:
-    """Time ``repeats`` interleaved steps of both; medians in milliseconds."""
+    """Time ``repeats`` interleaved steps of both; medians in milliseconds.
+
+    ``ratio`` is the ratio of the two medians, ``pair_ratio`` the median of the ratios of the
+    steps run back to back (the steadier of the two on a machine whose speed drifts).
+    """
     torch.manual_seed(seed)
     pyro.clear_param_store()
     family = get_family(env)
@@ -114,15 +123,20 @@ def bench_svi(
     pyro_ms, torch_ms = [], []
     for i in range(warmup + repeats):
         batch = batches[i % len(batches)]
+        # Each pair runs back to back, in alternating order, so that the machine's slow drifts
+        # (2x within minutes on shared cores) hit both steps of a pair alike.
+        first, second = (svi.step, hand.step) if i % 2 == 0 else (hand.step, svi.step)
         t0 = time.perf_counter()
-        svi.step(batch)
+        first(batch)
         t1 = time.perf_counter()
-        hand.step(batch)
+        second(batch)
         t2 = time.perf_counter()
         if i >= warmup:
-            pyro_ms.append(1e3 * (t1 - t0))
-            torch_ms.append(1e3 * (t2 - t1))
+            a, b = 1e3 * (t1 - t0), 1e3 * (t2 - t1)
+            pyro_ms.append(a if i % 2 == 0 else b)
+            torch_ms.append(b if i % 2 == 0 else a)
     pyro_med, torch_med = statistics.median(pyro_ms), statistics.median(torch_ms)
+    pair_ratio = statistics.median(p / t for p, t in zip(pyro_ms, torch_ms))
     return {
         "env": env, "hidden": list(hidden), "reward_hidden": list(model.reward_hidden),
         "heteroscedastic_reward": model.heteroscedastic_reward,
@@ -131,4 +145,5 @@ def bench_svi(
         "torch_version": torch.__version__, "pyro_version": pyro.__version__,
         "pyro_ms": round(pyro_med, 3), "torch_ms": round(torch_med, 3),
         "ratio": round(pyro_med / torch_med, 3),
+        "pair_ratio": round(pair_ratio, 3),
     }

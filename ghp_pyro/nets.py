@@ -52,6 +52,23 @@ def _spread(x: torch.Tensor) -> torch.Tensor | float:
     return torch.where(std < 1e-6, torch.ones_like(std), std)
 
 
+def _member_rows(
+    x: torch.Tensor, lead: torch.Size, members: int, share_lead: bool = False
+) -> torch.Tensor:
+    """``x [..., E or 1, N, d]`` as member-major rows ``[E, prod(lead) * N, d]``.
+
+    With ``share_lead`` an ``x`` without the leading dims is returned as ``[E, N, d]``, once
+    for all leading indices (the caller broadcasts it).
+    """
+    n, d = x.shape[-2:]
+    if x.dim() == 2:  # [N, d]: the same rows for every member
+        x = x.unsqueeze(0)
+    if share_lead and x.dim() == 3:
+        return x.expand(members, n, d)
+    x = x.expand(*lead, members, n, d).movedim(-3, 0)
+    return x.reshape(members, -1, d)
+
+
 def soft_bound_logvar(
     raw: torch.Tensor, min_logvar: torch.Tensor, max_logvar: torch.Tensor
 ) -> torch.Tensor:
@@ -134,20 +151,34 @@ class GaussianEnsemble(PyroModule):
 
         :param inputs: observed parts, each ``[..., E or 1, N, d_i]``.
         :param latent: ``[..., E or 1, N, latent_dim]`` or ``None`` when ``latent_dim == 0``.
+        :returns: both ``[..., E, N, d]``, the leading dims broadcast from the arguments'.
         """
         x = torch.cat(tuple(inputs), dim=-1) if len(inputs) > 1 else inputs[0]
         x = (x - self.input_loc) / self.input_scale
-        w_x, w_z, b = self.first_layer()
-        h = torch.matmul(x, w_x) + b
+        e, n = self.ensemble_size, x.shape[-2]
+        lead = x.shape[:-3]
         if self.latent_dim:
-            h = h + torch.matmul(latent, w_z)
+            lead = torch.broadcast_shapes(lead, latent.shape[:-3])
+            n = torch.broadcast_shapes(x.shape[-2:-1], latent.shape[-2:-1])[0]
+        w_x, w_z, b = self.first_layer()
+        # Rows are laid out member-major, [E, (leading dims x N), H]: each layer is then one
+        # bias-fused batched matmul against the members' own weights, which a broadcast
+        # matmul over [..., E, N, H] would copy per leading index (and sum back in backward).
+        h = torch.baddbmm(b, _member_rows(x, lead, e, share_lead=True), w_x)
+        if self.latent_dim:
+            h = (h.view(e, -1, n, h.shape[-1])
+                 + torch.bmm(_member_rows(latent, lead, e), w_z).view(e, -1, n, h.shape[-1]))
+            h = h.view(e, -1, h.shape[-1])
         h = F.silu(h)
-        for i in range(1, len(self.layers)):
-            h = F.silu(self.layers[i](h))
-        out = self.head(h)
+        for layer in self.layers[1:]:
+            h = F.silu(torch.baddbmm(layer.bias, h, layer.weight))
+        head = self.head
+        out = torch.baddbmm(head.bias, h, head.weight)
         if not self.heteroscedastic:  # the head's bias alone sets the log-variance
             d = self.output_dim
-            out = torch.cat((out[..., :d], self.head.bias[..., d:].expand_as(out[..., d:])), -1)
+            out = torch.cat((out[..., :d], head.bias[..., d:].expand_as(out[..., d:])), -1)
+        # Back to [..., E, N, 2d] (a view): leading dims first, as the arguments had them.
+        out = out.view(e, *lead, n, out.shape[-1]).movedim(0, -3)
         return self.head_to_gaussian(out)
 
     def head_to_gaussian(self, out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

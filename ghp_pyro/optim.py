@@ -1,13 +1,17 @@
-"""Adam for every parameter of an SVI in one multi-tensor step, through ``pyro.optim``.
+"""Adam for every parameter of an SVI in one fused step, through ``pyro.optim``.
 
 :class:`pyro.optim.Adam` builds one ``torch.optim.Adam`` per parameter and steps them one by one:
 at the small nets of the ``cpu`` preset (22 parameter tensors) that loop costs about as much as
 the step's arithmetic. :class:`MultiTensorAdam` is a :class:`~pyro.optim.PyroOptim` that keeps
-all parameters in a single ``torch.optim.Adam(foreach=True)`` (one param group per distinct
-setting, e.g. the nets' weight decay and the guide's none) and steps them together. The update
-of each parameter is Adam's, elementwise as before; its state is saved and restored per
-parameter name in the format of :class:`pyro.optim.Adam` (one torch Adam state dict per
-parameter), so checkpoints written with either load into the other.
+all parameters in a single ``torch.optim.Adam`` (one param group per distinct setting, e.g. the
+nets' weight decay and the guide's none) and steps them together, with torch's fused kernel
+(``fused=True``: one kernel per parameter, bias corrections computed inside it) where the
+parameters' device and dtype have one, else the multi-tensor path (``foreach=True``; on 2 cores
+the fused step of the preset's 24 tensors takes 0.27 ms, the multi-tensor one 0.89 ms, which
+also reads every parameter's step count back to Python). The update of each parameter is
+Adam's, elementwise as before (the two paths agree to float rounding); its state is saved and
+restored per parameter name in the format of :class:`pyro.optim.Adam` (one torch Adam state
+dict per parameter), so checkpoints written with either load into the other.
 """
 
 from __future__ import annotations
@@ -38,7 +42,8 @@ class MultiTensorAdam(PyroOptim):
         settings = dict(self._get_optim_args(param))
         key = tuple(sorted(settings.items()))
         if self._adam is None:
-            self._adam = torch.optim.Adam([{"params": [param], **settings}], foreach=True)
+            kernel = {"fused": True} if _has_fused_adam(param) else {"foreach": True}
+            self._adam = torch.optim.Adam([{"params": [param], **settings}], **kernel)
             self._groups[key] = self._adam.param_groups[-1]
         elif key in self._groups:
             self._groups[key]["params"].append(param)
@@ -51,7 +56,7 @@ class MultiTensorAdam(PyroOptim):
         if saved is not None and saved.get("state"):
             # One parameter's torch Adam state dict: its only entry is the parameter's.
             (state,) = saved["state"].values()
-            self._adam.state[param] = {k: v.clone() if torch.is_tensor(v) else v
+            self._adam.state[param] = {k: _state_value(k, v, param, self._adam)
                                        for k, v in state.items()}
 
     def __call__(self, params: Iterable[torch.Tensor], *args: Any, **kwargs: Any) -> None:
@@ -89,3 +94,21 @@ class MultiTensorAdam(PyroOptim):
                     "param_groups": [{**settings, "params": [0]}],
                 }
         return out
+
+
+def _has_fused_adam(param: torch.Tensor) -> bool:
+    """Whether torch has a fused Adam kernel for ``param``'s device and dtype."""
+    return param.device.type in ("cpu", "cuda") and param.is_floating_point()
+
+
+def _state_value(key: str, value: Any, param: torch.Tensor, adam: torch.optim.Adam) -> Any:
+    """A saved Adam state entry, as ``adam``'s kernel expects it (the fused kernel wants the
+    step count as a float32 tensor on the parameter's device; ``pyro.optim.Adam`` saves it as
+    a CPU tensor or, in old torch, a number)."""
+    if not torch.is_tensor(value):
+        value = torch.tensor(float(value)) if key == "step" else value
+    if not torch.is_tensor(value):
+        return value
+    if key == "step" and adam.defaults.get("fused"):
+        return value.to(device=param.device, dtype=torch.float32, copy=True)
+    return value.clone()

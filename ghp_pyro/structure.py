@@ -15,9 +15,9 @@ To write one, subclass :class:`Structure` and implement
   latents to :meth:`Structure.likelihood`.
 
 Everything else is derived: the guides (a diagonal Gaussian per latent site, shared by all
-ensemble members, via :class:`~pyro.infer.autoguide.AutoNormal`), the test-task latents for
-adaptation (the same model on the single context of a test task, with a fresh guide at the
-prior), and :meth:`Structure.latents`, the per-particle samples the planner consumes.
+ensemble members, via :class:`LatentGuide`, an :class:`~pyro.infer.autoguide.AutoNormal`),
+the test-task latents for adaptation (the same model on the single context of a test task,
+with a fresh guide at the prior), and :meth:`Structure.latents`, the per-particle samples the planner consumes.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from __future__ import annotations
 import gc
 import weakref
 from abc import abstractmethod
-from contextlib import nullcontext
+from contextlib import ExitStack, nullcontext
 from dataclasses import dataclass
 
 import pyro
@@ -68,6 +68,45 @@ class ModelConfig:
         validation.layer_sizes(self, "dynamics_hidden", "reward_hidden")
         validation.positive(self, "guide_init_scale")
         validation.flag(self, "heteroscedastic_reward")
+
+
+class LatentGuide(AutoNormal):
+    """:class:`~pyro.infer.autoguide.AutoNormal` that samples a latent of real support at its
+    own site.
+
+    ``AutoNormal`` samples every latent twice, an auxiliary ``Normal`` site in unconstrained
+    space and a ``Delta`` at the model's site carrying the transform's log-density: for the
+    real-valued latents of the structures the transform is the identity, so the pair is one
+    ``Normal`` at the model's site, with the same draws, the same ELBO and half the sites per
+    SVI step. Latents of other supports (a user's positive scale, say) keep ``AutoNormal``'s
+    pair (all of a guide's latents do, when one has another support). Parameters, their
+    names and initialization are ``AutoNormal``'s.
+    """
+
+    def forward(self, *args, **kwargs) -> dict[str, torch.Tensor]:
+        if self.prototype_trace is None:
+            self._setup_prototype(*args, **kwargs)
+        sites = list(self.prototype_trace.iter_stochastic_nodes())
+        if not all(_is_real(site["fn"].support) for _, site in sites):
+            return super().forward(*args, **kwargs)
+        plates = self._create_plates(*args, **kwargs)
+        result = {}
+        for name, site in sites:
+            with ExitStack() as stack:
+                for frame in site["cond_indep_stack"]:
+                    if frame.vectorized:
+                        stack.enter_context(plates[frame.name])
+                loc, scale = self._get_loc_and_scale(name)
+                result[name] = pyro.sample(
+                    name, dist.Normal(loc, scale).to_event(self._event_dims[name]))
+        return result
+
+
+def _is_real(support: dist.constraints.Constraint) -> bool:
+    """Whether a support is the reals (of any event shape)."""
+    while isinstance(support, dist.constraints.independent):
+        support = support.base_constraint
+    return support is dist.constraints.real
 
 
 _LIVE: weakref.WeakValueDictionary[str, Structure] = weakref.WeakValueDictionary()
@@ -131,7 +170,7 @@ class Structure(PyroModule):
             (obs_dim, act_dim, obs_dim), d_rew, 1, c.reward_hidden, c.ensemble_size,
             heteroscedastic=c.heteroscedastic_reward,
         )
-        self.guide = AutoNormal(self.model, init_scale=c.guide_init_scale)
+        self.guide = LatentGuide(self.model, init_scale=c.guide_init_scale)
         self._captured: dict[str, torch.Tensor | None] | None = None
         self.test_tasks = 1  # test tasks adapted together, each its own context
         self._build_test_guide()
@@ -222,7 +261,7 @@ class Structure(PyroModule):
     def _build_test_guide(self) -> None:
         # Fresh test-task latents start at the prior N(0, I): loc 0, scale 1.
         frozen_model = poutine.block(self.model, hide_types=["param"])
-        self.test_guide = AutoNormal(frozen_model, init_loc_fn=init_to_mean, init_scale=1.0)
+        self.test_guide = LatentGuide(frozen_model, init_loc_fn=init_to_mean, init_scale=1.0)
 
     def _probe(self, context: Context | list[Context]) -> TransitionBatch:
         return TransitionBatch.probe_for(context, self.obs_dim, self.act_dim).to(

@@ -159,3 +159,75 @@ def test_a_non_finite_loss_stops_training_naming_the_step():
     structure = STRUCTURES["structured"](SYNTHETIC, train, 2, 1, CONFIG)
     with pytest.raises(NonFiniteLossError, match="training loss is nan at SVI step 0"):
         Trainer(structure).fit(data, steps=3, batch_size=256)
+
+
+def _svi_losses(structure, data, optim, steps, seed=0):
+    from ghp_pyro.inference import CheckedOnceSVI, make_elbo
+
+    svi = CheckedOnceSVI(structure.model, structure.guide, optim, make_elbo(structure))
+    boot = data.bootstrap(CONFIG.ensemble_size, torch.Generator().manual_seed(seed))
+    gen = torch.Generator().manual_seed(seed)
+    losses = []
+    for _ in range(steps):
+        pyro.set_rng_seed(len(losses))
+        losses.append(svi.step(data.batch(boot, torch.randint(0, len(data), (64,),
+                                                              generator=gen))))
+    return losses
+
+
+def test_latent_guide_gives_autonormals_draws_and_loss_at_half_the_sites():
+    """The guide samples each real latent at its own site: the same ELBO, step by step, as
+    AutoNormal's auxiliary-plus-Delta pair, from the same initial parameters."""
+    from pyro import poutine
+    from pyro.infer.autoguide import AutoNormal
+    from pyro.optim import Adam
+
+    train = SYNTHETIC.splits()["train"]
+    data = buffer_of(train, 100, seed=3)
+    runs = {}
+    for kind in ("latent_guide", "autonormal"):
+        pyro.clear_param_store()
+        pyro.set_rng_seed(0)
+        structure = STRUCTURES["structured"](SYNTHETIC, train, 2, 1, CONFIG, name=kind)
+        if kind == "autonormal":
+            structure.guide = AutoNormal(structure.model, init_scale=CONFIG.guide_init_scale)
+            structure._setup_guides()
+        batch = data.batch(data.bootstrap(CONFIG.ensemble_size), torch.arange(8))
+        trace = poutine.trace(structure.guide).get_trace(batch)
+        sites = [n for n in trace.stochastic_nodes if n.startswith("z_")]  # (not the plates)
+        runs[kind] = (sites, _svi_losses(structure, data, Adam({"lr": 1e-2}), 20))
+    (ours, ours_losses), (auto, auto_losses) = runs["latent_guide"], runs["autonormal"]
+    assert sorted(ours) == ["z_gain", "z_goal"]
+    assert sorted(auto) == ["z_gain", "z_gain_unconstrained", "z_goal", "z_goal_unconstrained"]
+    assert ours_losses == pytest.approx(auto_losses, rel=1e-5)
+
+
+def test_multi_tensor_adam_steps_as_pyro_adam_and_shares_its_checkpoint_format():
+    from pyro.optim import Adam
+
+    from ghp_pyro.optim import MultiTensorAdam
+
+    train = SYNTHETIC.splits()["train"]
+    data = buffer_of(train, 100, seed=4)
+    finals, optims = {}, {}
+    for kind, optim in (("ours", MultiTensorAdam({"lr": 1e-2, "weight_decay": 1e-3})),
+                        ("pyro", Adam({"lr": 1e-2, "weight_decay": 1e-3}))):
+        pyro.clear_param_store()
+        pyro.set_rng_seed(0)
+        structure = STRUCTURES["structured"](SYNTHETIC, train, 2, 1, CONFIG, name="adam")
+        losses = _svi_losses(structure, data, optim, 30)
+        finals[kind] = (losses, [p.detach().clone() for p in structure.parameters()])
+        optims[kind] = optim.get_state()  # (names from the store, before it is cleared)
+        del structure
+    (ours, ours_params), (theirs, their_params) = finals["ours"], finals["pyro"]
+    assert ours == pytest.approx(theirs, rel=1e-4)
+    for a, b in zip(ours_params, their_params):
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-5)
+    # Each one's state, saved per parameter name, is the other's format.
+    state = optims["ours"]
+    assert set(state) == set(optims["pyro"])
+    for name, saved in optims["pyro"].items():
+        (ours_state,), (their_state,) = state[name]["state"].values(), saved["state"].values()
+        assert float(ours_state["step"]) == float(their_state["step"]) == 30
+        assert torch.allclose(ours_state["exp_avg_sq"], their_state["exp_avg_sq"],
+                              rtol=1e-3, atol=1e-9)
