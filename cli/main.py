@@ -174,11 +174,12 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
             cfg = resolve(env_name, preset_name, config_file,
                           structure=structure, seed=seed, device=device)
             if cfg.structure.endswith(".py"):  # from the flag or the file: loads from anywhere
-                from ghp_pyro.models import load_structure
-
                 path = str(Path(cfg.structure).expanduser().resolve())
-                load_structure(path)
                 cfg = dataclasses.replace(cfg, structure=path)
+            if cfg.structure.endswith(".py") or cfg.structure_args:
+                from ghp_pyro.learners import check_builds
+
+                check_builds(cfg)  # a structure that cannot be built: one line, nothing written
             run_dir = run_dir or str(default_run_dir(cfg))
             check_dir(run_dir, "--run-dir")
             if _interrupted_before_first_episode(run_dir):
@@ -290,7 +291,10 @@ def config_cmd(env_name, preset_name, config_file):
 @main.command()
 @click.argument("run_dirs", nargs=-1, required=True, type=click.Path(file_okay=False))
 @click.option("--out", default=None, help="Where to write the PNGs (default: the first run).")
-def plot(run_dirs, out):
+@click.option("--sites", default=None,
+              help="Latent sites to draw in posteriors.png, comma separated (default: all, "
+                   "global ones included).")
+def plot(run_dirs, out, sites):
     """Learning curves, adaptation curves and latent posteriors of runs, as PNG files.
 
     Curves are means with 95% bootstrap intervals over seeds and tasks, one line per structure.
@@ -306,8 +310,9 @@ def plot(run_dirs, out):
     with user_errors():
         if out:
             check_dir(out, "--out")
+        chosen = [x.strip() for x in sites.split(",") if x.strip()] if sites else None
         written = plot_runs([Path(d) for d in run_dirs], Path(out) if out else None,
-                            notify=lambda message: click.echo(message, err=True))
+                            notify=lambda message: click.echo(message, err=True), sites=chosen)
     for path in written:
         click.echo(str(path))
         if path.name == "claims.json":

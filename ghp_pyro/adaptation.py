@@ -11,6 +11,7 @@ with a model learned from scratch instead (:mod:`ghp_pyro.learners`).
 from __future__ import annotations
 
 import os
+import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -26,7 +27,7 @@ from ghp_pyro.episodes import Episode, env_dims, reseed, run_tasks, seed_for
 from ghp_pyro.evaluation import TestableRun, TestClock
 from ghp_pyro.learners import Learner, check_fit_checkpoint, make_learner
 from ghp_pyro.oracle import episode_line, oracle_returns
-from ghp_pyro.runs import RunDir, RunError, on_device
+from ghp_pyro.runs import RunDir, RunError, on_device, own_structure
 
 
 @dataclass
@@ -67,7 +68,8 @@ class Run(TestableRun):
         family = get_family(cfg.env)
         tasks = family.split("train", cfg.split_seed)
         env = family.make_env(tasks[0])
-        learner = make_learner(cfg, family, tasks, *env_dims(env))
+        built = own_structure(rd, cfg, lambda message: print(message, file=sys.stderr))
+        learner = make_learner(built, family, tasks, *env_dims(env))
         learner.restore(state, rd.checkpoint)
         return cls(cfg, rd, family, env, learner)
 

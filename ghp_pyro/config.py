@@ -120,7 +120,8 @@ class Config:
     """Everything a fit, adaptation and evaluation need (``kind``: what its run directory
     holds, see :mod:`ghp_pyro.runs`; ``threads``: the torch CPU threads the fit runs with,
     ``None`` for the command's default, :func:`ghp_pyro.machine.default_threads`: the fit
-    records the count it chose, so that ``--resume`` reuses it)."""
+    records the count it chose, so that ``--resume`` reuses it; ``structure_args``: keyword
+    arguments of a structure file's class, e.g. ``{spread: 0.5}``)."""
 
     kind: str = "fit"
     env: str = DEFAULT_ENV
@@ -130,6 +131,7 @@ class Config:
     split_seed: int = 0
     device: str = "cpu"
     threads: int | None = None
+    structure_args: dict[str, Any] = field(default_factory=dict)
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     planner: CEMConfig = field(default_factory=CEMConfig)
@@ -145,6 +147,10 @@ class Config:
         if not is_structure_name(self.structure):
             raise ValueError(f"structure must be one of {', '.join(STRUCTURE_NAMES)} or a .py "
                              f"file, got {self.structure!r}")
+        if not isinstance(self.structure_args, dict) or not all(
+                isinstance(k, str) for k in self.structure_args):
+            raise ValueError("structure_args must be a mapping of setting names to values, "
+                             f"got {self.structure_args!r}")
         e, p = self.model.ensemble_size, self.planner.particles
         if p % e:
             raise ValueError(f"planner.particles ({p}) must be a multiple of "

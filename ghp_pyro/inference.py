@@ -79,10 +79,11 @@ class Trainer:
         num_particles: int = 2,
     ) -> None:
         self.structure = structure
-        guide_prefix = structure.guide._pyro_name + "."
+        # The decay is the nets' alone: not the guide's, nor a structure's own prior parameters.
+        nets = (structure.dynamics._pyro_name + ".", structure.reward._pyro_name + ".")
 
         def optim_args(param_name: str) -> dict:
-            decay = 0.0 if param_name.startswith(guide_prefix) else weight_decay
+            decay = weight_decay if param_name.startswith(nets) else 0.0
             return {"lr": lr, "weight_decay": decay}
 
         self.optim = MultiTensorAdam(optim_args)

@@ -25,12 +25,12 @@ from ghp_pyro.agents import Agent, make_agent
 from ghp_pyro.buffer import Context, ReplayBuffer, task_context
 from ghp_pyro.checkpoint import CheckpointError, missing_keys
 from ghp_pyro.config import Config
-from ghp_pyro.envs.families import Task, TaskFamily
-from ghp_pyro.episodes import TaskPolicy, reseed
+from ghp_pyro.envs.families import Task, TaskFamily, get_family
+from ghp_pyro.episodes import TaskPolicy, env_dims, reseed
 from ghp_pyro.inference import Adapter, Trainer
 from ghp_pyro.models import Generalist, load_structure
 from ghp_pyro.runs import RunError
-from ghp_pyro.structure import Structure
+from ghp_pyro.structure import Structure, StructureError, first_line
 
 SPECIALIST = "specialist"
 
@@ -238,9 +238,9 @@ class SharedLearner(Learner):
 
     def __init__(self, cfg: Config, family: TaskFamily, tasks: list[Task], obs_dim: int,
                  act_dim: int) -> None:
-        cls = load_structure(cfg.structure)
-        super().__init__(cfg, family, tasks, [cls(family, tasks, obs_dim, act_dim, cfg.model)],
-                         obs_dim, act_dim)
+        structure = build_structure(load_structure(cfg.structure), cfg, family, tasks,
+                                    obs_dim, act_dim)
+        super().__init__(cfg, family, tasks, [structure], obs_dim, act_dim)
 
     def structure_for(self, task: Task) -> Structure:
         return self.structures[0]
@@ -293,6 +293,48 @@ class SpecialistLearner(Learner):
     def for_test_tasks(self, tasks: list[Task]) -> TestTimeModel:
         return FreshModels(self.cfg, self.family, tasks, self.obs_dim, self.act_dim,
                            self.test_lr())
+
+
+def build_structure(cls: type[Structure], cfg: Config, family: TaskFamily, tasks: list[Task],
+                    obs_dim: int, act_dim: int) -> Structure:
+    """``cls`` built on the training tasks with ``cfg``'s model sizes and ``structure_args``;
+    what fails while a user's structure is built is one :class:`StructureError` line."""
+    args = dict(cfg.structure_args)
+    _check_settings(cfg)
+    try:
+        return cls(family, tasks, obs_dim, act_dim, cfg.model, **args)
+    except StructureError:
+        raise
+    except TypeError as e:
+        if args and "keyword argument" in str(e):
+            raise StructureError(f"structure_args {', '.join(sorted(args))}: {cls.__name__} "
+                                 f"takes no such setting ({first_line(e)})") from e
+        raise StructureError(f"{cls.__name__}(...) raises TypeError: {first_line(e)}") from e
+    except Exception as e:
+        raise StructureError(f"{cls.__name__}(...) raises {type(e).__name__}: "
+                             f"{first_line(e)}") from e
+
+
+def _check_settings(cfg: Config) -> None:
+    if cfg.structure_args and not str(cfg.structure).endswith(".py"):
+        raise StructureError(f"structure_args ({', '.join(cfg.structure_args)}) are settings of "
+                             f"a structure file; the built-in {cfg.structure} takes none")
+
+
+def check_builds(cfg: Config) -> None:
+    """Build ``cfg``'s learner once, its structure's model, guides and nets run on a minibatch,
+    so that a structure that cannot be built fails in one line before anything is written.
+
+    :raises StructureError: saying what is wrong.
+    """
+    _check_settings(cfg)
+    family = get_family(cfg.env)
+    tasks = family.split("train", cfg.split_seed)
+    env = family.make_env(tasks[0])
+    try:
+        make_learner(cfg, family, tasks, *env_dims(env))
+    finally:
+        env.close()
 
 
 def make_learner(cfg: Config, family: TaskFamily, tasks: list[Task], obs_dim: int,

@@ -13,6 +13,7 @@ adaptation is :mod:`ghp_pyro.adaptation`.
 from __future__ import annotations
 
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -28,7 +29,16 @@ from ghp_pyro.faults import crash_point
 from ghp_pyro.inference import member_nll
 from ghp_pyro.learners import check_fit_checkpoint, make_learner
 from ghp_pyro.oracle import episode_line, oracle_returns
-from ghp_pyro.runs import RunDir, RunError, point_latest, versions, write_summary, write_text
+from ghp_pyro.runs import (
+    RunDir,
+    RunError,
+    keep_structure,
+    own_structure,
+    point_latest,
+    versions,
+    write_summary,
+    write_text,
+)
 
 
 def schedule(cfg: Config, tasks: list[Task]) -> list[tuple[str, Task, int]]:
@@ -58,6 +68,10 @@ def resume_state(cfg: Config, rd: RunDir) -> dict:
                        "has done (lost or cut); the fit cannot continue exactly: start it over "
                        "in a new --run-dir")
     return state
+
+
+def _to_stderr(message: str) -> None:
+    print(message, file=sys.stderr)
 
 
 def batches(plan: list[tuple[str, Task, int]], start: int) -> list[range]:
@@ -93,7 +107,8 @@ def fit(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
     envs = {task: family.make_env(task) for task in tasks}
     env = envs[tasks[0]]
     reseed(seed_for(cfg, "init", 0))
-    learner = make_learner(cfg, family, tasks, *env_dims(env))
+    built = own_structure(rd, cfg, _to_stderr) if resume else cfg  # the run's own copy
+    learner = make_learner(built, family, tasks, *env_dims(env))
     buffer = ReplayBuffer(family, tasks)
     store, stored = EpisodeStore(rd.transitions), []  # the buffer on disk, episode by episode
     done, total_steps, wall_before, last_train = 0, 0, 0.0, {}
@@ -109,6 +124,7 @@ def fit(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
         rd.path.mkdir(parents=True, exist_ok=True)
         rd.remove_stale_temp_files()
         write_text(rd.config, cfg.to_yaml())  # atomically, as every file of a run
+        keep_structure(rd, cfg.structure)
         rd.write_metrics([])
     point_latest(rd.path)  # now, so that a fit still running or killed is the latest too
     writer = _tensorboard(rd.path) if tensorboard else None

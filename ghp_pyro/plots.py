@@ -45,13 +45,15 @@ def learning_curves(runs: list[RunDir]) -> dict[str, list[tuple[float, float, fl
 
 
 def plot_runs(run_dirs: list[Path], out: Path | None = None, tested: dict | None = None,
-              notify: Callable[[str], None] = lambda message: None) -> list[Path]:
+              notify: Callable[[str], None] = lambda message: None,
+              sites: list[str] | None = None) -> list[Path]:
     """Write ``learning_curves.png``, ``adaptation.png`` and ``posteriors.png``; with runs of
     more than one structure also the claims' tests (``claims.png``, ``.json``, ``.md``, see
     :mod:`ghp_pyro.claims`), from ``tested`` when the caller has already computed them.
 
     :param notify: told, in one line each, what is left out (an adaptation that did not
-        finish)."""
+        finish).
+    :param sites: the latent sites drawn in ``posteriors.png`` (default: all)."""
     runs = [RunDir(d) for d in run_dirs]
     envs = {}
     for i, rd in enumerate(runs):
@@ -79,12 +81,13 @@ def plot_runs(run_dirs: list[Path], out: Path | None = None, tested: dict | None
     if several:  # first: it refuses two runs of one structure and seed before anything is written
         tested = tested or claims.report([rd.path for rd in runs])
     posterior = _posterior_run(runs)  # and a checkpoint that does not load
+    chosen = posterior_sites(posterior, sites)  # and an unknown site, before anything is written
     out.mkdir(parents=True, exist_ok=True)
     written = [_plot_learning(runs, out / "learning_curves.png")]
     adapt_png = _plot_adaptation(runs, out / "adaptation.png")
     if adapt_png:
         written.append(adapt_png)
-    post_png = _plot_posteriors(posterior, out / "posteriors.png")
+    post_png = _plot_posteriors(posterior, chosen, out / "posteriors.png")
     if post_png:
         written.append(post_png)
     if several:
@@ -257,35 +260,72 @@ def _posterior_run(runs: list[RunDir]):
     return Run.load(fitted[0].path, device="cpu", rewrites_summary=False)
 
 
-def _plot_posteriors(run, path: Path) -> Path | None:
-    """The first latent model's trained per-value latents, and its test latents over adaptation
-    (``run``: :func:`_posterior_run`'s)."""
+def posterior_sites(run, sites: list[str] | None = None) -> dict:
+    """The trained posterior of the first latent model's sites to plot (``sites``: those,
+    by name; default: all), ``{site: (loc, scale)}``; an unknown name is a :class:`RunError`
+    naming the valid ones."""
     if run is None:
+        if sites:
+            raise RunError("--sites: none of the runs has a latent model")
+        return {}
+    structure = run.learner.structures[0]
+    posterior = structure.posterior() if structure.has_latents else {}
+    if sites:
+        unknown = [s for s in sites if s not in posterior]
+        if unknown:
+            raise RunError(f"--sites: no latent site {', '.join(map(repr, unknown))} in "
+                           f"{run.rd.path}; valid: {', '.join(posterior) or '(none)'}")
+        posterior = {s: posterior[s] for s in sites}
+    return posterior
+
+
+def _site_rows(run, site: str, rows: int) -> tuple[list[str], list[int]]:
+    """Labels of a plated site's rows, and the rows the training tasks saw: a built-in
+    ``z_<factor>`` or ``z_task`` site is labelled by its factor's values or task indices,
+    any other by row index."""
+    structure = run.learner.structures[0]
+    factor = site.removeprefix("z_")
+    if factor == "task" and rows == len(structure.tasks):
+        return [str(i) for i in range(rows)], list(range(rows))
+    if factor in {f.name for f in run.family.factors}:
+        values = run.family.factor(factor).all_values
+        if rows == len(values):
+            return [str(v) for v in values], _seen_contexts(run, factor)
+    return [str(i) for i in range(rows)], list(range(rows))
+
+
+def _plot_posteriors(run, posterior: dict, path: Path) -> Path | None:
+    """The first latent model's trained latents (``posterior``, from :func:`posterior_sites`),
+    one panel per site, and its test latents over adaptation (``run``: :func:`_posterior_run`'s).
+
+    A plated site shows one point per value (mean +- std, dims 0 and 1, or dim 0 against the
+    row for a 1-dim latent); a global site (outside every plate) one point.
+    """
+    if run is None or not posterior:
         return None
     rd = run.rd
-    structure = run.learner.structures[0]
-    if not structure.has_latents:
-        return None
-    posterior = structure.posterior()
     traces = [m for metrics in _adapt_metrics(rd).values() for m in metrics
               if m.get("posterior_trace")]
     cols = len(posterior) + (1 if traces else 0)
     fig, axes = plt.subplots(1, cols, figsize=(4.2 * cols, 4), squeeze=False)
     for ax, (site, (loc, scale)) in zip(axes[0], posterior.items()):
-        factor = site.removeprefix("z_")
-        labels = (
-            [str(t) for t in structure.tasks] if factor == "task"
-            else [str(v) for v in run.family.factor(factor).all_values]
-        )
-        seen = _seen_contexts(run, factor)
+        if loc.dim() <= 1:  # a global site
+            loc, scale = loc.reshape(1, -1), scale.reshape(1, -1)
+            labels, seen = ["global"], [0]
+        else:
+            loc, scale = loc.reshape(-1, loc.shape[-1]), scale.reshape(-1, scale.shape[-1])
+            labels, seen = _site_rows(run, site, len(loc))
+        two = loc.shape[-1] >= 2
         for i in seen:
-            ax.errorbar(loc[i, 0], loc[i, 1], xerr=scale[i, 0], yerr=scale[i, 1], fmt="o",
+            x, y = loc[i, 0], loc[i, 1] if two else float(i)
+            ax.errorbar(x, y, xerr=scale[i, 0], yerr=scale[i, 1] if two else None, fmt="o",
                         capsize=2)
-            ax.annotate(labels[i] if factor != "task" else str(i), (loc[i, 0], loc[i, 1]),
-                        fontsize=7, xytext=(3, 3), textcoords="offset points")
-        ax.set_title(f"{site}: mean +- std, dims 0-1", fontsize=9)
+            ax.annotate(labels[i], (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points")
+        kind = "global, " if labels == ["global"] else ""
+        ax.set_title(f"{site}: mean +- std, {kind}" + ("dims 0-1" if two else "dim 0"),
+                     fontsize=9)
         ax.set_xlabel("z[0]")
-        ax.set_ylabel("z[1]")
+        ax.set_ylabel("z[1]" if two else "value")
     if traces:
         ax = axes[0][-1]
         trace = traces[0]

@@ -10,10 +10,13 @@ replaced atomically (:func:`write_text`), so a crash never leaves a half-written
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
 import math
 import os
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -163,6 +166,42 @@ def structure_label(structure: str) -> str:
 def structure_of(rd: RunDir) -> str:
     """The structure a run directory holds (a user's file: its name without ``.py``)."""
     return structure_label(yaml.safe_load(rd.config.read_text())["structure"])
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def keep_structure(rd: RunDir, structure: str) -> None:
+    """Keep a copy of a structure file in the run directory (``structure/<name>.py``, with
+    ``structure/source.json``: where it came from and its SHA-256): the run loads that copy
+    from then on, whatever becomes of the original."""
+    if not str(structure).endswith(".py"):
+        return
+    source = Path(structure)
+    copy = rd.path / "structure" / source.name
+    copy.parent.mkdir(parents=True, exist_ok=True)
+    write_text(copy, source.read_text(encoding="utf-8"))
+    write_json(copy.parent / "source.json", {"original": str(source), "sha256": _sha256(copy)})
+
+
+def own_structure(rd: RunDir, cfg: Any, notify: Callable[[str], None]) -> Any:
+    """``cfg`` with its structure file replaced by the run's own copy (:func:`keep_structure`),
+    where the run has one; ``notify`` is told, in one line, when the original has changed or
+    gone since the fit. A run written before runs kept their copy loads the original."""
+    if not str(cfg.structure).endswith(".py"):
+        return cfg
+    copy = rd.path / "structure" / Path(cfg.structure).name
+    if not copy.is_file():
+        return cfg
+    original = Path(cfg.structure)
+    if not original.is_file():
+        notify(f"{rd.path}: loading the run's own copy of {original.name} ({copy}); the "
+               f"original {original} is gone")
+    elif _sha256(original) != _sha256(copy):
+        notify(f"{rd.path}: loading the run's own copy of {original.name} ({copy}); the "
+               f"original {original} has changed since the fit")
+    return dataclasses.replace(cfg, structure=str(copy))
 
 
 def default_run_dir(cfg: Any, root: str | os.PathLike = "runs") -> Path:

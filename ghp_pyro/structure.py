@@ -17,16 +17,19 @@ To write one, subclass :class:`Structure` and implement
 Everything else is derived: the guides (a diagonal Gaussian per latent site, shared by all
 ensemble members, via :class:`LatentGuide`, an :class:`~pyro.infer.autoguide.AutoNormal`),
 the test-task latents for adaptation (the same model on the single context of a test task,
-with a fresh guide at the prior), and :meth:`Structure.latents`, the per-particle samples the planner consumes.
+with a fresh guide at the prior), and :meth:`Structure.latents`, the per-particle samples the
+planner consumes.
 """
 
 from __future__ import annotations
 
 import gc
+import math
 import weakref
 from abc import abstractmethod
 from contextlib import ExitStack, nullcontext
 from dataclasses import dataclass
+from operator import attrgetter
 
 import pyro
 import pyro.distributions as dist
@@ -34,7 +37,8 @@ import torch
 from pyro import poutine
 from pyro.infer.autoguide import AutoNormal
 from pyro.infer.autoguide.initialization import init_to_mean
-from pyro.nn import PyroModule
+from pyro.infer.autoguide.utils import deep_setattr
+from pyro.nn import PyroModule, PyroParam, pyro_method
 
 from ghp_pyro import validation
 from ghp_pyro.buffer import Context, TransitionBatch, context_sizes
@@ -83,6 +87,16 @@ class LatentGuide(AutoNormal):
     names and initialization are ``AutoNormal``'s.
     """
 
+    def _setup_prototype(self, *args, **kwargs) -> None:
+        super()._setup_prototype(*args, **kwargs)
+        # AutoNormal keeps each site's initial value as its loc; a value that is another
+        # site's (a prior mean that is a global latent, through init_to_mean) would tie the
+        # two locs to one storage, moving together in every step.
+        for name, _ in self.prototype_trace.iter_stochastic_nodes():
+            loc = attrgetter(name)(self.locs)
+            deep_setattr(self.locs, name, PyroParam(loc.detach().clone(), dist.constraints.real,
+                                                    self._event_dims[name]))
+
     def forward(self, *args, **kwargs) -> dict[str, torch.Tensor]:
         if self.prototype_trace is None:
             self._setup_prototype(*args, **kwargs)
@@ -100,6 +114,82 @@ class LatentGuide(AutoNormal):
                 result[name] = pyro.sample(
                     name, dist.Normal(loc, scale).to_event(self._event_dims[name]))
         return result
+
+
+class TestTimeGuide(LatentGuide):
+    """The guide of the test tasks' latents: fresh for every site under a plate, the trained
+    posterior for the global ones.
+
+    A latent site under a plate (``task``, ``<factor>_values``: one value per context) gets a
+    fresh diagonal Gaussian per test context, started at its prior, or where that prior
+    depends on global sites, at the moments of its prior predictive under their trained
+    posterior; a global site (outside every plate, e.g. a population mean ``mu_f`` over a
+    factor's values) is sampled from the trained guide and not refitted.
+
+    :param model: the model with its parameters blocked (the nets stay frozen).
+    :param trained: the training guide, whose posterior the global sites keep.
+    :param global_sites: names of the global latent sites.
+    """
+
+    def __init__(self, model, trained: LatentGuide, global_sites: tuple[str, ...],
+                 init_loc_fn=init_to_mean) -> None:
+        super().__init__(poutine.block(model, hide=list(global_sites)), init_loc_fn=init_loc_fn,
+                         init_scale=1.0)
+        self.global_sites = tuple(global_sites)
+        object.__setattr__(self, "_trained", trained)  # read, never a submodule of this one
+
+    def sample_globals(self) -> dict[str, torch.Tensor]:
+        """The global sites, drawn from the trained guide (its parameters untouched)."""
+        out = {}
+        with poutine.block(hide_types=["param"]):
+            for name in self.global_sites:
+                loc, scale = self._trained._get_loc_and_scale(name)
+                event_dim = self._trained._event_dims[name]
+                out[name] = pyro.sample(
+                    name, dist.Normal(loc.detach(), scale.detach()).to_event(event_dim))
+        return out
+
+    def forward(self, *args, **kwargs) -> dict[str, torch.Tensor]:
+        return {**self.sample_globals(), **super().forward(*args, **kwargs)}
+
+    @torch.no_grad()
+    def start_at_prior(self, model, probe: TransitionBatch, max_plate_nesting: int,
+                       samples: int = 4096) -> None:
+        """Set every fresh site's loc and scale to its prior's mean and std (``model``'s
+        prior given the global sites' trained posterior, by ``samples`` draws where there are
+        global sites; exactly, from the prior's own moments, where there are none)."""
+        if self.prototype_trace is None:
+            self._setup_prototype(probe)
+        if not self.global_sites:
+            trace = poutine.trace(model).get_trace(probe)
+            moments = {name: (trace.nodes[name]["fn"].mean, trace.nodes[name]["fn"].stddev)
+                       for name, _ in self.prototype_trace.iter_stochastic_nodes()}
+        else:
+            rng = torch.get_rng_state()  # the test episodes' draws stay as without globals
+            try:
+                with pyro.plate("prior_predictive", samples, dim=-(max_plate_nesting + 1)):
+                    globals_trace = poutine.trace(self.sample_globals).get_trace()
+                    trace = poutine.trace(poutine.replay(model, trace=globals_trace)
+                                          ).get_trace(probe)
+            finally:
+                torch.set_rng_state(rng)
+            moments = {}
+            for name, site in self.prototype_trace.iter_stochastic_nodes():
+                value = trace.nodes[name]["value"].reshape(-1, *site["value"].shape)
+                moments[name] = (value.mean(0), value.std(0))
+        for name, site in self.prototype_trace.iter_stochastic_nodes():
+            loc, scale = moments[name]
+            shape = site["value"].shape
+            deep_setattr(self.locs, name, PyroParam(
+                loc.expand(shape).clone(), dist.constraints.real, self._event_dims[name]))
+            deep_setattr(self.scales, name, PyroParam(
+                scale.expand(shape).clone(), self.scale_constraint, self._event_dims[name]))
+
+
+def first_line(error: BaseException) -> str:
+    """The first line of an error's message (a user's code: one line to show)."""
+    text = str(error).strip()
+    return text.splitlines()[0] if text else "(no message)"
 
 
 def _is_real(support: dist.constraints.Constraint) -> bool:
@@ -127,8 +217,30 @@ class StructureError(TypeError):
     """A structure (or a user's structure file) that does not follow the interface."""
 
 
-class Structure(PyroModule):
+class _FinishedAfterInit(type(PyroModule)):
+    """Builds a structure's nets and guides once its whole ``__init__`` has run, so that a
+    subclass's own settings and parameters (set after ``super().__init__()``) exist when the
+    model first runs."""
+
+    def __call__(cls, *args, **kwargs):
+        structure = super().__call__(*args, **kwargs)
+        structure._finish_setup()
+        return structure
+
+
+#: names the base model uses: a structure's own sites and plates must not take them
+RESERVED_SITES = ("delta", "reward", "logvar_bounds")
+RESERVED_PLATES = ("members", "transitions", "particles", "prior_predictive")
+
+
+class Structure(PyroModule, metaclass=_FinishedAfterInit):
     """Base class of every GHP-MDP structure; see the module docstring for the contract.
+
+    A subclass may take settings of its own (``structure_args`` in a run's config) and declare
+    learned parameters of its model, e.g. a prior scale ``self.sigma = PyroParam(...)``, in its
+    ``__init__`` after ``super().__init__(...)``: they are trained with the nets (without their
+    weight decay), checkpointed and restored. The nets and guides are built, and the model
+    checked, when the whole ``__init__`` has run.
 
     :param family: the task family.
     :param tasks: the training tasks (the ``"task"`` plate, in order).
@@ -140,6 +252,19 @@ class Structure(PyroModule):
 
     #: plates of the model: ``members`` at dim -2 and ``transitions`` (or a context) at -1
     max_plate_nesting = 2
+
+    def __init_subclass__(cls, **kwargs) -> None:
+        super().__init_subclass__(**kwargs)
+        # A subclass's model reads its own PyroParams (a learned prior scale): as a
+        # pyro_method it runs inside the module's Pyro context, so that each read is a
+        # pyro.param statement SVI sees and trains (a plain method would read the initial
+        # value, untrained, and no error would say so).
+        model = cls.__dict__.get("model")
+        if callable(model) and not getattr(model, "__isabstractmethod__", False) and not getattr(
+                model, "_runs_in_pyro_context", False):
+            wrapped = pyro_method(model)
+            wrapped._runs_in_pyro_context = True
+            cls.model = wrapped
 
     def __init__(
         self,
@@ -161,20 +286,24 @@ class Structure(PyroModule):
         self.tasks = list(tasks)
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.config = config or ModelConfig()
+        self._captured: dict[str, torch.Tensor | None] | None = None
+        self.test_tasks = 1  # test tasks adapted together, each its own context
+        self.global_sites: tuple[str, ...] = ()
+
+    def _finish_setup(self) -> None:
         d_dyn, d_rew = self.latent_dims()
         c = self.config
         self.dynamics = GaussianEnsemble(
-            (obs_dim, act_dim), d_dyn, obs_dim, c.dynamics_hidden, c.ensemble_size
+            (self.obs_dim, self.act_dim), d_dyn, self.obs_dim, c.dynamics_hidden,
+            c.ensemble_size
         )
         self.reward = GaussianEnsemble(
-            (obs_dim, act_dim, obs_dim), d_rew, 1, c.reward_hidden, c.ensemble_size,
-            heteroscedastic=c.heteroscedastic_reward,
+            (self.obs_dim, self.act_dim, self.obs_dim), d_rew, 1, c.reward_hidden,
+            c.ensemble_size, heteroscedastic=c.heteroscedastic_reward,
         )
         self.guide = LatentGuide(self.model, init_scale=c.guide_init_scale)
-        self._captured: dict[str, torch.Tensor | None] | None = None
-        self.test_tasks = 1  # test tasks adapted together, each its own context
-        self._build_test_guide()
         self._setup_guides()
+        self._check_on_a_minibatch()
 
     # What a subclass writes ------------------------------------------------------------
     @abstractmethod
@@ -259,9 +388,12 @@ class Structure(PyroModule):
         return context_sizes(self.family, self.tasks)
 
     def _build_test_guide(self) -> None:
-        # Fresh test-task latents start at the prior N(0, I): loc 0, scale 1.
+        """Fresh test-task latents at their prior; the global sites keep the trained
+        posterior (:class:`TestTimeGuide`)."""
         frozen_model = poutine.block(self.model, hide_types=["param"])
-        self.test_guide = LatentGuide(frozen_model, init_loc_fn=init_to_mean, init_scale=1.0)
+        self.test_guide = TestTimeGuide(frozen_model, self.guide, self.global_sites)
+        probe = self._probe(Context.test(self.family, count=self.test_tasks))
+        self.test_guide.start_at_prior(frozen_model, probe, self.max_plate_nesting)
 
     def _probe(self, context: Context | list[Context]) -> TransitionBatch:
         return TransitionBatch.probe_for(context, self.obs_dim, self.act_dim).to(
@@ -280,31 +412,91 @@ class Structure(PyroModule):
         self._captured = None
         try:
             self.guide(self._probe(train_ctx))
-            self.test_guide(self._probe(Context.test(self.family, count=self.test_tasks)))
         except KeyError as e:
             if e.args and e.args[0] not in train_ctx.sizes:
                 raise StructureError(
                     f"{name}.model: no plate {e.args[0]!r} in the batch; valid: "
                     f"{', '.join(train_ctx.sizes)}") from e
+            raise StructureError(f"{name}.model: KeyError: {e}") from e
+        except StructureError:
             raise
         except ValueError as e:  # e.g. batch.select's check of a latent's shape
             raise StructureError(f"{name}.model: {str(e).splitlines()[0]}") from e
+        except Exception as e:  # a user's model: its first error, in one line
+            raise StructureError(f"{name}.model raises {type(e).__name__}: "
+                                 f"{first_line(e)}") from e
         if self._captured is None:
             raise StructureError(f"{name}.model never calls self.likelihood(batch, "
                                  "z_dynamics, z_reward), so nothing is observed")
         self._captured = None
+        with poutine.block():  # the model's own param statements (the guide's trace hides them)
+            params = poutine.trace(self.model, param_only=True).get_trace(self._probe(train_ctx))
+        self._captured = None
+        self._check_sites(self.guide.prototype_trace, params)
+        self.global_sites = tuple(
+            site_name for site_name, site in self.guide.prototype_trace.iter_stochastic_nodes()
+            if not any(f.vectorized for f in site["cond_indep_stack"]))
+        self._build_test_guide()
+
+    def _check_sites(self, prototype: poutine.Trace, params: poutine.Trace) -> None:
+        name = type(self).__name__
+        own = self._pyro_name + "."
+        for site_name, site in params.nodes.items():
+            if site["type"] == "param" and not site_name.startswith(own):
+                raise StructureError(
+                    f"{name}.model calls pyro.param({site_name!r}): a parameter outside the "
+                    f"structure is neither checkpointed nor restored; declare it in __init__ as "
+                    f"self.<name> = PyroParam(...) and read it as self.<name>")
+        for site_name, site in prototype.iter_stochastic_nodes():
+            if site_name in RESERVED_SITES:
+                raise StructureError(f"{name}.model: site name {site_name!r} is reserved "
+                                     f"(reserved: {', '.join(RESERVED_SITES)})")
+            for frame in site["cond_indep_stack"]:
+                if frame.name in RESERVED_PLATES:
+                    raise StructureError(
+                        f"{name}.model: plate name {frame.name!r} is reserved (reserved: "
+                        f"{', '.join(RESERVED_PLATES)})")
+
+    def _check_on_a_minibatch(self) -> None:
+        """Run the whole ELBO (model, guide and both nets) once on a minibatch of zeros, so
+        that a shape error or a model that raises is one line at construction, not a traceback
+        minutes into a fit."""
+        from pyro.infer import Trace_ELBO  # (inference imports this module)
+
+        e = self.config.ensemble_size
+        zeros = self.dynamics.input_loc.new_zeros
+        sizes = self.context_sizes()
+        batch = TransitionBatch(
+            obs=zeros(e, 2, self.obs_dim), act=zeros(e, 2, self.act_dim),
+            next_obs=zeros(e, 2, self.obs_dim), reward=zeros(e, 2),
+            contexts={k: torch.zeros(e, 2, dtype=torch.long, device=zeros(0).device)
+                      for k in sizes},
+            num_contexts=dict(sizes), num_data=2,
+            positions=torch.arange(2, device=zeros(0).device))
+        elbo = Trace_ELBO(num_particles=2, vectorize_particles=True,
+                          max_plate_nesting=self.max_plate_nesting)
+        try:
+            with torch.no_grad(), pyro.validation_enabled(False):
+                loss = elbo.loss(self.model, self.guide, batch)
+        except StructureError:
+            raise
+        except Exception as err:
+            raise StructureError(f"{type(self).__name__}.model fails on a minibatch: "
+                                 f"{type(err).__name__}: {first_line(err)}") from err
+        if not math.isfinite(loss):
+            raise StructureError(f"{type(self).__name__}.model gives a loss of {loss} on a "
+                                 "minibatch of zeros")
 
     def reset_test_latents(self, num_tasks: int = 1) -> None:
         """Put the test tasks' latents back at the prior (the start of test-time inference),
         for ``num_tasks`` test tasks adapted together (``Context.test(family, i, num_tasks)``
-        is the ``i``-th one's context)."""
+        is the ``i``-th one's context); the global sites keep the trained posterior."""
         store = pyro.get_param_store()
         prefix = self.test_guide._pyro_name + "."
         for name in [n for n in store.keys() if n.startswith(prefix)]:
             del store[name]
         self.test_tasks = int(num_tasks)
         self._build_test_guide()
-        self._setup_guides()
 
     @torch.no_grad()
     def latents(self, context: Context, num_particles: int) -> dict[str, torch.Tensor]:

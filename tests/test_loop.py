@@ -3,6 +3,7 @@
 import ast
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -21,10 +22,10 @@ from ghp_pyro.loop import batches, schedule
 README = Path(__file__).resolve().parents[1] / "README.md"
 
 
-def readme_structure() -> str:
-    """The README's walk-through structure, verbatim: the docs must run."""
+def readme_structure(name: str = "three_factor.py") -> str:
+    """One of the README's walk-through structures, verbatim: the docs must run."""
     text = README.read_text()
-    start = text.index("# three_factor.py")
+    start = text.index(f"# {name}")
     return text[start: text.index("```", start)]
 
 
@@ -43,14 +44,15 @@ def read_jsonl(path):
 
 CASES = [(env, s) for env in ("cartpole-swingup", "crippled-leg-direction-ant")
          for s in ("joint", "structured", "generalist", "specialist")]
-CASES.append(("cartpole-swingup", "file"))  # the README's structure is for the cartpole family
+# the README's structures are for the cartpole family
+CASES += [("cartpole-swingup", "three_factor.py"), ("cartpole-swingup", "hierarchical.py")]
 
 
 @pytest.mark.parametrize(("env", "structure"), CASES)
 def test_smoke_fit_adapt_evaluate_plot(tmp_path, env, structure):
-    if structure == "file":
-        path = tmp_path / "three_factor.py"
-        path.write_text(readme_structure())
+    if structure.endswith(".py"):
+        path = tmp_path / structure
+        path.write_text(readme_structure(structure))
         structure = str(path)
     run = tmp_path / "run"
     r = invoke("fit", "--env", env, "--structure", structure, "--preset", "smoke",
@@ -415,9 +417,18 @@ def test_resume_takes_the_structure_file_by_any_path_to_it(tmp_path, monkeypatch
     assert r.exit_code == 0, r.output
     assert [p.name for p in (tmp_path / "run" / "adapt").iterdir()] == [
         "pole_length-0.7_action_scale-1.0_goal_x-0.5"]
-    # ... and a file edited since the fit no longer fits its checkpoint: one line, exit 2.
+    # ... and a file edited since the fit: the run loads the copy it keeps, and says so.
     source = tmp_path / "three_factor.py"
+    kept = tmp_path / "run" / "structure" / "three_factor.py"
+    assert kept.read_text() == source.read_text()
     source.write_text(source.read_text().replace("DIM = 2", "DIM = 3"))
+    r = CliRunner().invoke(main, ["adapt", "--run-dir", str(tmp_path / "run"), "--quiet"])
+    assert r.exit_code == 0, r.output
+    assert f"loading the run's own copy of three_factor.py ({kept})" in r.output
+    assert "has changed since the fit" in r.output
+    # A run written before runs kept their copy loads the original: edited, it no longer fits
+    # its checkpoint (one line, exit 2).
+    shutil.rmtree(kept.parent)
     r = CliRunner().invoke(main, ["adapt", "--run-dir", str(tmp_path / "run"), "--quiet"])
     assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
     assert "does not fit structure" in r.output and "size mismatch" in r.output
