@@ -176,10 +176,9 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
             if cfg.structure.endswith(".py"):  # from the flag or the file: loads from anywhere
                 path = str(Path(cfg.structure).expanduser().resolve())
                 cfg = dataclasses.replace(cfg, structure=path)
-            if cfg.structure.endswith(".py") or cfg.structure_args:
-                from ghp_pyro.learners import check_builds
+            from ghp_pyro.learners import check_builds
 
-                check_builds(cfg)  # a structure that cannot be built: one line, nothing written
+            check_builds(cfg)  # a structure that cannot be built: one line, nothing written
             run_dir = run_dir or str(default_run_dir(cfg))
             check_dir(run_dir, "--run-dir")
             if _interrupted_before_first_episode(run_dir):

@@ -14,9 +14,11 @@ import os
 import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import gymnasium as gym
 import pyro
+import torch
 
 from ghp_pyro.agents import Agent, make_agent
 from ghp_pyro.buffer import Context, ReplayBuffer
@@ -73,15 +75,58 @@ class Run(TestableRun):
         learner.restore(state, rd.checkpoint)
         return cls(cfg, rd, family, env, learner)
 
-    def agent(self, task: Task | None = None, phase: str = "test") -> Agent:
+    def agent(self, task: Task | None = None, phase: str = "test",
+              latents: dict[str, Any] | None = None) -> Agent:
         """An agent for a training task, or (``task=None``) for the (first) adapted test task,
-        planning with the settings of ``phase``."""
+        planning with the settings of ``phase``.
+
+        :param latents: latent sites to plan with at fixed values instead of the guide's
+            draws, e.g. ``{"z_goal_x": [0.3, -1.0]}`` (say, a trained value's posterior mean
+            from :meth:`posterior`); the other sites are drawn as usual.
+        :raises RunError: naming the valid sites, for a site the structure does not have.
+        """
         if task is None:
             structure = self.learner.structures[0]
             context = Context.test(self.family, 0, structure.test_tasks)
         else:
             structure, context = self.learner.structure_for(task), self.learner.context_for(task)
-        return make_agent(structure, self.env, self.cfg, phase, context)
+        fixed = None
+        if latents:
+            sites = structure.posterior()
+            unknown = [s for s in latents if s not in sites]
+            if unknown:
+                raise RunError(f"no latent site {', '.join(map(repr, unknown))} in this run; "
+                               f"valid: {', '.join(sites) or '(none)'}")
+            device = structure.dynamics.input_loc.device
+            fixed = {s: torch.as_tensor(v, dtype=torch.float32, device=device)
+                     for s, v in latents.items()}
+        return make_agent(structure, self.env, self.cfg, phase, context, fixed)
+
+    def posterior(self, factor: str, value: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """The trained posterior ``(loc, scale)`` of ``factor``'s latent at one of its values,
+        e.g. ``run.posterior("pole_length", 0.7)`` (site ``z_<factor>``, plated over the
+        factor's values, as the structured model's).
+
+        :raises RunError: for a factor or value the family does not have, or a structure
+            without such a site (e.g. the joint model, whose latents are per task).
+        """
+        structure = self.learner.structures[0]
+        names = [f.name for f in self.family.factors]
+        if factor not in names:
+            raise RunError(f"unknown factor {factor!r}; valid: {', '.join(names)}")
+        values = self.family.factor(factor).all_values
+        if value not in values:
+            raise RunError(f"{factor} has no value {value!r}; valid: "
+                           f"{', '.join(map(str, values))}")
+        sites = structure.posterior() if structure.has_latents else {}
+        site = f"z_{factor}"
+        if site not in sites or sites[site][0].dim() < 2 or len(sites[site][0]) != len(values):
+            raise RunError(f"{self.cfg.structure} has no latent per value of {factor} "
+                           f"(no site {site} plated over its values); its sites: "
+                           f"{', '.join(sites) or '(none)'}")
+        loc, scale = sites[site]
+        i = self.family.factor(factor).index(value)
+        return loc[i], scale[i]
 
     def test_episodes(self, evaluation: bool) -> int:
         return self.cfg.adapt.eval_episodes if evaluation else self.cfg.adapt.episodes

@@ -46,13 +46,17 @@ class Agent:
     :param planner: the planner, planning with the structures' nets.
     :param contexts: each task's context (a training task's, or ``Context.test(...)`` when
         adapting).
+    :param latents: values of latent sites every particle plans with instead of the guide's
+        draws (``{site: value}``, see :meth:`~ghp_pyro.structure.Structure.latents_of`).
     """
 
     def __init__(self, structures: Structure | Sequence[Structure], planner: CEMPlanner,
-                 contexts: Context | Sequence[Context]) -> None:
+                 contexts: Context | Sequence[Context],
+                 latents: dict[str, torch.Tensor] | None = None) -> None:
         self.structure = structures if isinstance(structures, Structure) else structures[0]
         self.planner = planner
         self.contexts = [contexts] if isinstance(contexts, Context) else list(contexts)
+        self.fixed_latents = dict(latents) if latents else None
 
     def reset(self) -> None:
         self.planner.reset(len(self.contexts))
@@ -63,7 +67,8 @@ class Agent:
         latents = None
         if self.structure.has_latents:
             latents = self.structure.latents_of([self.contexts[i] for i in active],
-                                                self.planner.num_latent_samples)
+                                                self.planner.num_latent_samples,
+                                                self.fixed_latents)
         obs_t = torch.as_tensor(np.asarray(obs), dtype=torch.float32, device=self.planner.device)
         return self.planner.plan_tasks(obs_t, latents, active).cpu().numpy()
 
@@ -91,7 +96,8 @@ def make_planner(structures: Structure | Sequence[Structure], env: gym.Env, cfg:
 
 
 def make_agent(structures: Structure | Sequence[Structure], env: gym.Env, cfg: Config,
-               phase: str, contexts: Context | Sequence[Context]) -> Agent:
+               phase: str, contexts: Context | Sequence[Context],
+               latents: dict[str, torch.Tensor] | None = None) -> Agent:
     """An :class:`Agent` planning with the settings of ``phase`` on the tasks of
-    ``contexts``."""
-    return Agent(structures, make_planner(structures, env, cfg, phase), contexts)
+    ``contexts`` (with ``latents``: those sites fixed, see :class:`Agent`)."""
+    return Agent(structures, make_planner(structures, env, cfg, phase), contexts, latents)

@@ -5,7 +5,10 @@ of episodes scored against it (``oracle_fraction``: a return over the oracle's).
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
+import os
 from pathlib import Path
 
 import gymnasium as gym
@@ -18,44 +21,108 @@ from ghp_pyro.episodes import Episode, reseed, run_tasks, seed_for
 from ghp_pyro.planning import CEMPlanner, FunctionModel
 from ghp_pyro.runs import fraction, rounded, write_text
 
+#: bump when the oracle's computation changes, so that shared cache entries of the old one go
+ORACLE_VERSION = 2
+
+
+def shared_cache_dir() -> Path:
+    """Where oracle returns are kept for every run on this machine: ``$GHP_PYRO_CACHE/oracle``
+    (default ``~/.cache/ghp-pyro/oracle``), one file per return."""
+    root = os.environ.get("GHP_PYRO_CACHE") or Path.home() / ".cache" / "ghp-pyro"
+    return Path(root) / "oracle"
+
+
+def _oracle_key(cfg: Config, task: Task, phase: str) -> dict:
+    """Everything one oracle return depends on."""
+    return {
+        "version": ORACLE_VERSION, "env": cfg.env, "task": str(task),
+        "seed": seed_for(cfg, "oracle", 0), "episode_steps": cfg.loop.episode_steps,
+        "planner": dataclasses.asdict(planner_config(cfg, phase, particles=1)),
+    }
+
+
+def _task_seed(base: int, task: Task) -> int:
+    """The noise seed of one task's oracle: from the task itself, not its place in a batch."""
+    digest = hashlib.sha256(str(task).encode()).digest()
+    return (base * 1_000_003 + int.from_bytes(digest[:6], "big")) % (2**63)
+
 
 def oracle_returns(cfg: Config, env: gym.Env, tasks: list[Task], phase: str,
                    cache_path: Path | None) -> list[float | None]:
     """Returns of the planner, with the settings of ``phase``, on each task's true dynamics and
-    reward; ``None`` where the family's model is not known. Cached in ``cache_path``; the
-    tasks not cached yet are planned together, in lockstep."""
+    reward; ``None`` where the family's model is not known.
+
+    Each task's return depends on the task, the run's oracle seed, the planner's settings and
+    the episode length, never on which other tasks are planned beside it (its own noise
+    stream): so returns are cached for every run on the machine (:func:`shared_cache_dir`,
+    one file per return, written atomically, so parallel runs need no lock), and in the run's
+    ``cache_path``, which keeps the returns the run used (its entries written before this
+    cache existed, keyed ``task|steps|penalty``, are read first: old runs keep their oracle).
+    The tasks found in neither are planned together, in lockstep."""
     family = get_family(cfg.env)
     if not family.has_known_model:
         return [None] * len(tasks)
     penalty = done_penalty(cfg, phase)
-
-    def key(task: Task) -> str:
-        return f"{task}|{cfg.loop.episode_steps}|{penalty}"
-
+    keys = {}
+    for t in tasks:
+        full = json.dumps(_oracle_key(cfg, t, phase), sort_keys=True)
+        keys[t] = (f"{t}|{cfg.loop.episode_steps}|{penalty}",
+                   hashlib.sha256(full.encode()).hexdigest()[:32])
     cache = json.loads(cache_path.read_text()) if cache_path and cache_path.exists() else {}
-    missing = list(dict.fromkeys(t for t in tasks if key(t) not in cache))
+    shared = shared_cache_dir()
+    found = {}
+    for t, (legacy, digest) in keys.items():
+        if legacy in cache:
+            found[t] = cache[legacy]
+        elif f"{legacy}|{digest}" in cache:
+            found[t] = cache[f"{legacy}|{digest}"]
+        elif (shared / f"{digest}.json").exists():
+            found[t] = json.loads((shared / f"{digest}.json").read_text())["return"]
+    missing = list(dict.fromkeys(t for t in tasks if t not in found))
     if missing:
-        planner = CEMPlanner(FunctionModel(*family.known_models(missing, env),
-                                           num_tasks=len(missing)),
-                             torch.as_tensor(env.action_space.low),
-                             torch.as_tensor(env.action_space.high),
-                             planner_config(cfg, phase, particles=1),
-                             termination_fn=family.termination)
-        seed = seed_for(cfg, "oracle", 0)
-        reseed(seed)
-        planner.reset(len(missing))
+        found.update(zip(missing, _plan_oracle(cfg, env, missing, phase)))
+        shared.mkdir(parents=True, exist_ok=True)
+        for t in missing:
+            write_text(shared / f"{keys[t][1]}.json",
+                       json.dumps({"key": _oracle_key(cfg, t, phase), "return": found[t]}))
+    new = {f"{keys[t][0]}|{keys[t][1]}": found[t] for t in tasks
+           if keys[t][0] not in cache and f"{keys[t][0]}|{keys[t][1]}" not in cache}
+    if new and cache_path is not None:
+        cache.update(new)
+        write_text(cache_path, json.dumps(cache, indent=1))
+    return [found[t] for t in tasks]
 
-        def act(obs, active):
-            return planner.plan_tasks(torch.as_tensor(obs, dtype=torch.float32),
-                                      tasks=active).numpy()
 
-        envs = [family.make_env(t) for t in missing]
-        episodes = run_tasks(envs, family, missing, act, cfg.loop.episode_steps,
-                             [seed] * len(missing))
-        cache.update({key(t): e.ret for t, e in zip(missing, episodes)})
-        if cache_path is not None:
-            write_text(cache_path, json.dumps(cache, indent=1))
-    return [cache[key(t)] for t in tasks]
+def _plan_oracle(cfg: Config, env: gym.Env, tasks: list[Task], phase: str) -> list[float]:
+    """One oracle episode of each task, all in lockstep, each with its own noise stream."""
+    family = get_family(cfg.env)
+    pcfg = planner_config(cfg, phase, particles=1)
+    planner = CEMPlanner(FunctionModel(*family.known_models(tasks, env), num_tasks=len(tasks)),
+                         torch.as_tensor(env.action_space.low),
+                         torch.as_tensor(env.action_space.high), pcfg,
+                         termination_fn=family.termination)
+    seed = seed_for(cfg, "oracle", 0)
+    reseed(seed)
+    planner.reset(len(tasks))
+    streams = [torch.Generator().manual_seed(_task_seed(seed, t)) for t in tasks]
+    shape = (pcfg.population, pcfg.horizon, env.action_space.shape[0])
+
+    def draws(generator: torch.Generator) -> torch.Tensor:
+        eps = torch.empty(shape)
+        if pcfg.sampling == "truncated":
+            return torch.nn.init.trunc_normal_(eps, a=-2.0, b=2.0, generator=generator)
+        return eps.normal_(generator=generator)
+
+    def act(obs, active):
+        # (a few draws per task and step: the oracle runs once per task and run)
+        noise = [torch.stack([draws(streams[i]) for i in active])
+                 for _ in range(pcfg.iterations)]
+        return planner.plan_tasks(torch.as_tensor(obs, dtype=torch.float32), tasks=active,
+                                  noise=noise).numpy()
+
+    envs = [family.make_env(t) for t in tasks]
+    episodes = run_tasks(envs, family, tasks, act, cfg.loop.episode_steps, [seed] * len(tasks))
+    return [e.ret for e in episodes]
 
 
 def oracle_return(cfg: Config, env: gym.Env, task: Task, phase: str,

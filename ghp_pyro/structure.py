@@ -53,7 +53,9 @@ class ModelConfig:
     :param ensemble_size: members per ensemble (the paper's M = 5).
     :param dynamics_hidden: hidden layer sizes of the dynamics net (paper: 3 x 256).
     :param reward_hidden: hidden layer sizes of the reward net (paper: 1 x 32).
-    :param latent_dim: latent dimensions per factor of variation (paper: 4).
+    :param latent_dim: latent dimensions per factor of variation (paper: 4), or a mapping from
+        each factor's name to its own size, e.g. ``{pole_length: 2, action_scale: 2, goal_x:
+        4}`` (read through :meth:`Structure.factor_latent_dim`).
     :param guide_init_scale: initial posterior std of the training latents.
     :param heteroscedastic_reward: whether the reward net predicts its log-variance from the
         inputs (as the dynamics net does) or learns one per member; see
@@ -63,12 +65,19 @@ class ModelConfig:
     ensemble_size: int = 5
     dynamics_hidden: tuple[int, ...] = (64, 64)
     reward_hidden: tuple[int, ...] = (32,)
-    latent_dim: int = 4
+    latent_dim: int | dict[str, int] = 4
     guide_init_scale: float = 0.1
     heteroscedastic_reward: bool = True
 
     def __post_init__(self) -> None:
-        validation.at_least(self, 1, "ensemble_size", "latent_dim")
+        validation.at_least(self, 1, "ensemble_size")
+        if isinstance(self.latent_dim, dict):
+            for factor, size in self.latent_dim.items():
+                if not isinstance(size, int) or isinstance(size, bool) or size < 1:
+                    raise ValueError(f"latent_dim of {factor} must be an integer >= 1, got "
+                                     f"{size!r}")
+        else:
+            validation.at_least(self, 1, "latent_dim")
         validation.layer_sizes(self, "dynamics_hidden", "reward_hidden")
         validation.positive(self, "guide_init_scale")
         validation.flag(self, "heteroscedastic_reward")
@@ -154,13 +163,14 @@ class TestTimeGuide(LatentGuide):
 
     @torch.no_grad()
     def start_at_prior(self, model, probe: TransitionBatch, max_plate_nesting: int,
-                       samples: int = 4096) -> None:
-        """Set every fresh site's loc and scale to its prior's mean and std (``model``'s
-        prior given the global sites' trained posterior, by ``samples`` draws where there are
-        global sites; exactly, from the prior's own moments, where there are none)."""
+                       exact: bool, samples: int = 4096) -> None:
+        """Set every fresh site's loc and scale to its prior's mean and std: ``exact``ly,
+        from each prior's own moments, when no prior depends on another latent (no global
+        sites), else by ``samples`` draws of ``model``'s prior given the kept global sites'
+        trained posterior."""
         if self.prototype_trace is None:
             self._setup_prototype(probe)
-        if not self.global_sites:
+        if exact:
             trace = poutine.trace(model).get_trace(probe)
             moments = {name: (trace.nodes[name]["fn"].mean, trace.nodes[name]["fn"].stddev)
                        for name, _ in self.prototype_trace.iter_stochastic_nodes()}
@@ -252,6 +262,10 @@ class Structure(PyroModule, metaclass=_FinishedAfterInit):
 
     #: plates of the model: ``members`` at dim -2 and ``transitions`` (or a context) at -1
     max_plate_nesting = 2
+
+    #: global latent sites (outside every plate) that test-time inference refits, from their
+    #: prior, instead of keeping their trained posterior (the default for a global site)
+    refit_at_test: tuple[str, ...] = ()
 
     def __init_subclass__(cls, **kwargs) -> None:
         super().__init_subclass__(**kwargs)
@@ -374,6 +388,23 @@ class Structure(PyroModule, metaclass=_FinishedAfterInit):
                     f"{type(self).__name__}.model passes the {part} net a latent of size "
                     f"{given}, but latent_dims() gives it {net.latent_dim} latent inputs")
 
+    def factor_latent_dim(self, factor: str) -> int:
+        """The latent size of ``factor`` from ``config.latent_dim``: the one size of all
+        factors, or the factor's entry of a mapping (which must name every factor and only
+        the family's)."""
+        sizes = self.config.latent_dim
+        if not isinstance(sizes, dict):
+            return int(sizes)
+        names = [f.name for f in self.family.factors]
+        unknown = sorted(set(sizes) - set(names))
+        missing = [n for n in names if n not in sizes]
+        if unknown or missing:
+            problem = (f"names no factor {', '.join(unknown)}" if unknown
+                       else f"lacks {', '.join(missing)}")
+            raise StructureError(f"model.latent_dim {problem}; give every factor of "
+                                 f"{self.family.name} a size: {', '.join(names)}")
+        return int(sizes[factor])
+
     def standard_normal(self, dim: int) -> dist.Distribution:
         """The prior ``N(0, I)`` of a ``dim``-dimensional latent, on the nets' device."""
         loc = self.dynamics.input_loc.new_zeros(dim)
@@ -393,7 +424,10 @@ class Structure(PyroModule, metaclass=_FinishedAfterInit):
         frozen_model = poutine.block(self.model, hide_types=["param"])
         self.test_guide = TestTimeGuide(frozen_model, self.guide, self.global_sites)
         probe = self._probe(Context.test(self.family, count=self.test_tasks))
-        self.test_guide.start_at_prior(frozen_model, probe, self.max_plate_nesting)
+        unplated = any(not any(f.vectorized for f in site["cond_indep_stack"])
+                       for _, site in self.guide.prototype_trace.iter_stochastic_nodes())
+        self.test_guide.start_at_prior(frozen_model, probe, self.max_plate_nesting,
+                                       exact=not unplated)
 
     def _probe(self, context: Context | list[Context]) -> TransitionBatch:
         return TransitionBatch.probe_for(context, self.obs_dim, self.act_dim).to(
@@ -433,9 +467,15 @@ class Structure(PyroModule, metaclass=_FinishedAfterInit):
             params = poutine.trace(self.model, param_only=True).get_trace(self._probe(train_ctx))
         self._captured = None
         self._check_sites(self.guide.prototype_trace, params)
-        self.global_sites = tuple(
-            site_name for site_name, site in self.guide.prototype_trace.iter_stochastic_nodes()
-            if not any(f.vectorized for f in site["cond_indep_stack"]))
+        unplated = [site_name for site_name, site
+                    in self.guide.prototype_trace.iter_stochastic_nodes()
+                    if not any(f.vectorized for f in site["cond_indep_stack"])]
+        unknown = [s for s in self.refit_at_test if s not in unplated]
+        if unknown:
+            raise StructureError(
+                f"{name}.refit_at_test names {', '.join(map(repr, unknown))}, not a global "
+                f"latent site of the model; global sites: {', '.join(unplated) or '(none)'}")
+        self.global_sites = tuple(s for s in unplated if s not in self.refit_at_test)
         self._build_test_guide()
 
     def _check_sites(self, prototype: poutine.Trace, params: poutine.Trace) -> None:
@@ -509,8 +549,8 @@ class Structure(PyroModule, metaclass=_FinishedAfterInit):
         return {k: v[0] for k, v in self.latents_of([context], num_particles).items()}
 
     @torch.no_grad()
-    def latents_of(self, contexts: list[Context], num_particles: int
-                   ) -> dict[str, torch.Tensor]:
+    def latents_of(self, contexts: list[Context], num_particles: int,
+                   fixed: dict[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
         """Independent guide samples for several tasks at once (one trace of guide and model
         for all), ``num_particles`` per task, keyed by the net.
 
@@ -518,6 +558,8 @@ class Structure(PyroModule, metaclass=_FinishedAfterInit):
         draws of its latent, as if each had been sampled alone.
 
         :param contexts: training tasks' contexts, or test tasks' (one guide each).
+        :param fixed: values of latent sites to use instead of the guide's draws, e.g.
+            ``{"z_goal_x": tensor([0.3, -1.0])}`` (broadcast over particles and contexts).
         :returns: ``{"dynamics": [T, P, d_dyn], "reward": [T, P, d_rew]}`` plain tensors.
         """
         probe = self._probe(contexts)
@@ -527,6 +569,9 @@ class Structure(PyroModule, metaclass=_FinishedAfterInit):
         def sample() -> None:
             with pyro.plate("particles", n, dim=-(self.max_plate_nesting + 1)):
                 guide_trace = poutine.trace(guide).get_trace(probe)
+                for site, value in (fixed or {}).items():
+                    drawn = guide_trace.nodes[site]["value"]
+                    guide_trace.nodes[site]["value"] = value.to(drawn).expand_as(drawn)
                 poutine.replay(self.model, trace=guide_trace)(probe)
 
         poutine.block(sample)()  # invisible to any enclosing trace

@@ -1,6 +1,7 @@
 """The joint latent variable model (Perez et al. 2020, Section 3.1).
 
-One latent per training task, ``4K`` dimensions for ``K`` factors, conditioning both the
+One latent per training task, ``4K`` dimensions for ``K`` factors (the sum of the factors'
+sizes, see :class:`~ghp_pyro.structure.ModelConfig`), conditioning both the
 dynamics and the reward: ``p(z_k) prod_t p(s'|s, a, z_k) p(r|s, a, s', z_k)``.
 """
 
@@ -16,7 +17,7 @@ class Joint(Structure):
     """One latent per task, shared by dynamics and reward."""
 
     def latent_dims(self) -> tuple[int, int]:
-        d = self.config.latent_dim * len(self.family.factors)
+        d = sum(self.factor_latent_dim(f.name) for f in self.family.factors)
         return d, d
 
     def model(self, batch: TransitionBatch) -> None:

@@ -19,16 +19,15 @@ class Structured(Structure):
     """One latent per factor value; each conditions the nets its factor affects."""
 
     def latent_dims(self) -> tuple[int, int]:
-        d = self.config.latent_dim
         return (
-            d * len(self.family.factors_affecting("dynamics")),
-            d * len(self.family.factors_affecting("reward")),
+            sum(self.factor_latent_dim(f.name) for f in self.family.factors_affecting("dynamics")),
+            sum(self.factor_latent_dim(f.name) for f in self.family.factors_affecting("reward")),
         )
 
     def model(self, batch: TransitionBatch) -> None:
-        d = self.config.latent_dim
         rows = {}
         for factor in self.family.factors:
+            d = self.factor_latent_dim(factor.name)
             with pyro.plate(f"{factor.name}_values", batch.num_contexts[factor.name], dim=-1):
                 z = pyro.sample(f"z_{factor.name}", self.standard_normal(d))
             rows[factor.name] = batch.select(z, factor.name)

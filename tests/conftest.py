@@ -1,4 +1,6 @@
+import os
 import shutil
+import tempfile
 from pathlib import Path
 
 import pyro
@@ -8,10 +10,15 @@ from click.testing import CliRunner
 
 import ghp_pyro  # noqa: F401  (registers the envs)
 
+# The machine-wide oracle cache of the tests is their own, never the user's.
+os.environ["GHP_PYRO_CACHE"] = tempfile.mkdtemp(prefix="ghp-pyro-test-cache-")
+
 
 @pytest.fixture(autouse=True)
-def fresh_pyro():
-    """Every test starts with an empty global param store and fixed seeds."""
+def fresh_pyro(tmp_path_factory, monkeypatch):
+    """Every test starts with an empty global param store, fixed seeds and an empty oracle
+    cache."""
+    monkeypatch.setenv("GHP_PYRO_CACHE", str(tmp_path_factory.mktemp("cache")))
     pyro.clear_param_store()
     pyro.set_rng_seed(0)
     torch.set_num_threads(2)

@@ -1,3 +1,5 @@
+import dataclasses
+import json
 import math
 
 import gymnasium as gym
@@ -108,3 +110,29 @@ def test_reset_options_switch_task():
     assert env.unwrapped.task["pole_length"] == 0.9 and env.unwrapped.task["goal_x"] == 1.0
     with pytest.raises(ValueError, match="valid"):
         env.reset(options={"mass": 2.0})
+
+
+def test_an_oracle_return_is_its_tasks_alone_and_is_shared_between_runs(tmp_path):
+    """A task's oracle return does not depend on the tasks planned beside it, so that runs
+    can share the machine-wide cache whatever order they fill it in."""
+    from ghp_pyro.config import resolve
+    from ghp_pyro.envs.families import get_family
+    from ghp_pyro.oracle import oracle_returns, shared_cache_dir
+
+    cfg = resolve("cartpole-swingup", "smoke")
+    family = get_family(cfg.env)
+    a, b, c = family.split("train")[:3]
+    env = family.make_env(a)
+    together = oracle_returns(cfg, env, [a, b], "train", tmp_path / "one.json")
+    assert len(list(shared_cache_dir().glob("*.json"))) == 2
+    for f in shared_cache_dir().glob("*.json"):
+        f.unlink()  # plan again, beside another task
+    again = oracle_returns(cfg, env, [c, a], "train", tmp_path / "two.json")
+    assert again[1] == together[0]
+    # a third run finds both in the shared cache (and records them as its own)
+    third = oracle_returns(cfg, env, [a, c], "train", tmp_path / "three.json")
+    assert third == [together[0], again[0]]
+    assert len(json.loads((tmp_path / "three.json").read_text())) == 2
+    # another seed is another oracle
+    other = oracle_returns(dataclasses.replace(cfg, seed=1), env, [a], "train", None)
+    assert len(list(shared_cache_dir().glob("*.json"))) == 3 and other[0] is not None

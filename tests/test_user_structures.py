@@ -3,6 +3,7 @@
 import math
 from pathlib import Path
 
+import numpy as np
 import pyro
 import pytest
 import torch
@@ -178,3 +179,96 @@ def test_structure_args_must_fit_the_structure(tmp_path):
     r = CliRunner().invoke(main, ["fit", "--structure", "structured", "--preset", "smoke",
                                   "--config", str(config), "--run-dir", str(tmp_path / "run")])
     assert r.exit_code == 2 and "the built-in structured takes none" in r.output, r.output
+
+
+def test_an_agent_plans_with_fixed_latents_and_posteriors_are_read_by_factor_value(smoke_run):
+    from ghp_pyro.adaptation import Run
+    from ghp_pyro.runs import RunError
+
+    run = Run.load(smoke_run)
+    structure = run.learner.structures[0]
+    loc, scale = run.posterior("goal_x", 1.0)
+    i = FAMILY.factor("goal_x").index(1.0)
+    assert torch.equal(loc, structure.posterior()["z_goal_x"][0][i])
+    assert torch.equal(scale, structure.posterior()["z_goal_x"][1][i])
+    for bad, message in ((("goal_x", 0.25), "goal_x has no value 0.25"),
+                         (("goal", 1.0), "unknown factor 'goal'")):
+        with pytest.raises(RunError, match=message):
+            run.posterior(*bad)
+
+    task = FAMILY.split("train")[0]
+    agent = run.agent(task, latents={"z_goal_x": loc})
+    drawn = structure.latents_of(agent.contexts, 6, agent.fixed_latents)
+    # the reward net takes [z_pole_length, z_goal_x]: the goal's part is fixed, the pole's drawn
+    d = structure.factor_latent_dim("goal_x")
+    assert torch.equal(drawn["reward"][0, :, -d:], loc.expand(6, d))
+    assert drawn["reward"][0, :, :-d].std(0).min() > 0
+    assert agent.act(np.zeros(5)).shape == (1,)
+    with pytest.raises(RunError, match="no latent site 'z_goal' in this run; valid: z_pole_length"):
+        run.agent(task, latents={"z_goal": loc})
+
+
+def test_builtin_latent_sizes_per_factor(tmp_path):
+    config = tmp_path / "sizes.yaml"
+    config.write_text("model:\n  latent_dim: {pole_length: 1, action_scale: 2, goal_x: 3}\n")
+    run = tmp_path / "run"
+    r = CliRunner().invoke(main, ["fit", "--preset", "smoke", "--config", str(config),
+                                  "--run-dir", str(run), "--quiet"])
+    assert r.exit_code == 0, r.output
+    from ghp_pyro.adaptation import Run
+
+    posterior = Run.load(run).learner.structures[0].posterior()
+    assert {k: v[0].shape[-1] for k, v in posterior.items()} == {
+        "z_pole_length": 1, "z_action_scale": 2, "z_goal_x": 3}
+    config.write_text("model:\n  latent_dim: {pole_length: 1}\n")
+    r = CliRunner().invoke(main, ["fit", "--preset", "smoke", "--config", str(config),
+                                  "--run-dir", str(tmp_path / "other"), "--quiet"])
+    assert r.exit_code == 2, r.output
+    assert "model.latent_dim lacks action_scale, goal_x" in r.output
+    assert not (tmp_path / "other").exists()
+
+
+def test_a_learned_prior_scale_resumes_bit_for_bit_after_a_kill(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    structure_file = readme_file(tmp_path)
+    config = tmp_path / "two_rounds.yaml"
+    config.write_text("loop:\n  rounds: 2\n")
+    common = ["fit", "--structure", str(structure_file), "--preset", "smoke", "--config",
+              str(config), "--quiet", "--threads", "1"]
+    reference = tmp_path / "reference"
+    assert CliRunner().invoke(main, [*common, "--run-dir", str(reference)]).exit_code == 0
+    killed = tmp_path / "killed"
+    # killed while writing its second checkpoint (the first round's is on disk)
+    env = {**os.environ, "GHP_PYRO_CRASH_AT": "replace:checkpoint.pt@2"}
+    proc = subprocess.run([sys.executable, "-m", "ghp_pyro.cli.main", *common, "--run-dir",
+                           str(killed)], env=env, capture_output=True, timeout=300)
+    assert proc.returncode == -9, proc.stderr.decode()[-2000:]
+    r = CliRunner().invoke(main, ["fit", "--resume", "--run-dir", str(killed), "--quiet"])
+    assert r.exit_code == 0, r.output
+
+    def spread(run):
+        state = torch.load(run / "checkpoint.pt", weights_only=True)
+        (value,) = [v for k, v in state["learner"]["structures"][0].items()
+                    if k.endswith("spread_unconstrained")]
+        return value
+
+    assert torch.equal(spread(killed), spread(reference))
+
+
+def test_a_global_site_marked_for_refitting_gets_a_fresh_guide_at_test_time(tmp_path):
+    cls = load_structure(str(readme_file(tmp_path)))
+    marked = type("Refitted", (cls,), {"refit_at_test": ("mu_goal_x",)})
+    pyro.clear_param_store()
+    structure = marked(FAMILY, FAMILY.split("train"), 5, 1, SMALL)
+    assert "mu_goal_x" not in structure.global_sites
+    fresh = structure.posterior(test=True)
+    assert fresh["mu_goal_x"][0].shape == (2,)  # its own fresh guide, at its prior N(0, I)
+    assert fresh["mu_goal_x"][1].tolist() == pytest.approx([1.0, 1.0], abs=0.05)
+    assert fresh["z_goal_x"][1][0].tolist() == pytest.approx([math.hypot(1.0, 0.5)] * 2,
+                                                             abs=0.05)
+    wrong = type("Wrong", (cls,), {"refit_at_test": ("z_goal_x",)})
+    with pytest.raises(Exception, match="refit_at_test names 'z_goal_x', not a global"):
+        wrong(FAMILY, FAMILY.split("train"), 5, 1, SMALL)

@@ -361,7 +361,8 @@ class CEMPlanner:
         :param tasks: the task slot of each row (default ``0 ... T - 1``): its warm start, and
             a per-task model's ensemble. Slots not named keep their warm starts untouched.
         :param noise: per CEM iteration, the standard normal draws ``[T, population, H, da]``
-            of the candidates (default: drawn from ``generator``); for exactness tests.
+            of the candidates (default: drawn from ``generator``): exactness tests give them,
+            and the oracle, which draws each task's from its own stream.
         """
         obs = torch.as_tensor(obs, dtype=self.dtype, device=self.device)
         num = obs.shape[0]
