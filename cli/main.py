@@ -227,22 +227,46 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
                    "run trained on cuda evaluated on a laptop).")
 @threads_option
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def adapt(run_dir, split, episodes, device, quiet):
+@click.option("--switch", "switches", multiple=True, metavar="[EPISODE@]STEP:CHANGES",
+              help="Change the test tasks during their episodes: after STEP steps of every "
+                   "episode (or of episode EPISODE, counted from 1) the named factors take "
+                   "new values, the others keep theirs, e.g. 2@50:goal_x=1.0. Repeatable.")
+@click.option("--on-change", type=click.Choice(("continue", "reset", "factor")), default=None,
+              help="What adaptation does about a change it detects: continue (as without "
+                   "one), reset (every test latent back to its prior) or factor (the "
+                   "suspected factors' latents alone), then adapt on the data since. "
+                   "Default: the config's adapt.on_change (continue).")
+@click.option("--change-threshold", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Standard errors by which a net's latest window must be explained worse "
+                   "than the data since the last change to count as one (default: the "
+                   "config's adapt.change_threshold, 5).")
+def adapt(run_dir, split, episodes, device, quiet, switches, on_change, change_threshold):
     """Test-time inference on unseen tasks, with the nets frozen (the paper's protocol).
 
     Fresh test-task latents start at the prior; every adapt.every steps, adapt.iterations SVI
     iterations at adapt.lr_multiplier times the training learning rate on the task's data so
     far, planning with the done penalty adapt.done_penalty (the run's config; the paper's
     values are the default: 10, 100, 5x and -100). Writes adapt/<split>/metrics.jsonl and
-    summary.json in the run directory.
+    summary.json in the run directory; with --switch or --on-change,
+    adapt/<split>_<schedule>/, with posterior_trace.png (the switch marked).
     """
     from ghp_pyro.run_kinds import load_run
+    from ghp_pyro.switching import schedule_for
 
     with user_errors(), _unfinished_on_interrupt("adapt"):
         run = load_run(_latest_run(run_dir), device)
-        summary = run.adapt(split, episodes, progress_bar(quiet))
+        schedule = schedule_for(run.cfg, run.family, switches, on_change, change_threshold)
+        summary = run.adapt(split, episodes, progress_bar(quiet), schedule=schedule)
     click.echo(f"{split}: return {summary['return']}, first episode "
                f"{summary['first_episode_return']}{oracle_part(summary['oracle_fraction'])}")
+    if "schedule" in summary:
+        s = summary["schedule"]
+        if s["switched_episodes"]:
+            click.echo(f"  after the switch: return {s['return_after_switch']} (before "
+                       f"{s['return_before_switch']}), {s['recovery_steps']} steps to recover "
+                       f"({s['recovered']} of {s['switched_episodes']} episodes recovered)")
+        click.echo(f"  changes detected: {s['true_detections']} after a switch, "
+                   f"{s['false_detections']} false ({s['on_change']})")
 
 
 @main.command()

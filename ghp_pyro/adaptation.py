@@ -30,6 +30,7 @@ from ghp_pyro.evaluation import TestableRun, TestClock
 from ghp_pyro.learners import Learner, check_fit_checkpoint, make_learner
 from ghp_pyro.oracle import episode_line, oracle_returns
 from ghp_pyro.runs import RunDir, RunError, on_device, own_structure
+from ghp_pyro.switching import ChangeHandling, Schedule, Switch
 
 
 @dataclass
@@ -131,32 +132,48 @@ class Run(TestableRun):
     def test_episodes(self, evaluation: bool) -> int:
         return self.cfg.adapt.eval_episodes if evaluation else self.cfg.adapt.episodes
 
-    def adapt_tasks(self, tasks: list[Task], episodes: int, clock: TestClock
-                    ) -> Iterator[dict]:
+    def adapt_tasks(self, tasks: list[Task], episodes: int, clock: TestClock,
+                    schedule: Schedule | None = None) -> Iterator[dict]:
         """Meet every task of ``tasks`` at once: their episodes run in lockstep, each task with
         its own test latents (or fresh model), data and adaptation rounds; lines come episode
-        by episode, in the order of ``tasks``."""
+        by episode, in the order of ``tasks``.
+
+        :param schedule: changes of the tasks during their episodes, and how the adapter
+            handles them (:mod:`ghp_pyro.switching`); ``None``: the plain adaptation.
+        """
         cfg = self.cfg
+        family = self.family
         reseed(seed_for(cfg, "adapt", 999))  # a Specialist's fresh weights
         learner = TestTimeLearner(self, tasks)
-        data = [ReplayBuffer(self.family, [task]) for task in tasks]
-        envs = [self.family.make_env(task) for task in tasks]
+        changes = None if schedule is None or schedule.is_plain else ChangeHandling(
+            learner.model, learner.contexts, schedule, cfg.adapt.every)
+        data = [ReplayBuffer(family, [task]) for task in tasks]
+        envs = [family.make_env(task) for task in tasks]
         oracles = oracle_returns(cfg, self.env, tasks, "test", self.rd.oracle)
         for ep in range(episodes):
             reseed(seed_for(cfg, "adapt", ep))
             learner.agent.reset()
+            switch = None if changes is None else schedule.switch_in(ep)
 
-            def on_step(episodes_so_far: list[Episode], stepped: list[int]) -> None:
+            def on_step(episodes_so_far: list[Episode], stepped: list[int],
+                        switch: Switch | None = switch, ep: int = ep) -> None:
                 # Tasks in lockstep have taken the same number of steps.
-                if len(episodes_so_far[stepped[0]]) % cfg.adapt.every == 0:
+                steps = len(episodes_so_far[stepped[0]])
+                if switch is not None and steps == switch.step:  # from the next step on
+                    for i in stepped:
+                        after = switch.task_after(family, tasks[i])
+                        envs[i].unwrapped.set_task(**family.env_task_kwargs(after))
+                if steps % cfg.adapt.every == 0:
                     so_far = {}
                     for i in stepped:  # earlier episodes plus this one up to now
                         so_far[i] = data[i].copy()
                         episodes_so_far[i].add_to(so_far[i], tasks[i])
+                    if changes is not None:  # detect; reset; adapt on the data since
+                        so_far = changes.before_round(so_far, ep, steps)
                     learner.update_tasks(so_far)
 
             seeds = [seed_for(cfg, "adapt", ti * 1000 + ep) for ti in range(len(tasks))]
-            played = run_tasks(envs, self.family, tasks, learner.agent.act_tasks,
+            played = run_tasks(envs, family, tasks, learner.agent.act_tasks,
                                cfg.loop.episode_steps, seeds, on_step)
             total = clock.total_steps
             for i, (task, episode) in enumerate(zip(tasks, played)):
@@ -166,6 +183,8 @@ class Run(TestableRun):
                 line["adapt_rounds"] = learner.rounds[i]
                 line["posterior"] = learner.posterior(i)
                 line["posterior_trace"], learner.trace[i] = learner.trace[i], []
+                if changes is not None:
+                    line.update(changes.episode_metrics(i, ep, episode, switch, family, task))
                 yield line
 
 

@@ -83,6 +83,13 @@ class AdaptConfig:
     :param episodes: episodes per task for ``adapt``.
     :param eval_episodes: episodes per task for ``evaluate``.
     :param done_penalty: the planner's done penalty at test time (paper: -100).
+    :param switches: changes of the test tasks during their episodes for ``adapt``, each
+        ``[EPISODE@]STEP:factor=value,...`` (:mod:`ghp_pyro.switching`; ``--switch``).
+    :param on_change: what adaptation does about a change: ``continue`` (the paper's
+        adaptation, unaware of changes), ``reset`` or ``factor`` (``--on-change``).
+    :param change_threshold: a net's latest window of transitions counts as a change when
+        its mean predictive NLL exceeds that of the transitions since the last change by this
+        many standard errors.
     """
 
     every: int = 10
@@ -91,11 +98,18 @@ class AdaptConfig:
     episodes: int = 1
     eval_episodes: int = 5
     done_penalty: float = -100.0
+    switches: tuple[str, ...] = ()
+    on_change: str = "continue"
+    change_threshold: float = 5.0
 
     def __post_init__(self) -> None:
         validation.at_least(self, 1, "every", "iterations", "episodes", "eval_episodes")
-        validation.positive(self, "lr_multiplier")
+        validation.positive(self, "lr_multiplier", "change_threshold")
         validation.number(self, "done_penalty")
+        validation.one_of(self, "on_change", ("continue", "reset", "factor"))
+        if not all(isinstance(s, str) for s in self.switches):
+            raise ValueError(f"switches must be strings like 2@50:goal_x=1.0, got "
+                             f"{list(self.switches)!r}")
 
 
 #: The built-in structures (``specialist`` is the Generalist trained per task, a mode of the

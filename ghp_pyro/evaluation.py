@@ -13,11 +13,14 @@ from __future__ import annotations
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ghp_pyro.envs.families import Task, TaskFamily
 from ghp_pyro.episodes import Progress
 from ghp_pyro.runs import RunDir, RunError, record_evaluation, summarize_adapt, write_json
+
+if TYPE_CHECKING:
+    from ghp_pyro.switching import Schedule
 
 #: The splits of an evaluation: weak and strong generalization.
 EVALUATION_SPLITS = ("weak", "holdout")
@@ -56,24 +59,37 @@ class TestableRun:
         each episode's metrics line (``clock`` gives its ``total_steps`` and ``wall_s``)."""
         raise NotImplementedError
 
-    def adapt_tasks(self, tasks: list[Task], episodes: int, clock: TestClock
-                    ) -> Iterator[dict]:
+    def adapt_tasks(self, tasks: list[Task], episodes: int, clock: TestClock,
+                    schedule: Schedule | None = None) -> Iterator[dict]:
         """Meet every task of a split, yielding the metrics lines in a fixed order. By
         default one task after another (:meth:`adapt_task`); a run kind that can meet them
-        together (a GHP-MDP fit, in lockstep) overrides this instead."""
+        together (a GHP-MDP fit, in lockstep) overrides this instead, and may take a
+        ``schedule`` of changes (:mod:`ghp_pyro.switching`)."""
+        if schedule is not None and not schedule.is_plain:
+            raise RunError(f"a {self.progress_name} run takes no --switch or --on-change")
         for ti, task in enumerate(tasks):
             yield from self.adapt_task(ti, task, episodes, clock)
 
     def adapt(self, split: str = "holdout", episodes: int | None = None,
-              progress: Progress | None = None, out_name: str | None = None) -> dict:
+              progress: Progress | None = None, out_name: str | None = None,
+              schedule: Schedule | None = None) -> dict:
         """Test-time learning on each task of ``split`` (a split name or one task string);
-        writes ``adapt/<out_name or split>/`` and returns its summary."""
+        writes ``adapt/<out_name or split>/`` (with a ``schedule`` of changes,
+        ``adapt/<split>_<schedule>/``) and returns its summary."""
         progress = progress or Progress()
         tasks = self.family.resolve_tasks(split, self.cfg.split_seed)
         episodes = self.test_episodes(evaluation=False) if episodes is None else episodes
         if episodes < 1:
             raise RunError(f"episodes must be at least 1, not {episodes}")
-        out = self.rd.adapt_dir(out_name or self.family.canonical_spec(split))
+        plain = schedule is None or schedule.is_plain
+        if not plain:
+            last = max((s.episode for s in schedule.switches if s.episode is not None),
+                       default=None)
+            if last is not None and last >= episodes:
+                raise RunError(f"--switch in episode {last + 1}, but the test has {episodes} "
+                               f"episode{'s' if episodes > 1 else ''} (--episodes)")
+        name = out_name or self.family.canonical_spec(split)
+        out = self.rd.adapt_dir(name if plain else f"{name}_{schedule.name()}")
         out.mkdir(parents=True, exist_ok=True)
         self.rd.remove_stale_temp_files()
         # summary.json marks a complete adaptation: gone first, written last, so that a killed
@@ -85,7 +101,9 @@ class TestableRun:
         clock = TestClock()
         progress.start(len(tasks) * episodes, 0, f"{self.progress_name} {split}")
         try:
-            for line in self.adapt_tasks(tasks, episodes, clock):
+            lines_of = (self.adapt_tasks(tasks, episodes, clock) if plain
+                        else self.adapt_tasks(tasks, episodes, clock, schedule))
+            for line in lines_of:
                 clock.total_steps = line["total_steps"]
                 lines.append(line)
                 self.rd.append_metric(line, metrics_path)
@@ -93,6 +111,12 @@ class TestableRun:
         finally:
             progress.close()
         summary = summarize_adapt(self.cfg, split, lines)
+        if not plain:
+            from ghp_pyro.plots import plot_switch_traces
+            from ghp_pyro.switching import summarize_schedule
+
+            summary["schedule"] = summarize_schedule(schedule, lines)
+            plot_switch_traces(lines, self.cfg.adapt.every, out / "posterior_trace.png")
         write_json(out / "summary.json", summary)
         return summary
 

@@ -198,6 +198,17 @@ class Adapter:
         self.svi = CheckedOnceSVI(model, structure.test_guide, MultiTensorAdam({"lr": lr}),
                                   loss=make_elbo(structure, num_particles))
 
+    def reset_sites(self, sites: list[str], index: int) -> None:
+        """Put test task ``index``'s latents ``sites`` back at their prior, with fresh Adam
+        moments, the other tasks' and sites' untouched (a detected change of a factor)."""
+        params = self.structure.test_guide.reset_rows(sites, index)
+        adam = getattr(self.svi.optim, "_adam", None)
+        for param in params:
+            state = adam.state.get(param) if adam is not None else None
+            for key in ("exp_avg", "exp_avg_sq"):
+                if state and key in state:
+                    state[key][index] = 0.0
+
     def step(
         self,
         buffer: ReplayBuffer,
@@ -271,6 +282,33 @@ class Adapter:
         return self.structure.latents(self.context, num_particles)
 
 
+def _log_likelihood(
+    structure: Structure,
+    buffer: ReplayBuffer,
+    context: Context | None = None,
+    latents: dict[str, torch.Tensor] | str = "posterior",
+    sites: tuple[str, ...] = ("delta", "reward"),
+) -> torch.Tensor:
+    """Log-likelihood of every transition of ``buffer`` under each member, ``[E, n]`` (see
+    :func:`member_nll`)."""
+    n = len(buffer)
+    members = structure.config.ensemble_size
+    batch = buffer.to(structure.dynamics.input_loc.device).batch(
+        torch.arange(n).expand(members, -1), torch.arange(n), context)
+    if latents == "posterior":
+        guide = structure.test_guide if context is not None and context.is_test else structure.guide
+        values = guide.median(batch)
+    elif latents == "prior":
+        values = {name: torch.zeros_like(loc) for name, (loc, _) in structure.posterior(
+            test=context is not None and context.is_test).items()}
+    else:
+        values = dict(latents)
+    trace = poutine.trace(poutine.condition(structure.model, data=values)).get_trace(batch)
+    log_p = sum(trace.nodes[site]["fn"].log_prob(trace.nodes[site]["value"])
+                for site in sites)
+    return log_p
+
+
 @torch.no_grad()
 def member_nll(
     structure: Structure,
@@ -288,19 +326,17 @@ def member_nll(
     :param sites: the observed sites to score: ``("delta",)`` for the dynamics alone,
         ``("reward",)`` for the reward alone; default both, summed.
     """
-    n = len(buffer)
-    members = structure.config.ensemble_size
-    batch = buffer.to(structure.dynamics.input_loc.device).batch(
-        torch.arange(n).expand(members, -1), torch.arange(n), context)
-    if latents == "posterior":
-        guide = structure.test_guide if context is not None and context.is_test else structure.guide
-        values = guide.median(batch)
-    elif latents == "prior":
-        values = {name: torch.zeros_like(loc) for name, (loc, _) in structure.posterior(
-            test=context is not None and context.is_test).items()}
-    else:
-        values = dict(latents)
-    trace = poutine.trace(poutine.condition(structure.model, data=values)).get_trace(batch)
-    log_p = sum(trace.nodes[site]["fn"].log_prob(trace.nodes[site]["value"])
-                for site in sites)
-    return -log_p.mean(-1)
+    return -_log_likelihood(structure, buffer, context, latents, sites).mean(-1)
+
+
+@torch.no_grad()
+def transition_nll(
+    structure: Structure,
+    buffer: ReplayBuffer,
+    context: Context | None = None,
+    latents: str | dict[str, torch.Tensor] = "posterior",
+    sites: tuple[str, ...] = ("delta", "reward"),
+) -> torch.Tensor:
+    """Negative log-likelihood of each transition of ``buffer``, averaged over the members:
+    ``[n]`` (arguments as for :func:`member_nll`)."""
+    return -_log_likelihood(structure, buffer, context, latents, sites).mean(0)

@@ -402,3 +402,35 @@ def plot_claims(claims: dict, path: Path) -> Path:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def plot_switch_traces(lines: list[dict], every: int, path: Path) -> Path | None:
+    """The test latents' posterior means over the steps of each episode with a switch, one
+    panel per task (at most six): the switch as a vertical line, detected changes as dotted
+    ones (a reset shows as a jump back to the prior)."""
+    switched = [m for m in lines if m.get("switch") and m.get("posterior_trace")][:6]
+    if not switched:
+        return None
+    fig, axes = plt.subplots(1, len(switched), figsize=(4.6 * len(switched), 3.8),
+                             squeeze=False)
+    for ax, m in zip(axes[0], switched):
+        trace = m["posterior_trace"]
+        steps = np.arange(1, len(trace) + 1) * every
+        for site in trace[0]:
+            values = np.array([t[site] for t in trace])
+            values = values.reshape(len(trace), -1)
+            for d in range(values.shape[1]):
+                ax.plot(steps, values[:, d], label=f"{site}[{d}]")
+        step = int(m["switch"].split("@")[-1].split(":")[0])
+        ax.axvline(step, color="k", lw=1.5, label=f"switch: {m['switch']}")
+        for det in m.get("detections", []):
+            ax.axvline(det["step"], color="r", ls=":", lw=1.2)
+        ax.set_title(f"{m['task']}\nepisode {m['episode'] + 1}, on_change {m['on_change']}",
+                     fontsize=8)
+        ax.set_xlabel("step (red dotted: change detected)")
+        ax.set_ylabel("posterior mean")
+        ax.legend(fontsize=5)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

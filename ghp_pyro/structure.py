@@ -161,6 +161,26 @@ class TestTimeGuide(LatentGuide):
     def forward(self, *args, **kwargs) -> dict[str, torch.Tensor]:
         return {**self.sample_globals(), **super().forward(*args, **kwargs)}
 
+    def median(self, *args, **kwargs) -> dict[str, torch.Tensor]:
+        """Posterior medians of every latent site: the fresh ones', and the global ones' of
+        the trained guide."""
+        globals_ = {name: self._trained._get_loc_and_scale(name)[0].detach()
+                    for name in self.global_sites}
+        return {**globals_, **super().median(*args, **kwargs)}
+
+    @torch.no_grad()
+    def reset_rows(self, sites: list[str], index: int) -> list[torch.Tensor]:
+        """Put test task ``index``'s loc and scale of ``sites`` back where they started (at
+        their prior); returns the parameters touched (unconstrained), whose optimizer moments
+        the caller resets."""
+        touched = []
+        for part in ("locs", "scales"):
+            for name in sites:
+                param = getattr(getattr(self, part), name + "_unconstrained")
+                param[index] = self._initial[part, name][index]
+                touched.append(param)
+        return touched
+
     @torch.no_grad()
     def start_at_prior(self, model, probe: TransitionBatch, max_plate_nesting: int,
                        exact: bool, samples: int = 4096) -> None:
@@ -187,6 +207,7 @@ class TestTimeGuide(LatentGuide):
             for name, site in self.prototype_trace.iter_stochastic_nodes():
                 value = trace.nodes[name]["value"].reshape(-1, *site["value"].shape)
                 moments[name] = (value.mean(0), value.std(0))
+        self._initial: dict[tuple[str, str], torch.Tensor] = {}
         for name, site in self.prototype_trace.iter_stochastic_nodes():
             loc, scale = moments[name]
             shape = site["value"].shape
@@ -194,6 +215,9 @@ class TestTimeGuide(LatentGuide):
                 loc.expand(shape).clone(), dist.constraints.real, self._event_dims[name]))
             deep_setattr(self.scales, name, PyroParam(
                 scale.expand(shape).clone(), self.scale_constraint, self._event_dims[name]))
+            for part in ("locs", "scales"):  # (reset_rows puts them back)
+                param = getattr(getattr(self, part), name + "_unconstrained")
+                self._initial[part, name] = param.detach().clone()
 
 
 def first_line(error: BaseException) -> str:

@@ -1,0 +1,98 @@
+"""Tables of the switch study (issue #26) from the adaptation directories of the seed runs.
+
+    python docs/results/switching/table.py RUN_DIR [RUN_DIR ...]
+
+Per switch (goal or pole length, second episode, step 50) and handling (continue, factor):
+steps to recover after the switch (an episode that never recovers counts its remaining
+steps: a lower bound), the return after the switch, detections (after the switch, false),
+and how far each latent's posterior mean moved from the round before the switch to the end
+of the episode. Means over (seed, task) episodes; the paired difference factor - continue is
+given per seed (mean over the seed's episodes) and over seeds.
+"""
+
+import json
+import math
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+SWITCHES = {"goal": ("goal_x", "z_goal_x"), "pole": ("pole_length", "z_pole_length")}
+
+
+def episodes(run: Path):
+    for d in sorted((run / "adapt").glob("*_switch-*")):
+        split, rest = d.name.split("_switch-", 1)
+        mode = rest.rsplit("_", 1)[1]
+        kind = "goal" if "goal_x" in rest else "pole"
+        for line in (d / "metrics.jsonl").read_text().splitlines():
+            m = json.loads(line)
+            if m.get("switch"):
+                yield split, kind, mode, m
+
+
+def moved(m: dict, every: int = 10) -> dict[str, float]:
+    """Per site: distance of the posterior mean from the round before the switch to the last."""
+    step = int(m["switch"].split("@")[-1].split(":")[0])
+    trace = m["posterior_trace"]
+    before = trace[step // every - 1]
+    return {s: float(np.linalg.norm(np.subtract(trace[-1][s], before[s]))) for s in before}
+
+
+def main(runs: list[str]) -> None:
+    rows = defaultdict(list)  # (kind, mode) -> [(seed, split, m)]
+    for run in map(Path, runs):
+        seed = json.loads((run / "summary.json").read_text())["seed"]
+        for split, kind, mode, m in episodes(run):
+            rows[kind, mode].append((seed, split, m))
+    print("| switch | handling | episodes | recovery steps | recovered | return after | "
+          "detections after / false | moved: goal, pole, motor |")
+    print("|---|---|---:|---:|---:|---:|---:|---|")
+    per_seed = defaultdict(dict)
+    for (kind, mode), items in sorted(rows.items()):
+        def remaining(m):
+            step = int(m["switch"].split("@")[-1].split(":")[0])
+            return m["recovery_steps"] if m["recovery_steps"] is not None else m["steps"] - step
+
+        rec = [remaining(m) for _, _, m in items]
+        after = [m["return_after_switch"] for _, _, m in items]
+        dets = [d for _, _, m in items for d in m["detections"]]
+        true = sum(d["after_switch"] for d in dets)
+        mv = defaultdict(list)
+        for _, _, m in items:
+            for s, v in moved(m).items():
+                mv[s].append(v)
+        print(f"| {kind} | {mode} | {len(items)} | {np.mean(rec):.1f} | "
+              f"{sum(m['recovery_steps'] is not None for _, _, m in items)} | "
+              f"{np.mean(after):.2f} | {true} / {len(dets) - true} | "
+              f"{np.mean(mv['z_goal_x']):.2f}, {np.mean(mv['z_pole_length']):.2f}, "
+              f"{np.mean(mv['z_action_scale']):.2f} |")
+        by_seed = defaultdict(list)
+        for seed, _, m in items:
+            by_seed[seed].append(remaining(m))
+        for seed, v in by_seed.items():
+            per_seed[kind, seed][mode] = float(np.mean(v))
+    print()
+    print("| switch | seed | recovery: continue | factor | factor - continue |")
+    print("|---|---:|---:|---:|---:|")
+    diffs = defaultdict(list)
+    for (kind, seed), v in sorted(per_seed.items()):
+        if {"continue", "factor"} <= set(v):
+            d = v["factor"] - v["continue"]
+            diffs[kind].append(d)
+            print(f"| {kind} | {seed} | {v['continue']:.1f} | {v['factor']:.1f} | {d:+.1f} |")
+    t975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365}
+    for kind, d in diffs.items():
+        n = len(d)
+        if n < 2:
+            print(f"\n{kind}: factor - continue, one seed: {d[0]:+.2f} steps")
+            continue
+        sd = float(np.std(d, ddof=1))
+        half = t975[n - 1] * sd / math.sqrt(n)
+        print(f"\n{kind}: factor - continue over {n} seeds: mean {np.mean(d):+.2f} steps, "
+              f"sd {sd:.2f}, 95% t-interval [{np.mean(d) - half:+.2f}, {np.mean(d) + half:+.2f}]")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

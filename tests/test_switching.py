@@ -1,0 +1,155 @@
+"""Online re-adaptation: scheduled changes of a test task, and what the adapter does about them."""
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from click.testing import CliRunner
+
+from ghp_pyro.cli.main import main
+from ghp_pyro.config import ConfigError
+from ghp_pyro.envs.families import get_family
+from ghp_pyro.switching import (
+    Schedule,
+    parse_switch,
+    recovery_steps,
+    suspects,
+)
+
+CARTPOLE = get_family("cartpole-swingup")
+
+
+def invoke(*args):
+    return CliRunner().invoke(main, [str(a) for a in args])
+
+
+def read_jsonl(path):
+    return [json.loads(x) for x in Path(path).read_text().splitlines()]
+
+
+def test_a_switch_is_parsed_against_the_family():
+    s = parse_switch("2@50:goal_x=1.0,pole_length=0.9", CARTPOLE, 100)
+    assert (s.episode, s.step, dict(s.changes)) == (1, 50, {"goal_x": 1.0, "pole_length": 0.9})
+    task = CARTPOLE.split("holdout")[0]
+    after = s.task_after(CARTPOLE, task)
+    assert after.as_dict() == {**task.as_dict(), "goal_x": 1.0, "pole_length": 0.9}
+    assert parse_switch("50:goal_x=-1", CARTPOLE, 100).episode is None
+    for text, message in (("100:goal_x=1.0", "step 100 is not inside an episode of 100"),
+                          ("50:goal=1.0", "unknown factor 'goal'"),
+                          ("50:goal_x=0.3", "goal_x has no value '0.3'"),
+                          ("fifty", "expected [EPISODE@]STEP:factor=value")):
+        with pytest.raises(ConfigError, match=message.replace("[", r"\[")):
+            parse_switch(text, CARTPOLE, 100)
+
+
+def test_suspects_are_the_factors_feeding_exactly_the_degraded_nets():
+    assert suspects(CARTPOLE, {"reward"}) == ["goal_x"]
+    assert suspects(CARTPOLE, {"dynamics"}) == ["action_scale"]
+    assert suspects(CARTPOLE, {"dynamics", "reward"}) == ["pole_length"]
+
+
+def test_recovery_counts_the_steps_back_to_the_pre_switch_level():
+    rewards = [1.0] * 50 + [0.0] * 7 + [1.0] * 43
+    assert recovery_steps(rewards, 50, level=1.0) == 7
+    assert recovery_steps(rewards, 50) == 6  # 90% of the level: one lost step of ten allowed
+    assert recovery_steps([1.0] * 50 + [0.0] * 50, 50) is None
+    assert recovery_steps([1.0] * 100, 50) == 0
+
+
+def test_a_switch_changes_exactly_the_named_factors_at_the_named_step(smoke_run, monkeypatch):
+    """The env's task, as the env itself sees it at each step of the episode."""
+    env_class = type(CARTPOLE.make_env().unwrapped)
+    seen = []
+    step, reset = env_class.step, env_class.reset
+
+    def recording_step(self, action):
+        seen.append((self._episode_step, self.goal_x, self.pole_length, self.action_scale))
+        self._episode_step += 1
+        return step(self, action)
+
+    def recording_reset(self, *args, **kwargs):
+        self._episode_step = 0
+        return reset(self, *args, **kwargs)
+
+    task = CARTPOLE.split("holdout")[0]
+    # (first without a switch, so that the oracle's episodes are cached: only the test's run)
+    assert invoke("adapt", "--run-dir", smoke_run, "--task", str(task), "--quiet").exit_code == 0
+    monkeypatch.setattr(env_class, "step", recording_step)
+    monkeypatch.setattr(env_class, "reset", recording_reset)
+    r = invoke("adapt", "--run-dir", smoke_run, "--task", str(task), "--switch", "6:goal_x=-1.0",
+               "--quiet")
+    assert r.exit_code == 0, r.output
+    before = [s[1:] for s in seen if s[0] < 6]
+    after = [s[1:] for s in seen if s[0] >= 6]
+    assert set(before) == {(task["goal_x"], task["pole_length"], task["action_scale"])}
+    assert set(after) == {(-1.0, task["pole_length"], task["action_scale"])}
+
+
+def test_without_a_switch_change_handling_leaves_the_adaptation_as_it_was(smoke_run):
+    """The detector reads the posterior and draws nothing: adapting with change handling that
+    never fires gives the plain adaptation's episodes exactly."""
+    assert invoke("adapt", "--run-dir", smoke_run, "--episodes", 2, "--quiet").exit_code == 0
+    r = invoke("adapt", "--run-dir", smoke_run, "--episodes", 2, "--on-change", "reset",
+               "--change-threshold", 1e9, "--quiet")
+    assert r.exit_code == 0, r.output
+    plain = read_jsonl(smoke_run / "adapt" / "holdout" / "metrics.jsonl")
+    handled = read_jsonl(smoke_run / "adapt" / "holdout_reset" / "metrics.jsonl")
+    keys = set(plain[0]) - {"wall_s"}
+    assert [{k: m[k] for k in keys} for m in plain] == [{k: m[k] for k in keys}
+                                                        for m in handled]
+    assert all(m["detections"] == [] for m in handled)
+
+
+def test_factor_reset_puts_the_suspected_factors_latents_back_at_the_prior(smoke_run):
+    from ghp_pyro.adaptation import Run, TestTimeLearner
+    from ghp_pyro.switching import ChangeHandling
+
+    run = Run.load(smoke_run)
+    tasks = CARTPOLE.split("holdout")[:2]
+    learner = TestTimeLearner(run, tasks)
+    structure = learner.model.adapter.structure
+    with torch.no_grad():  # as if adapted
+        for p in structure.test_guide.parameters():
+            p.add_(1.0)
+    adapted = structure.posterior(test=True)  # (copies)
+    handling = ChangeHandling(learner.model, learner.contexts,
+                              Schedule(on_change="factor"), every=5)
+    assert handling._reset(1, {"reward"}) == ["z_goal_x"]
+    now = structure.posterior(test=True)
+    assert torch.equal(now["z_goal_x"][0][1], torch.zeros(4))  # task 1's goal: at the prior
+    assert torch.allclose(now["z_goal_x"][1][1], torch.ones(4))
+    assert torch.equal(now["z_goal_x"][0][0], adapted["z_goal_x"][0][0])  # task 0 untouched
+    for site in ("z_pole_length", "z_action_scale"):  # the other factors untouched
+        assert torch.equal(now[site][0], adapted[site][0])
+
+
+def test_factor_handling_needs_a_latent_per_factor(tmp_path):
+    run = tmp_path / "joint"
+    assert invoke("fit", "--preset", "smoke", "--structure", "joint", "--run-dir", run,
+                  "--quiet").exit_code == 0
+    r = invoke("adapt", "--run-dir", run, "--on-change", "factor", "--quiet")
+    assert r.exit_code == 2 and "use --on-change reset" in r.output, r.output
+    assert len(r.output.strip().splitlines()) == 1
+    assert invoke("adapt", "--run-dir", run, "--on-change", "reset", "--switch",
+                  "6:goal_x=1.0", "--quiet").exit_code == 0
+
+
+def test_a_leg_switch_on_the_ant_runs_end_to_end(tmp_path):
+    run = tmp_path / "ant"
+    assert invoke("fit", "--env", "crippled-leg-direction-ant", "--preset", "smoke",
+                  "--run-dir", run, "--quiet").exit_code == 0
+    r = invoke("adapt", "--run-dir", run, "--switch", "6:leg=2", "--on-change", "factor",
+               "--quiet")
+    assert r.exit_code == 0, r.output
+    (out,) = [p for p in (run / "adapt").iterdir() if "switch" in p.name]
+    lines = read_jsonl(out / "metrics.jsonl")
+    for m in lines:  # a task whose leg 2 is already crippled meets no change
+        if "leg=2" in m["task"]:
+            assert m["switch"] is None and "switched_to" not in m
+        else:
+            assert m["switch"] == "6:leg=2" and "leg=2" in m["switched_to"]
+    assert any(m["switch"] for m in lines)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["schedule"]["switches"] == ["6:leg=2"]
+    assert (out / "posterior_trace.png").exists()
