@@ -416,11 +416,11 @@ def plot_switch_traces(lines: list[dict], every: int, path: Path) -> Path | None
     for ax, m in zip(axes[0], switched):
         trace = m["posterior_trace"]
         steps = np.arange(1, len(trace) + 1) * every
-        for site in trace[0]:
-            values = np.array([t[site] for t in trace])
-            values = values.reshape(len(trace), -1)
+        for k, site in enumerate(trace[0]):  # a colour per site, a line per dimension
+            values = np.array([t[site] for t in trace]).reshape(len(trace), -1)
             for d in range(values.shape[1]):
-                ax.plot(steps, values[:, d], label=f"{site}[{d}]")
+                ax.plot(steps, values[:, d], color=f"C{k}", lw=1.2,
+                        label=site if d == 0 else None)
         step = int(m["switch"].split("@")[-1].split(":")[0])
         ax.axvline(step, color="k", lw=1.5, label=f"switch: {m['switch']}")
         for det in m.get("detections", []):
@@ -429,7 +429,7 @@ def plot_switch_traces(lines: list[dict], every: int, path: Path) -> Path | None
                      fontsize=8)
         ax.set_xlabel("step (red dotted: change detected)")
         ax.set_ylabel("posterior mean")
-        ax.legend(fontsize=5)
+        ax.legend(fontsize=6)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

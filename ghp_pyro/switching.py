@@ -258,7 +258,10 @@ class ChangeHandling:
         out = {}
         for i, data in so_far.items():
             detector = self.detectors[i]
+            scored = len(detector.scores) if detector is not None else 0
             degraded = detector.degraded(data) if detector is not None else set()
+            if detector is not None and len(detector.scores) > scored:
+                detector.scores[-1].update(episode=episode, step=step)
             if degraded:
                 reset = self._reset(i, degraded)
                 start = len(data) - self.window  # the window where it showed
@@ -301,6 +304,11 @@ class ChangeHandling:
         for d in found:  # a detection before the switch, or without one, is false
             d["after_switch"] = switch is not None and d["step"] > switch.step
         line["detections"] = [{k: v for k, v in d.items() if k != "episode"} for d in found]
+        detector = self.detectors[index]
+        # each round's standardized NLL increase per net (what the threshold is compared with)
+        line["change_scores"] = [] if detector is None else [
+            {k: v for k, v in sc.items() if k not in ("episode", "transitions")}
+            for sc in detector.scores if sc.get("episode") == episode]
         return line
 
 

@@ -21,14 +21,17 @@ import numpy as np
 SWITCHES = {"goal": ("goal_x", "z_goal_x"), "pole": ("pole_length", "z_pole_length")}
 
 
-def episodes(run: Path):
+def episodes(run: Path, switched: bool = True):
+    """(split, switch kind, handling, line) of the episodes with a switch (or all of them)."""
     for d in sorted((run / "adapt").glob("*_switch-*")):
+        if not (d / "summary.json").exists():
+            continue  # unfinished
         split, rest = d.name.split("_switch-", 1)
         mode = rest.rsplit("_", 1)[1]
         kind = "goal" if "goal_x" in rest else "pole"
         for line in (d / "metrics.jsonl").read_text().splitlines():
             m = json.loads(line)
-            if m.get("switch"):
+            if m.get("switch") or not switched:
                 yield split, kind, mode, m
 
 
@@ -42,13 +45,19 @@ def moved(m: dict, every: int = 10) -> dict[str, float]:
 
 def main(runs: list[str]) -> None:
     rows = defaultdict(list)  # (kind, mode) -> [(seed, split, m)]
+    false_alarms = defaultdict(lambda: [0, 0])  # (kind, mode) -> [false detections, episodes]
     for run in map(Path, runs):
         seed = json.loads((run / "summary.json").read_text())["seed"]
         for split, kind, mode, m in episodes(run):
             rows[kind, mode].append((seed, split, m))
+        for _, kind, mode, m in episodes(run, switched=False):
+            count = false_alarms[kind, mode]
+            count[0] += sum(not d.get("after_switch", False) for d in m["detections"])
+            count[1] += 1
     print("| switch | handling | episodes | recovery steps | recovered | return after | "
-          "detections after / false | moved: goal, pole, motor |")
-    print("|---|---|---:|---:|---:|---:|---:|---|")
+          "detections after | false, per episode (all episodes) | "
+          "moved: goal, pole, motor |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---|")
     per_seed = defaultdict(dict)
     for (kind, mode), items in sorted(rows.items()):
         def remaining(m):
@@ -57,15 +66,15 @@ def main(runs: list[str]) -> None:
 
         rec = [remaining(m) for _, _, m in items]
         after = [m["return_after_switch"] for _, _, m in items]
-        dets = [d for _, _, m in items for d in m["detections"]]
-        true = sum(d["after_switch"] for d in dets)
+        true = sum(d["after_switch"] for _, _, m in items for d in m["detections"])
+        false, seen = false_alarms[kind, mode]
         mv = defaultdict(list)
         for _, _, m in items:
             for s, v in moved(m).items():
                 mv[s].append(v)
         print(f"| {kind} | {mode} | {len(items)} | {np.mean(rec):.1f} | "
               f"{sum(m['recovery_steps'] is not None for _, _, m in items)} | "
-              f"{np.mean(after):.2f} | {true} / {len(dets) - true} | "
+              f"{np.mean(after):.2f} | {true} | {false / seen:.2f} | "
               f"{np.mean(mv['z_goal_x']):.2f}, {np.mean(mv['z_pole_length']):.2f}, "
               f"{np.mean(mv['z_action_scale']):.2f} |")
         by_seed = defaultdict(list)
