@@ -1,6 +1,6 @@
 """Tables of the switch study (issue #26) from the adaptation directories of the seed runs.
 
-    python docs/results/switching/table.py RUN_DIR [RUN_DIR ...]
+    python docs/results/switching/table.py [--split holdout|weak] RUN_DIR [RUN_DIR ...]
 
 Per switch (goal or pole length, second episode, step 50) and handling (continue, factor):
 steps to recover after the switch (an episode that never recovers counts its remaining
@@ -43,14 +43,17 @@ def moved(m: dict, every: int = 10) -> dict[str, float]:
     return {s: float(np.linalg.norm(np.subtract(trace[-1][s], before[s]))) for s in before}
 
 
-def main(runs: list[str]) -> None:
+def main(runs: list[str], split_wanted: str | None = None) -> None:
     rows = defaultdict(list)  # (kind, mode) -> [(seed, split, m)]
     false_alarms = defaultdict(lambda: [0, 0])  # (kind, mode) -> [false detections, episodes]
     for run in map(Path, runs):
         seed = json.loads((run / "summary.json").read_text())["seed"]
         for split, kind, mode, m in episodes(run):
-            rows[kind, mode].append((seed, split, m))
-        for _, kind, mode, m in episodes(run, switched=False):
+            if split_wanted in (None, split):
+                rows[kind, mode].append((seed, split, m))
+        for split, kind, mode, m in episodes(run, switched=False):
+            if split_wanted not in (None, split):
+                continue
             count = false_alarms[kind, mode]
             count[0] += sum(not d.get("after_switch", False) for d in m["detections"])
             count[1] += 1
@@ -104,4 +107,8 @@ def main(runs: list[str]) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    args = sys.argv[1:]
+    if args[:1] == ["--split"]:
+        main(args[2:], args[1])
+    else:
+        main(args)
