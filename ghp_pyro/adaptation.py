@@ -11,7 +11,6 @@ with a model learned from scratch instead (:mod:`ghp_pyro.learners`).
 from __future__ import annotations
 
 import os
-import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -71,7 +70,7 @@ class Run(TestableRun):
         family = get_family(cfg.env)
         tasks = family.split("train", cfg.split_seed)
         env = family.make_env(tasks[0])
-        built = own_structure(rd, cfg, lambda message: print(message, file=sys.stderr))
+        built = own_structure(rd, cfg)  # the run's own copy of a structure file
         learner = make_learner(built, family, tasks, *env_dims(env))
         learner.restore(state, rd.checkpoint)
         return cls(cfg, rd, family, env, learner)

@@ -13,7 +13,6 @@ adaptation is :mod:`ghp_pyro.adaptation`.
 from __future__ import annotations
 
 import os
-import sys
 import time
 from pathlib import Path
 
@@ -70,10 +69,6 @@ def resume_state(cfg: Config, rd: RunDir) -> dict:
     return state
 
 
-def _to_stderr(message: str) -> None:
-    print(message, file=sys.stderr)
-
-
 def batches(plan: list[tuple[str, Task, int]], start: int) -> list[range]:
     """The episodes of ``plan`` from ``start`` on, in the batches that run in lockstep: each
     pass of the random episodes over the tasks, and each round (a batch cut by ``start``, a
@@ -107,7 +102,7 @@ def fit(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
     envs = {task: family.make_env(task) for task in tasks}
     env = envs[tasks[0]]
     reseed(seed_for(cfg, "init", 0))
-    built = own_structure(rd, cfg, _to_stderr) if resume else cfg  # the run's own copy
+    built = own_structure(rd, cfg) if resume else cfg  # the run's own copy
     learner = make_learner(built, family, tasks, *env_dims(env))
     buffer = ReplayBuffer(family, tasks)
     store, stored = EpisodeStore(rd.transitions), []  # the buffer on disk, episode by episode

@@ -63,30 +63,31 @@ def oracle_returns(cfg: Config, env: gym.Env, tasks: list[Task], phase: str,
     if not family.has_known_model:
         return [None] * len(tasks)
     penalty = done_penalty(cfg, phase)
-    keys = {}
+    entries = {}  # task -> (its full key, its file's name, legacy and new run-cache keys)
     for t in tasks:
-        full = json.dumps(_oracle_key(cfg, t, phase), sort_keys=True)
-        keys[t] = (f"{t}|{cfg.loop.episode_steps}|{penalty}",
-                   hashlib.sha256(full.encode()).hexdigest()[:32])
+        full = _oracle_key(cfg, t, phase)
+        digest = hashlib.sha256(json.dumps(full, sort_keys=True).encode()).hexdigest()[:32]
+        legacy = f"{t}|{cfg.loop.episode_steps}|{penalty}"
+        entries[t] = (full, f"{digest}.json", legacy, f"{legacy}|{digest}")
     cache = json.loads(cache_path.read_text()) if cache_path and cache_path.exists() else {}
     shared = shared_cache_dir()
     found = {}
-    for t, (legacy, digest) in keys.items():
+    for t, (_, file, legacy, run_key) in entries.items():
         if legacy in cache:
             found[t] = cache[legacy]
-        elif f"{legacy}|{digest}" in cache:
-            found[t] = cache[f"{legacy}|{digest}"]
-        elif (shared / f"{digest}.json").exists():
-            found[t] = json.loads((shared / f"{digest}.json").read_text())["return"]
+        elif run_key in cache:
+            found[t] = cache[run_key]
+        elif (shared / file).exists():
+            found[t] = json.loads((shared / file).read_text())["return"]
     missing = list(dict.fromkeys(t for t in tasks if t not in found))
     if missing:
         found.update(zip(missing, _plan_oracle(cfg, env, missing, phase)))
         shared.mkdir(parents=True, exist_ok=True)
         for t in missing:
-            write_text(shared / f"{keys[t][1]}.json",
-                       json.dumps({"key": _oracle_key(cfg, t, phase), "return": found[t]}))
-    new = {f"{keys[t][0]}|{keys[t][1]}": found[t] for t in tasks
-           if keys[t][0] not in cache and f"{keys[t][0]}|{keys[t][1]}" not in cache}
+            full, file = entries[t][:2]
+            write_text(shared / file, json.dumps({"key": full, "return": found[t]}))
+    new = {entries[t][3]: found[t] for t in tasks
+           if entries[t][2] not in cache and entries[t][3] not in cache}
     if new and cache_path is not None:
         cache.update(new)
         write_text(cache_path, json.dumps(cache, indent=1))

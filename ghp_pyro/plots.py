@@ -408,6 +408,8 @@ def plot_switch_traces(lines: list[dict], every: int, path: Path) -> Path | None
     """The test latents' posterior means over the steps of each episode with a switch, one
     panel per task (at most six): the switch as a vertical line, detected changes as dotted
     ones (a reset shows as a jump back to the prior)."""
+    from ghp_pyro.switching import switch_step
+
     switched = [m for m in lines if m.get("switch") and m.get("posterior_trace")][:6]
     if not switched:
         return None
@@ -421,8 +423,7 @@ def plot_switch_traces(lines: list[dict], every: int, path: Path) -> Path | None
             for d in range(values.shape[1]):
                 ax.plot(steps, values[:, d], color=f"C{k}", lw=1.2,
                         label=site if d == 0 else None)
-        step = int(m["switch"].split("@")[-1].split(":")[0])
-        ax.axvline(step, color="k", lw=1.5, label=f"switch: {m['switch']}")
+        ax.axvline(switch_step(m), color="k", lw=1.5, label=f"switch: {m['switch']}")
         for det in m.get("detections", []):
             ax.axvline(det["step"], color="r", ls=":", lw=1.2)
         ax.set_title(f"{m['task']}\nepisode {m['episode'] + 1}, on_change {m['on_change']}",

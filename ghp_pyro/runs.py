@@ -15,6 +15,7 @@ import hashlib
 import json
 import math
 import os
+import sys
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -185,7 +186,12 @@ def keep_structure(rd: RunDir, structure: str) -> None:
     write_json(copy.parent / "source.json", {"original": str(source), "sha256": _sha256(copy)})
 
 
-def own_structure(rd: RunDir, cfg: Any, notify: Callable[[str], None]) -> Any:
+def notify_stderr(message: str) -> None:
+    """Tell the user one line on standard error (the default ``notify`` of loading)."""
+    print(message, file=sys.stderr)
+
+
+def own_structure(rd: RunDir, cfg: Any, notify: Callable[[str], None] = notify_stderr) -> Any:
     """``cfg`` with its structure file replaced by the run's own copy (:func:`keep_structure`),
     where the run has one; ``notify`` is told, in one line, when the original has changed or
     gone since the fit. A run written before runs kept their copy loads the original."""

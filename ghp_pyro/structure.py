@@ -105,16 +105,18 @@ class LatentGuide(AutoNormal):
             loc = attrgetter(name)(self.locs)
             deep_setattr(self.locs, name, PyroParam(loc.detach().clone(), dist.constraints.real,
                                                     self._event_dims[name]))
+        # (once here, not per SVI step)
+        self._latent_sites = list(self.prototype_trace.iter_stochastic_nodes())
+        self._all_real = all(_is_real(site["fn"].support) for _, site in self._latent_sites)
 
     def forward(self, *args, **kwargs) -> dict[str, torch.Tensor]:
         if self.prototype_trace is None:
             self._setup_prototype(*args, **kwargs)
-        sites = list(self.prototype_trace.iter_stochastic_nodes())
-        if not all(_is_real(site["fn"].support) for _, site in sites):
+        if not self._all_real:
             return super().forward(*args, **kwargs)
         plates = self._create_plates(*args, **kwargs)
         result = {}
-        for name, site in sites:
+        for name, site in self._latent_sites:
             with ExitStack() as stack:
                 for frame in site["cond_indep_stack"]:
                     if frame.vectorized:
@@ -140,9 +142,9 @@ class TestTimeGuide(LatentGuide):
     :param global_sites: names of the global latent sites.
     """
 
-    def __init__(self, model, trained: LatentGuide, global_sites: tuple[str, ...],
-                 init_loc_fn=init_to_mean) -> None:
-        super().__init__(poutine.block(model, hide=list(global_sites)), init_loc_fn=init_loc_fn,
+    def __init__(self, model, trained: LatentGuide, global_sites: tuple[str, ...]) -> None:
+        # (the locs and scales are set at the prior by start_at_prior)
+        super().__init__(poutine.block(model, hide=list(global_sites)), init_loc_fn=init_to_mean,
                          init_scale=1.0)
         self.global_sites = tuple(global_sites)
         object.__setattr__(self, "_trained", trained)  # read, never a submodule of this one
@@ -448,10 +450,8 @@ class Structure(PyroModule, metaclass=_FinishedAfterInit):
         frozen_model = poutine.block(self.model, hide_types=["param"])
         self.test_guide = TestTimeGuide(frozen_model, self.guide, self.global_sites)
         probe = self._probe(Context.test(self.family, count=self.test_tasks))
-        unplated = any(not any(f.vectorized for f in site["cond_indep_stack"])
-                       for _, site in self.guide.prototype_trace.iter_stochastic_nodes())
         self.test_guide.start_at_prior(frozen_model, probe, self.max_plate_nesting,
-                                       exact=not unplated)
+                                       exact=not self._unplated_sites)
 
     def _probe(self, context: Context | list[Context]) -> TransitionBatch:
         return TransitionBatch.probe_for(context, self.obs_dim, self.act_dim).to(
@@ -491,14 +491,15 @@ class Structure(PyroModule, metaclass=_FinishedAfterInit):
             params = poutine.trace(self.model, param_only=True).get_trace(self._probe(train_ctx))
         self._captured = None
         self._check_sites(self.guide.prototype_trace, params)
-        unplated = [site_name for site_name, site
-                    in self.guide.prototype_trace.iter_stochastic_nodes()
-                    if not any(f.vectorized for f in site["cond_indep_stack"])]
+        unplated = tuple(site_name for site_name, site
+                         in self.guide.prototype_trace.iter_stochastic_nodes()
+                         if not any(f.vectorized for f in site["cond_indep_stack"]))
         unknown = [s for s in self.refit_at_test if s not in unplated]
         if unknown:
             raise StructureError(
                 f"{name}.refit_at_test names {', '.join(map(repr, unknown))}, not a global "
                 f"latent site of the model; global sites: {', '.join(unplated) or '(none)'}")
+        self._unplated_sites = unplated
         self.global_sites = tuple(s for s in unplated if s not in self.refit_at_test)
         self._build_test_guide()
 

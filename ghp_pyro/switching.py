@@ -312,6 +312,11 @@ class ChangeHandling:
         return line
 
 
+def switch_step(line: dict) -> int:
+    """The step of the switch an episode's metrics line records (``line["switch"]``)."""
+    return int(line["switch"].split("@")[-1].split(":")[0])
+
+
 def summarize_schedule(schedule: Schedule, lines: list[dict]) -> dict:
     """Over the episodes with a switch: mean returns before and after it, mean steps to
     recover (episodes that never recovered count their remaining steps, a lower bound), and
@@ -323,8 +328,9 @@ def summarize_schedule(schedule: Schedule, lines: list[dict]) -> dict:
                            "window": schedule.window, "switched_episodes": len(switched)}
     if switched:
         def remaining(m: dict) -> int:
-            step = int(m["switch"].split("@")[-1].split(":")[0])
-            return m["recovery_steps"] if m["recovery_steps"] is not None else m["steps"] - step
+            if m["recovery_steps"] is not None:
+                return m["recovery_steps"]
+            return m["steps"] - switch_step(m)
 
         out["return_before_switch"] = round(float(np.mean(
             [m["return_before_switch"] for m in switched])), 4)
