@@ -27,7 +27,7 @@ from ghp_pyro.envs.families import Task, TaskFamily, get_family
 from ghp_pyro.episodes import Episode, env_dims, reseed, run_tasks, seed_for
 from ghp_pyro.evaluation import TestableRun, TestClock
 from ghp_pyro.learners import Learner, check_fit_checkpoint, make_learner
-from ghp_pyro.oracle import episode_line, oracle_returns
+from ghp_pyro.oracle import episode_line, oracle_episodes, oracle_returns
 from ghp_pyro.runs import RunDir, RunError, on_device, own_structure
 from ghp_pyro.switching import ChangeHandling, Schedule, Switch
 
@@ -149,6 +149,9 @@ class Run(TestableRun):
         data = [ReplayBuffer(family, [task]) for task in tasks]
         envs = [family.make_env(task) for task in tasks]
         oracles = oracle_returns(cfg, self.env, tasks, "test", self.rd.oracle)
+        switched_oracles = {  # the oracle on each switched schedule (told at the switch)
+            s: oracle_episodes(cfg, self.env, tasks, "test", self.rd.oracle, switch=s)
+            for s in (schedule.switches if changes is not None else ())}
         for ep in range(episodes):
             reseed(seed_for(cfg, "adapt", ep))
             learner.agent.reset()
@@ -177,13 +180,16 @@ class Run(TestableRun):
             total = clock.total_steps
             for i, (task, episode) in enumerate(zip(tasks, played)):
                 episode.add_to(data[i], task)
-                line = episode_line(ep, "adapt", task, episode, total, clock.wall(), oracles[i])
+                oracle = switched_oracles[switch][i] if switch is not None else None
+                line = episode_line(ep, "adapt", task, episode, total, clock.wall(),
+                                    oracles[i] if oracle is None else oracle["return"])
                 total = line["total_steps"]
                 line["adapt_rounds"] = learner.rounds[i]
                 line["posterior"] = learner.posterior(i)
                 line["posterior_trace"], learner.trace[i] = learner.trace[i], []
                 if changes is not None:
-                    line.update(changes.episode_metrics(i, ep, episode, switch, family, task))
+                    line.update(changes.episode_metrics(i, ep, episode, switch, family, task,
+                                                        oracle))
                 yield line
 
 

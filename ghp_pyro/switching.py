@@ -34,6 +34,7 @@ from ghp_pyro.buffer import Context, ReplayBuffer
 from ghp_pyro.config import ConfigError
 from ghp_pyro.envs.families import Task, TaskFamily
 from ghp_pyro.inference import transition_nll
+from ghp_pyro.runs import fraction, rounded
 from ghp_pyro.structure import Structure
 
 ON_CHANGE = ("continue", "reset", "factor")
@@ -288,8 +289,9 @@ class ChangeHandling:
         return sites
 
     def episode_metrics(self, index: int, episode: int, played: Any, switch: Switch | None,
-                        family: TaskFamily, task: Task) -> dict:
-        """The schedule's part of an episode's metrics line."""
+                        family: TaskFamily, task: Task, oracle: dict | None = None) -> dict:
+        """The schedule's part of an episode's metrics line (``oracle``: the oracle's episode
+        on the switched schedule, :func:`~ghp_pyro.oracle.oracle_episodes`, where known)."""
         found = [d for d in self.detections[index] if d["episode"] == episode]
         if switch is not None and switch.task_after(family, task) == task:
             switch = None  # it names the task's own values: nothing changed
@@ -301,6 +303,10 @@ class ChangeHandling:
             line["return_before_switch"] = round(float(sum(r[: switch.step])), 4)
             line["return_after_switch"] = round(float(sum(r[switch.step:])), 4)
             line["recovery_steps"] = recovery_steps(r, switch.step)
+            if oracle is not None and "return_after_switch" in oracle:
+                line["oracle_return_after_switch"] = round(oracle["return_after_switch"], 4)
+                line["oracle_fraction_after_switch"] = rounded(fraction(
+                    line["return_after_switch"], oracle["return_after_switch"]))
         for d in found:  # a detection before the switch, or without one, is false
             d["after_switch"] = switch is not None and d["step"] > switch.step
         line["detections"] = [{k: v for k, v in d.items() if k != "episode"} for d in found]
@@ -338,6 +344,9 @@ def summarize_schedule(schedule: Schedule, lines: list[dict]) -> dict:
             [m["return_after_switch"] for m in switched])), 4)
         out["recovery_steps"] = round(float(np.mean([remaining(m) for m in switched])), 2)
         out["recovered"] = sum(m["recovery_steps"] is not None for m in switched)
+        after = [m.get("oracle_fraction_after_switch") for m in switched]
+        if all(a is not None for a in after):
+            out["oracle_fraction_after_switch"] = round(float(np.mean(after)), 4)
     out["true_detections"] = sum(d.get("after_switch", False) for d in detections)
     out["false_detections"] = len(detections) - out["true_detections"]
     return out

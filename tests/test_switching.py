@@ -3,6 +3,7 @@
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
@@ -153,3 +154,52 @@ def test_a_leg_switch_on_the_ant_runs_end_to_end(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["schedule"]["switches"] == ["6:leg=2"]
     assert (out / "posterior_trace.png").exists()
+
+
+def test_the_oracle_on_a_switched_schedule_is_told_at_the_switch(tmp_path):
+    """Until the switch it is the task's own oracle (same noise, same rewards); from then on it
+    plans on the switched task; it is cached with the switch in its key, and a switch that
+    changes nothing of a task is that task's plain oracle."""
+    import dataclasses
+
+    from ghp_pyro.config import resolve
+    from ghp_pyro.oracle import _plan_oracle, oracle_episodes, shared_cache_dir
+
+    cfg = resolve("cartpole-swingup", "smoke")
+    cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, episode_steps=24))
+    tasks = CARTPOLE.split("holdout")[:2]
+    env = CARTPOLE.make_env(tasks[0])
+    switch = parse_switch("12:goal_x=-1.0", CARTPOLE, 24)
+    plain = _plan_oracle(cfg, env, tasks, "test")
+    switched = _plan_oracle(cfg, env, tasks, "test", switch)
+    for p, s in zip(plain, switched):
+        assert p.reward[:12] == s.reward[:12]
+        assert np.array_equal(np.stack(p.obs[:13]), np.stack(s.obs[:13]))
+        assert p.reward[12:] != s.reward[12:]  # another goal scores the same states otherwise
+    cache = tmp_path / "oracle.json"
+    (first, _) = oracle_episodes(cfg, env, tasks, "test", cache, switch=switch)
+    assert first["return"] == pytest.approx(switched[0].ret)
+    assert first["return_before_switch"] == pytest.approx(sum(switched[0].reward[:12]))
+    assert first["return_after_switch"] == pytest.approx(sum(switched[0].reward[12:]))
+    assert len(list(shared_cache_dir().glob("*.json"))) == 2
+    other = parse_switch("12:goal_x=1.0", CARTPOLE, 24)
+    oracle_episodes(cfg, env, tasks[:1], "test", cache, switch=other)
+    assert len(list(shared_cache_dir().glob("*.json"))) == 3  # another switch, another entry
+    own_goal = parse_switch(f"12:goal_x={tasks[0]['goal_x']}", CARTPOLE, 24)
+    (same,) = oracle_episodes(cfg, env, tasks[:1], "test", cache, switch=own_goal)
+    assert same == {"return": pytest.approx(plain[0].ret)}
+    # the run's own cache keeps what it used, switched entries with their parts
+    assert sorted(len(v) if isinstance(v, dict) else 1
+                  for v in json.loads(cache.read_text()).values()) == [1, 3, 3, 3]
+
+
+def test_a_switched_episode_is_scored_against_the_switched_oracle(smoke_run):
+    r = invoke("adapt", "--run-dir", smoke_run, "--episodes", 2, "--switch", "2@6:goal_x=-1.0",
+               "--quiet")
+    assert r.exit_code == 0, r.output
+    lines = read_jsonl(smoke_run / "adapt" / "holdout_switch-2@6-goal_x--1.0_continue"
+                       / "metrics.jsonl")
+    assert all("oracle_return_after_switch" not in m for m in lines if m["episode"] == 0)
+    for m in (m for m in lines if m["episode"] == 1):
+        assert m["switch"] == "2@6:goal_x=-1.0"
+        assert "oracle_return_after_switch" in m and "oracle_fraction_after_switch" in m

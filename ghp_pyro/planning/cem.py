@@ -185,6 +185,15 @@ class CEMPlanner:
                                            dtype=self.dtype, device=self.device)
         self._planned = torch.zeros(num_tasks, dtype=torch.bool, device=self.device)
 
+    def copy_warm_starts(self, source: Sequence[int], target: Sequence[int]) -> None:
+        """Give task slots ``target`` the warm starts of ``source`` (a task that changes
+        mid-episode and is planned in another slot from then on keeps its plan)."""
+        self._slots(target)
+        src = torch.as_tensor(list(source), dtype=torch.long, device=self.device)
+        dst = torch.as_tensor(list(target), dtype=torch.long, device=self.device)
+        self._previous_plans[dst] = self._previous_plans[src]
+        self._planned[dst] = self._planned[src]
+
     @property
     def _previous_plan(self) -> Tensor | None:
         """The last plan of task slot 0 (one task's planner), ``None`` before one."""
