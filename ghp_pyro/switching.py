@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from ghp_pyro.buffer import Context, ReplayBuffer
-from ghp_pyro.config import ConfigError
+from ghp_pyro.config import AdaptConfig, ConfigError
 from ghp_pyro.envs.families import Task, TaskFamily
 from ghp_pyro.inference import transition_nll
 from ghp_pyro.runs import fraction, rounded
@@ -39,6 +39,7 @@ from ghp_pyro.structure import Structure
 
 ON_CHANGE = ("continue", "reset", "factor")
 NETS = {"dynamics": "delta", "reward": "reward"}  # each net's observed site
+DEFAULT_THRESHOLD = AdaptConfig.change_threshold
 
 
 @dataclass(frozen=True)
@@ -117,7 +118,7 @@ class Schedule:
 
     switches: tuple[Switch, ...] = ()
     on_change: str = "continue"
-    threshold: float = 5.0
+    threshold: float = DEFAULT_THRESHOLD
     window: int | None = None
 
     def __post_init__(self) -> None:
@@ -133,9 +134,12 @@ class Schedule:
         return not self.switches and self.on_change == "continue"
 
     def name(self) -> str:
-        """The schedule in a directory name, e.g. ``switch-2@50-goal_x-1.0_factor``."""
+        """The schedule in a directory name, e.g. ``switch-2@50-goal_x-1.0_factor`` (and
+        ``_threshold-3`` where the threshold is not the default)."""
         parts = [f"switch-{s}".replace(":", "-").replace("=", "-").replace(",", "_")
                  for s in self.switches]
+        if self.threshold != DEFAULT_THRESHOLD:
+            return "_".join([*parts, self.on_change, f"threshold-{self.threshold:g}"])
         return "_".join([*parts, self.on_change])
 
     def switch_in(self, episode: int) -> Switch | None:
@@ -363,5 +367,5 @@ def schedule_for(cfg: Any, family: TaskFamily, switches: tuple[str, ...] = (),
         switches=tuple(parse_switch(t, family, steps) for t in texts),
         on_change=on_change or getattr(adapt, "on_change", "continue"),
         threshold=threshold if threshold is not None else getattr(adapt, "change_threshold",
-                                                                  5.0),
+                                                                  DEFAULT_THRESHOLD),
     )

@@ -36,6 +36,11 @@ def test_a_switch_is_parsed_against_the_family():
     after = s.task_after(CARTPOLE, task)
     assert after.as_dict() == {**task.as_dict(), "goal_x": 1.0, "pole_length": 0.9}
     assert parse_switch("50:goal_x=-1", CARTPOLE, 100).episode is None
+    # each schedule its own output directory: switches, handling and a non-default threshold
+    names = {Schedule((s,), mode, threshold).name() for mode in ("continue", "factor")
+             for threshold in (5.0, 3.0)}
+    assert len(names) == 4
+    assert Schedule((s,), "factor", 3.0).name().endswith("_factor_threshold-3")
     for text, message in (("100:goal_x=1.0", "step 100 is not inside an episode of 100"),
                           ("50:goal=1.0", "unknown factor 'goal'"),
                           ("50:goal_x=0.3", "goal_x has no value '0.3'"),
