@@ -294,6 +294,14 @@ def _site_rows(run, site: str, rows: int) -> tuple[list[str], list[int]]:
     return [str(i) for i in range(rows)], list(range(rows))
 
 
+LINE_STYLES = ("-", "--", ":", "-.")
+
+
+def site_colour(k: int) -> tuple:
+    """The colour of latent site ``k``: the 10-colour cycle, then 20 more distinct ones."""
+    return plt.get_cmap("tab10")(k) if k < 10 else plt.get_cmap("tab20b")((k - 10) % 20)
+
+
 def _plot_posteriors(run, posterior: dict, path: Path) -> Path | None:
     """The first latent model's trained latents (``posterior``, from :func:`posterior_sites`),
     one panel per site, and its test latents over adaptation (``run``: :func:`_posterior_run`'s).
@@ -329,10 +337,14 @@ def _plot_posteriors(run, posterior: dict, path: Path) -> Path | None:
     if traces:
         ax = axes[0][-1]
         trace = traces[0]
-        for site in trace["posterior_trace"][0]:
+        # a colour per site and a line style per dimension: sites x dims lines would
+        # outrun a 10-colour cycle, and two sites would share a colour
+        for k, site in enumerate(trace["posterior_trace"][0]):
             values = np.array([step[site] for step in trace["posterior_trace"]])
+            values = values.reshape(len(values), -1)
             for d in range(values.shape[1]):
-                ax.plot(np.arange(1, len(values) + 1), values[:, d], label=f"{site}[{d}]")
+                ax.plot(np.arange(1, len(values) + 1), values[:, d], color=site_colour(k),
+                        ls=LINE_STYLES[d % len(LINE_STYLES)], label=f"{site}[{d}]")
         ax.set_title(f"test latent over adaptation\n{trace['task']}", fontsize=9)
         ax.set_xlabel("adaptation round")
         ax.set_ylabel("posterior mean")
@@ -421,7 +433,7 @@ def plot_switch_traces(lines: list[dict], every: int, path: Path) -> Path | None
         for k, site in enumerate(trace[0]):  # a colour per site, a line per dimension
             values = np.array([t[site] for t in trace]).reshape(len(trace), -1)
             for d in range(values.shape[1]):
-                ax.plot(steps, values[:, d], color=f"C{k}", lw=1.2,
+                ax.plot(steps, values[:, d], color=site_colour(k), lw=1.2,
                         label=site if d == 0 else None)
         ax.axvline(switch_step(m), color="k", lw=1.5, label=f"switch: {m['switch']}")
         for det in m.get("detections", []):

@@ -522,3 +522,28 @@ def test_one_and_two_threads_give_identical_metrics_and_the_count_is_recorded(tm
     r = invoke("fit", "--resume", "--run-dir", runs[2], "--quiet")
     assert r.exit_code == 0 and "2 threads" in r.output, r.output
     assert json.loads((runs[2] / "summary.json").read_text())["threads"] == 2
+
+
+def test_the_posterior_trace_gives_each_site_its_own_colour(smoke_run, monkeypatch):
+    """Sites x dims lines outrun a 10-colour cycle: a colour per site, a style per dim."""
+    from matplotlib.figure import Figure
+
+    drawn = {}
+    save = Figure.savefig
+
+    def keep(fig, path, *args, **kwargs):
+        drawn[Path(path).name] = fig
+        return save(fig, path, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", keep)
+    assert invoke("adapt", "--run-dir", smoke_run, "--quiet").exit_code == 0
+    assert invoke("plot", smoke_run).exit_code == 0
+    lines = drawn["posteriors.png"].axes[-1].get_lines()
+    colours = {}
+    for line in lines:  # labels site[d]
+        site, dim = line.get_label().rsplit("[", 1)
+        colours.setdefault(site, set()).add(line.get_color() if isinstance(line.get_color(), str)
+                                            else tuple(line.get_color()))
+    assert len(lines) > 10 and len(colours) == 3
+    assert all(len(c) == 1 for c in colours.values())
+    assert len({next(iter(c)) for c in colours.values()}) == 3
