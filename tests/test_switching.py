@@ -208,3 +208,16 @@ def test_a_switched_episode_is_scored_against_the_switched_oracle(smoke_run):
     for m in (m for m in lines if m["episode"] == 1):
         assert m["switch"] == "2@6:goal_x=-1.0"
         assert "oracle_return_after_switch" in m and "oracle_fraction_after_switch" in m
+
+
+def test_the_readme_python_schedule_runs(smoke_run):
+    """The README's snippet, with the smoke run's short episodes."""
+    text = Path(__file__).parents[1].joinpath("README.md").read_text()
+    snippet = text.split("from ghp_pyro.switching import schedule_for")[0].rsplit("```python", 1)[1]
+    snippet += "from ghp_pyro.switching import schedule_for" + text.split(
+        "from ghp_pyro.switching import schedule_for")[1].split("```")[0]
+    snippet = snippet.replace('"runs/latest"', repr(str(smoke_run))).replace("2@50", "2@6")
+    scope = {}
+    exec(snippet, scope)
+    assert scope["summary"]["schedule"]["switches"] == ["2@6:goal_x=-1.0"]
+    assert (smoke_run / "adapt" / "holdout_switch-2@6-goal_x--1.0_factor" / "summary.json").exists()
