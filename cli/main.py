@@ -219,7 +219,8 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
 @click.option("--run-dir", default=None,
               help="A fit's (or pearl's) run directory (default: runs/latest).")
 @click.option("--task", "split", default="holdout", show_default=True,
-              help="A split (holdout, weak, train, wide) or one task as factor=value,...")
+              help="A split (holdout, weak, train, wide, validation) or one task as "
+                   "factor=value,...")
 @click.option("--episodes", type=click.IntRange(min=1), default=None,
               help="Episodes per task (default: the config's adapt.episodes).")
 @click.option("--device", type=click.Choice(DEVICES), default=None,

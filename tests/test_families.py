@@ -23,6 +23,24 @@ def test_splits_cover_are_disjoint_and_reproducible(name):
         assert all(t[f.name] in f.seen_values for f in family.factors)
     assert family.splits(0) == splits
     assert len(wide) > len(train)
+    # validation: never a trained or tested task, and every task a value it is scored on
+    validation = set(splits["validation"])
+    assert validation and not (validation & (train | weak | holdout))
+    assert not any(t[f.name] in f.holdout for t in validation for f in family.factors)
+
+
+def test_the_validation_split_changed_no_other_split():
+    """The cartpole's splits as they were drawn before the validation split existed."""
+    family = get_family("cartpole-swingup")
+    weak = ["0.5,1.0,1.0", "0.5,1.2,0.0", "0.5,1.2,1.0", "0.7,1.2,-1.0", "0.9,1.2,-1.0"]
+    holdout = ["0.7,1.0,0.5", "0.9,1.0,0.5", "0.9,1.2,0.5"]
+    for split, values in (("weak", weak), ("holdout", holdout)):
+        assert [",".join(str(v) for _, v in t.items) for t in family.split(split)] == values
+    assert len(family.split("train")) == 10 and str(family.split("train")[-1]) == (
+        "pole_length=0.9,action_scale=1.2,goal_x=1.0")
+    validation = family.split("validation")
+    assert sum(t["goal_x"] == -0.5 for t in validation) == 3  # unseen goal, as holdout's 0.5
+    assert len(validation) == 8
 
 
 def test_split_seed_changes_splits_but_not_holdout_value():

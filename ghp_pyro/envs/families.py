@@ -8,7 +8,13 @@ splits of the paper (Perez, Such, Karaletsos, AAAI 2020, Section 5):
 - ``weak``: unseen combinations of seen values (weak generalization);
 - ``holdout``: tasks with a held-out value (strong generalization);
 - ``wide``: a larger training set from the same factor ranges, disjoint from ``weak`` and
-  ``holdout`` (for the PEARL-N baseline).
+  ``holdout`` (for the PEARL-N baseline);
+- ``validation``: for settings chosen by looking at returns, never tested on: unseen
+  combinations of seen values that are neither ``train`` nor ``weak`` (as many as ``weak``
+  has, where there are), and tasks with a value of a held-out factor that is neither seen
+  nor held out (one of its ``wide_extra`` values; as many as ``holdout`` has, at least 3).
+  It is drawn after the other splits, so adding it changed none of their draws; ``wide``
+  overlaps it.
 
 Splits are drawn from a *split seed*, separate from the run seed, so every run of a family
 sees the same tasks unless asked otherwise.
@@ -30,7 +36,7 @@ from ghp_pyro.envs.ant import DIRECTIONS, LEG_NAMES, ant_termination
 from ghp_pyro.envs.cartpole import cartpole_dynamics, cartpole_reward, cartpole_termination
 
 PARTS = ("dynamics", "agent", "reward")
-SPLITS = ("train", "weak", "holdout", "wide")
+SPLITS = ("train", "weak", "holdout", "wide", "validation")
 #: The family every command uses when none is named.
 DEFAULT_ENV = "cartpole-swingup"
 
@@ -219,7 +225,17 @@ class TaskFamily:
             t for t in wide
             if t not in weak and not any(t[k] in held[k] for k in held)
         ]
-        return {"train": train, "weak": weak, "holdout": holdout, "wide": wide}
+        # drawn last, from the same stream: the splits above are the draws they always were
+        unseen = [t for t in rest if t not in weak]
+        validation = sorted(rng.sample(unseen, min(self.num_weak, len(unseen))))
+        novel_values = [f.wide_extra if f.holdout and f.wide_extra else f.seen_values
+                        for f in self.factors]
+        novel = [self._combo(vals) for vals in itertools.product(*novel_values)
+                 ] if any(f.holdout and f.wide_extra for f in self.factors) else []
+        if len(novel) > max(len(holdout), 3):
+            novel = sorted(rng.sample(novel, max(len(holdout), 3)))
+        return {"train": train, "weak": weak, "holdout": holdout, "wide": wide,
+                "validation": validation + novel}
 
     def split(self, name: str, split_seed: int = 0) -> list[Task]:
         splits = self.splits(split_seed)
