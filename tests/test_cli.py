@@ -23,7 +23,7 @@ def test_tasks_json_lists_three_families():
     ]
     for f in families:
         assert set(f) >= {"name", "gym_id", "factors", "splits"}
-        assert set(f["splits"]) == {"train", "weak", "holdout", "wide"}
+        assert set(f["splits"]) == {"train", "weak", "holdout", "wide", "validation"}
         assert all({"name", "values", "affects"} <= set(x) for x in f["factors"])
 
 
