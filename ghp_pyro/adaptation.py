@@ -100,7 +100,7 @@ class Run(TestableRun):
             device = structure.dynamics.input_loc.device
             fixed = {s: torch.as_tensor(v, dtype=torch.float32, device=device)
                      for s, v in latents.items()}
-        return make_agent(structure, self.env, self.cfg, phase, context, fixed)
+        return make_agent(structure, self.env, self.cfg, phase, context, fixed, tasks=[task])
 
     def posterior(self, factor: str, value: float) -> tuple[torch.Tensor, torch.Tensor]:
         """The trained posterior ``(loc, scale)`` of ``factor``'s latent at one of its values,
@@ -206,7 +206,8 @@ class TestTimeLearner:
         self.tasks = list(tasks) if isinstance(tasks, list) else [tasks]
         self.model = run.learner.for_test_tasks(self.tasks)
         self.contexts = self.model.contexts
-        self.agent = make_agent(self.model.structures, run.env, run.cfg, "test", self.contexts)
+        self.agent = make_agent(self.model.structures, run.env, run.cfg, "test", self.contexts,
+                                tasks=self.tasks)
         self.rounds = [0] * len(self.tasks)
         # each task's test latent means after each of its rounds
         self.trace: list[list[dict[str, list]]] = [[] for _ in self.tasks]

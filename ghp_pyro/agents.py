@@ -17,8 +17,8 @@ import numpy as np
 import torch
 
 from ghp_pyro.buffer import Context
-from ghp_pyro.config import Config
-from ghp_pyro.envs.families import get_family
+from ghp_pyro.config import Config, ConfigError
+from ghp_pyro.envs.families import Task, get_family
 from ghp_pyro.planning import CEMConfig, CEMPlanner, LearnedModel
 from ghp_pyro.structure import Structure
 
@@ -78,26 +78,40 @@ class Agent:
 
 
 def make_planner(structures: Structure | Sequence[Structure], env: gym.Env, cfg: Config,
-                 phase: str) -> CEMPlanner:
+                 phase: str, tasks: Sequence[Task] | None = None) -> CEMPlanner:
     """A CEM planner on the nets of a structure (or of one structure per task) with the
-    settings of ``phase``."""
+    settings of ``phase``; with ``cfg.true_reward``, on the true reward of each of ``tasks``
+    (the tasks the planner's slots stand for) instead of the reward net's."""
+    family = get_family(cfg.env)
+    true_reward = None
+    if cfg.true_reward:
+        if tasks is None:
+            raise ValueError("planning with the true reward needs the tasks planned")
+        if not family.has_known_model:
+            raise ConfigError(f"true_reward: {family.name} has no known reward; valid: "
+                              "families with a known model (cartpole-swingup)")
+        true_reward = family.known_models(list(tasks), env)[1]
     if isinstance(structures, Structure):
-        model = LearnedModel(structures.dynamics, structures.reward)
+        model = LearnedModel(structures.dynamics, structures.reward, true_reward=true_reward)
     else:
-        model = LearnedModel([s.dynamics for s in structures], [s.reward for s in structures])
+        model = LearnedModel([s.dynamics for s in structures], [s.reward for s in structures],
+                             true_reward=true_reward)
     return CEMPlanner(
         model,
         torch.as_tensor(env.action_space.low, dtype=torch.float32),
         torch.as_tensor(env.action_space.high, dtype=torch.float32),
         planner_config(cfg, phase),
-        termination_fn=get_family(cfg.env).termination,
+        termination_fn=family.termination,
         device=cfg.device,
     )
 
 
 def make_agent(structures: Structure | Sequence[Structure], env: gym.Env, cfg: Config,
                phase: str, contexts: Context | Sequence[Context],
-               latents: dict[str, torch.Tensor] | None = None) -> Agent:
+               latents: dict[str, torch.Tensor] | None = None,
+               tasks: Sequence[Task] | None = None) -> Agent:
     """An :class:`Agent` planning with the settings of ``phase`` on the tasks of
-    ``contexts`` (with ``latents``: those sites fixed, see :class:`Agent`)."""
-    return Agent(structures, make_planner(structures, env, cfg, phase), contexts, latents)
+    ``contexts`` (with ``latents``: those sites fixed, see :class:`Agent`; ``tasks``: the
+    tasks themselves, for ``cfg.true_reward``)."""
+    planner = make_planner(structures, env, cfg, phase, tasks)
+    return Agent(structures, planner, contexts, latents)

@@ -135,7 +135,10 @@ class Config:
     holds, see :mod:`ghp_pyro.runs`; ``threads``: the torch CPU threads the fit runs with,
     ``None`` for the command's default, :func:`ghp_pyro.machine.default_threads`: the fit
     records the count it chose, so that ``--resume`` reuses it; ``structure_args``: keyword
-    arguments of a structure file's class, e.g. ``{spread: 0.5}``)."""
+    arguments of a structure file's class, e.g. ``{spread: 0.5}``; ``true_reward``: plan with
+    each task's true reward instead of the reward net's, in every phase, a diagnostic of how
+    much of the gap to the oracle is reward learning, for families with a known model (the
+    cartpole); the reward net is still trained and its latents still inferred)."""
 
     kind: str = "fit"
     env: str = DEFAULT_ENV
@@ -146,6 +149,7 @@ class Config:
     device: str = "cpu"
     threads: int | None = None
     structure_args: dict[str, Any] = field(default_factory=dict)
+    true_reward: bool = False
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     planner: CEMConfig = field(default_factory=CEMConfig)
@@ -158,6 +162,7 @@ class Config:
         validation.at_least(self, 0, "seed", "split_seed")
         if self.threads is not None:
             validation.at_least(self, 1, "threads")
+        validation.flag(self, "true_reward")
         if not is_structure_name(self.structure):
             raise ValueError(f"structure must be one of {', '.join(STRUCTURE_NAMES)} or a .py "
                              f"file, got {self.structure!r}")

@@ -24,7 +24,7 @@ import torch
 from ghp_pyro.agents import Agent, make_agent
 from ghp_pyro.buffer import Context, ReplayBuffer, task_context
 from ghp_pyro.checkpoint import CheckpointError, missing_keys
-from ghp_pyro.config import Config
+from ghp_pyro.config import Config, ConfigError
 from ghp_pyro.envs.families import Task, TaskFamily, get_family
 from ghp_pyro.episodes import TaskPolicy, env_dims, reseed
 from ghp_pyro.inference import Adapter, Trainer
@@ -255,7 +255,7 @@ class SharedLearner(Learner):
 
     def agent(self, env: gym.Env, phase: str) -> Agent:
         contexts = [task_context(self.family, self.tasks, t) for t in self.tasks]
-        return make_agent(self.structures[0], env, self.cfg, phase, contexts)
+        return make_agent(self.structures[0], env, self.cfg, phase, contexts, tasks=self.tasks)
 
     def for_test_tasks(self, tasks: list[Task]) -> TestTimeModel:
         return LatentInference(self.structures[0], self.family, self.test_lr(),
@@ -288,7 +288,7 @@ class SpecialistLearner(Learner):
 
     def agent(self, env: gym.Env, phase: str) -> Agent:
         contexts = [task_context(self.family, [t], t) for t in self.tasks]
-        return make_agent(self.structures, env, self.cfg, phase, contexts)
+        return make_agent(self.structures, env, self.cfg, phase, contexts, tasks=self.tasks)
 
     def for_test_tasks(self, tasks: list[Task]) -> TestTimeModel:
         return FreshModels(self.cfg, self.family, tasks, self.obs_dim, self.act_dim,
@@ -319,6 +319,9 @@ def _check_settings(cfg: Config) -> None:
     if cfg.structure_args and not str(cfg.structure).endswith(".py"):
         raise StructureError(f"structure_args ({', '.join(cfg.structure_args)}) are settings of "
                              f"a structure file; the built-in {cfg.structure} takes none")
+    if cfg.true_reward and not get_family(cfg.env).has_known_model:
+        raise ConfigError(f"true_reward: {cfg.env} has no known reward; valid: families with "
+                          "a known model (cartpole-swingup)")
 
 
 def check_builds(cfg: Config) -> None:

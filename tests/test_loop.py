@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
+import yaml
 from click.testing import CliRunner
 
 from ghp_pyro.cli.main import main
@@ -547,3 +548,21 @@ def test_the_posterior_trace_gives_each_site_its_own_colour(smoke_run, monkeypat
     assert len(lines) > 10 and len(colours) == 3
     assert all(len(c) == 1 for c in colours.values())
     assert len({next(iter(c)) for c in colours.values()}) == 3
+
+
+def test_a_fit_plans_with_the_true_reward_where_the_family_knows_it(tmp_path):
+    """``true_reward: true`` (the reward-learning diagnostic): the cartpole plans every phase
+    on its true reward; a family without a known model is refused before anything is
+    written."""
+    config = tmp_path / "c.yaml"
+    config.write_text("true_reward: true\n")
+    run = tmp_path / "run"
+    r = invoke("fit", "--preset", "smoke", "--config", config, "--run-dir", run, "--quiet")
+    assert r.exit_code == 0, r.output
+    assert yaml.safe_load((run / "config.yaml").read_text())["true_reward"] is True
+    assert invoke("evaluate", "--run-dir", run, "--episodes", 1, "--quiet").exit_code == 0
+    ant = tmp_path / "ant"
+    r = invoke("fit", "--env", "crippled-leg-direction-ant", "--preset", "smoke", "--config",
+               config, "--run-dir", ant, "--quiet")
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert "has no known reward" in r.output and not ant.exists()

@@ -393,3 +393,52 @@ def test_per_task_known_models_plan_each_task_on_its_own_dynamics() -> None:
     actions = planner.plan_tasks(torch.zeros(2, 1), tasks=[0, 2])
     assert actions[0].item() == pytest.approx(-0.5, abs=0.1)
     assert actions[1].item() == pytest.approx(0.8, abs=0.15)
+
+
+@pytest.mark.parametrize("per_task", [False, True])
+def test_planning_with_the_true_reward_scores_each_tasks_predicted_states(per_task: bool) -> None:
+    """``LearnedModel(true_reward=...)``: the learned dynamics, each planned task's own known
+    reward on the predicted transitions (rows regrouped by task and back), in the fused
+    rollout and the generic one alike; the reward net plays no part."""
+    from ghp_pyro.planning.rollout import evaluate_action_sequences
+
+    goals = torch.tensor([-0.5, 0.3, 0.8, 1.5])
+
+    def reward(o, a, o2, z, tasks):  # rows grouped by task: [T, R, ds]
+        return -(o2[..., 0] - goals[tasks][:, None]).square() + 0.1 * a[..., 0] - o[..., 1]
+
+    if per_task:
+        nets = [_random_nets(latent_dim=0, seed=s) for s in range(4)]
+        model = LearnedModel([d for d, _ in nets], [r for _, r in nets], sample_dynamics=False,
+                             true_reward=reward)
+        dz = 0
+    else:
+        model = LearnedModel(*_random_nets(), sample_dynamics=False, true_reward=reward)
+        dz = 4
+    tasks = torch.tensor([3, 0, 2])  # slots, not 0 ... T - 1
+    t, pop, horizon, k = 3, 6, 4, 2
+    z = torch.randn(t, 5, k, dz)
+    actions = torch.rand(t, pop, horizon, 2)
+    result = evaluate_action_sequences(model, torch.randn(t, 3), actions, z, z, tasks=tasks,
+                                       record=True)
+    o, o2 = result.observations[:-1], result.observations[1:]  # [H, T, pop, P, ds]
+    act = actions.permute(2, 0, 1, 3)[:, :, :, None]  # [H, T, pop, 1, da]
+    expected = (-(o2[..., 0] - goals[tasks][None, :, None, None]).square()
+                + 0.1 * act[..., 0] - o[..., 1])
+    torch.testing.assert_close(result.rewards, expected, rtol=1e-5, atol=1e-5)
+    for net in model.reward_nets:
+        with torch.no_grad():
+            for p in net.parameters():
+                p.add_(1.0)
+    again = evaluate_action_sequences(model, result.observations[0, :, 0, 0], actions, z, z,
+                                      tasks=tasks, record=True)
+    torch.testing.assert_close(again.rewards, result.rewards)
+    # The generic path (rows [M, R]: task-major per member when shared, M = T * E per task).
+    members = model.ensemble_size * (t if per_task else 1)
+    grid = torch.randn(model.ensemble_size, t, 8, 3)  # [E, T, R', ds]
+    rows = (grid.transpose(0, 1) if per_task else grid).reshape(members, -1, 3)
+    got = model.reward(rows, rows[..., :2], rows, None, tasks)
+    want = (-(grid[..., 0] - goals[tasks][None, :, None]).square() + 0.1 * grid[..., 0]
+            - grid[..., 1])
+    want = (want.transpose(0, 1) if per_task else want).reshape(members, -1)
+    torch.testing.assert_close(got, want)

@@ -131,6 +131,22 @@ class RowLayout:
         grid = slots.reshape(m, t, 1, k, d).expand(m, t, pop, k, d)
         return grid.reshape(m, self.rows, d)
 
+    def by_task(self, x: Tensor) -> Tensor:
+        """Rows grouped by task, in no particular order within one: ``[M, C * k, ...] ->
+        [T, E * population * k, ...]`` (what a known model's functions take)."""
+        t, rest = self.tasks, x.shape[2:]
+        if self.per_task:
+            return x.reshape(t, -1, *rest)
+        return x.reshape(self.ensemble_size, t, -1, *rest).transpose(0, 1).reshape(t, -1, *rest)
+
+    def from_task(self, y: Tensor) -> Tensor:
+        """The inverse of :meth:`by_task` for values per row: ``[T, E * population * k] ->
+        [M, C * k]``."""
+        if self.per_task:
+            return y.reshape(self.members, self.rows)
+        t, e = self.tasks, self.ensemble_size
+        return y.reshape(t, e, -1).transpose(0, 1).reshape(e, self.rows)
+
     def per_candidate(self, x: Tensor) -> Tensor:
         """Rows back to candidates: ``[M, C * k, ...] -> [T, population, P, ...]``."""
         t, e, pop, k = self.tasks, self.ensemble_size, self.population, self.per_member
@@ -283,6 +299,11 @@ class LearnedModel(PlanningModel):
         batched matmul, so that the batch divides evenly among CPU threads; ``None`` picks
         ``threads / gcd(M, threads)`` on CPU (2 for 5 members on 2 threads: 10% faster,
         measured) and 1 on CUDA.
+    :param true_reward: plan with this reward instead of the reward net's: a known model's
+        ``(obs, act, next_obs, z, tasks) -> [T, R]`` on rows grouped by task (the planned
+        tasks' indices last, as :class:`FunctionModel`'s), e.g. the second function of
+        :meth:`~ghp_pyro.envs.families.TaskFamily.known_models`; a diagnostic of how much of
+        the gap to the oracle is reward learning (``Config.true_reward``).
     """
 
     def __init__(
@@ -292,8 +313,10 @@ class LearnedModel(PlanningModel):
         sample_dynamics: bool = True,
         block_rows: int | None = None,
         row_groups: int | None = None,
+        true_reward: RewardFn | None = None,
     ) -> None:
         self.per_task = not isinstance(dynamics_net, GaussianEnsemble)
+        self.true_reward = true_reward
         dyn = list(dynamics_net) if self.per_task else [dynamics_net]
         rew = list(reward_net) if self.per_task else [reward_net]
         if not dyn or len(dyn) != len(rew):
@@ -361,6 +384,15 @@ class LearnedModel(PlanningModel):
 
     def reward(self, obs: Tensor, act: Tensor, next_obs: Tensor, z: Tensor,
                tasks: Tensor) -> Tensor:
+        if self.true_reward is not None:  # rows [M, R] of a shared model: M = E, task-major
+            m, t = obs.shape[0], len(tasks)
+            group = (lambda x: x.reshape(t, -1, x.shape[-1])) if self.per_task else (
+                lambda x: x.reshape(m, t, -1, x.shape[-1]).transpose(0, 1).reshape(
+                    t, -1, x.shape[-1]))
+            r = self.true_reward(group(obs), group(act), group(next_obs), None, tasks)
+            if self.per_task:
+                return r.reshape(m, -1)
+            return r.reshape(t, m, -1).transpose(0, 1).reshape(m, -1)
         return self.reward_distribution(obs, act, next_obs, z, tasks)[0][..., 0]
 
     def start_rollout(
@@ -447,6 +479,7 @@ class _LearnedRollout:
         self.head_out = torch.empty(m * n * 2 * ds, **new)
         self.rewards = torch.empty(m, rows, 1, **new)
         self.sample_reward = sample_reward
+        self.true_reward, self.layout, self.tasks = model.true_reward, layout, tasks
 
     def _pre(self, net: FoldedEnsemble, inputs: Tensor) -> Tensor:
         n = inputs.shape[1]
@@ -470,6 +503,8 @@ class _LearnedRollout:
             torch.add(self.dyn_in[:, r0:r1, :ds], mean, out=o2)
             if self.dyn_noise is not None:
                 o2.addcmul_(self.dyn.std_of_raw(raw), self.dyn_noise[t, :, r0:r1])
+            if self.true_reward is not None:
+                continue  # after every block, below
             h = self.rew.trunk(self._pre(self.rew, self.rew_in[:, r0:r1]), self.buffers)
             r = self.rewards[:, r0:r1]
             if self.rew_noise is None:
@@ -478,4 +513,10 @@ class _LearnedRollout:
                 mean, raw = self.rew.head(h, self.head_out)
                 torch.addcmul(mean, self.rew.std_of_raw(raw), self.rew_noise[t, :, r0:r1],
                               out=r)
+        if self.true_reward is not None:
+            by_task = self.layout.by_task
+            r = self.true_reward(by_task(self.dyn_in[..., :ds]),
+                                 by_task(self.dyn_in[..., ds:ds + da]), by_task(next_obs), None,
+                                 self.tasks)
+            self.rewards[..., 0] = self.layout.from_task(r)
         return next_obs, self.rewards[..., 0]
