@@ -34,6 +34,7 @@ from ghp_pyro.runs import (
     keep_structure,
     own_structure,
     point_latest,
+    provenance,
     versions,
     write_summary,
     write_text,
@@ -203,5 +204,5 @@ def summarize_fit(cfg: Config, rd: RunDir, total_steps: int, wall: float) -> dic
     return write_summary(rd, {
         "env": cfg.env, "structure": cfg.structure, "seed": cfg.seed, "preset": cfg.preset,
         "total_steps": total_steps, "wall_s": round(wall, 2),
-        "threads": torch.get_num_threads(), "versions": versions(),
+        "threads": torch.get_num_threads(), "versions": versions(), **provenance(),
     }, last)

@@ -231,6 +231,30 @@ def point_latest(run_dir: Path) -> None:
         pass
 
 
+def provenance() -> dict[str, str | None]:
+    """Where a run ran: the CPU model (fits are deterministic per seed and CPU, not across
+    CPUs) and the git commit of the ghp-pyro source it imported, with ``+dirty`` when that
+    tree had uncommitted changes (``None`` outside a git checkout)."""
+    import subprocess
+
+    from ghp_pyro.machine import cpu_model
+
+    source = Path(__file__).resolve().parent
+
+    def git(*args: str) -> str | None:
+        try:
+            out = subprocess.run(["git", "-C", str(source), *args], capture_output=True,
+                                 text=True, timeout=10)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return out.stdout.strip() if out.returncode == 0 else None
+
+    commit = git("rev-parse", "HEAD")
+    if commit and git("status", "--porcelain", "--untracked-files=no", "--", "."):
+        commit += "+dirty"
+    return {"cpu": cpu_model(), "commit": commit}
+
+
 def versions() -> dict[str, str]:
     import gymnasium
     import mujoco

@@ -71,6 +71,13 @@ def test_smoke_fit_adapt_evaluate_plot(tmp_path, env, structure):
     summary = json.loads((run / "summary.json").read_text())
     assert summary["env"] == env and summary["total_steps"] == metrics[-1]["total_steps"]
     assert summary["threads"] == 1
+    # where it ran: the CPU (fits are deterministic per seed and CPU) and the source's commit
+    from ghp_pyro.machine import cpu_model
+    assert summary["cpu"] == cpu_model() and summary["cpu"]
+    git = subprocess.run(["git", "-C", str(Path(__file__).parent), "rev-parse", "HEAD"],
+                         capture_output=True, text=True)
+    if git.returncode == 0:  # a checkout: its commit, marked where the tree was edited
+        assert summary["commit"].split("+")[0] == git.stdout.strip()
     assert torch.load(run / "checkpoint.pt", weights_only=True)["episode"] == len(metrics)
 
     r = invoke("adapt", "--run-dir", run, "--task", "holdout", "--quiet")

@@ -51,6 +51,7 @@ from ghp_pyro.runs import (
     RunError,
     on_device,
     point_latest,
+    provenance,
     versions,
     write_summary,
 )
@@ -351,5 +352,5 @@ def summarize_pearl(cfg: PearlConfig, rd: RunDir, total_steps: int, wall: float)
         "tasks": cfg.tasks, "total_steps": total_steps, "wall_s": round(wall, 2),
         "threads": torch.get_num_threads(),
         "iterations": max([m.get("iteration", -1) for m in metrics], default=-1) + 1,
-        "versions": versions(),
+        "versions": versions(), **provenance(),
     }, list(last.values()))
