@@ -22,6 +22,7 @@ lies below, and is *inconclusive* otherwise.
 
 from __future__ import annotations
 
+import math
 from collections import defaultdict
 from pathlib import Path
 
@@ -50,6 +51,11 @@ COMPARISONS = (
     ("strong", "holdout_first", "structured", "generalist"),
     ("strong", "holdout_first", "structured", "specialist"),
 )
+
+#: The comparisons of ``docs/PROTOCOL.md``: the Specialist meets a test task by learning from
+#: scratch, so it is left out of the generalization comparisons (its transfer ones stay).
+PROTOCOL_COMPARISONS = tuple(c for c in COMPARISONS
+                             if not (c[0] != "transfer" and "specialist" in c[2:]))
 
 #: (phase, what a point is): the curves of :func:`curves`.
 CURVES = {
@@ -215,6 +221,79 @@ def seed_interval(diff: Values) -> tuple[float, float, int]:
     return float(mean - half), float(mean + half), g
 
 
+def t_two_sided_p(t: float, df: int) -> float:
+    """Two-sided p-value of Student's t statistic ``t`` with ``df`` degrees of freedom:
+    ``I_x(df / 2, 1 / 2)`` at ``x = df / (df + t^2)``, the regularized incomplete beta by its
+    continued fraction (Lentz's method)."""
+    if not np.isfinite(t):
+        return 0.0
+    x, a, b = df / (df + t * t), df / 2.0, 0.5
+    if x >= 1.0:
+        return 1.0
+    front = np.exp(math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b)
+                   + a * np.log(x) + b * np.log1p(-x)) / a
+    tiny, c, d = 1e-300, 1.0, 1.0 - (a + b) * x / (a + 1.0)
+    d = 1.0 / (d if abs(d) > tiny else tiny)
+    f = d
+    for m in range(1, 300):
+        for numerator in (m * (b - m) * x / ((a + 2 * m - 1) * (a + 2 * m)),
+                          -(a + m) * (a + b + m) * x / ((a + 2 * m) * (a + 2 * m + 1))):
+            d = 1.0 + numerator * d
+            d = 1.0 / (d if abs(d) > tiny else tiny)
+            c = 1.0 + numerator / c
+            c = c if abs(c) > tiny else tiny
+            f *= c * d
+        if abs(c * d - 1.0) < 1e-12:
+            break
+    return float(min(1.0, front * f))
+
+
+def holm(pvalues: list[float]) -> list[float]:
+    """Holm's step-down adjustment of ``pvalues`` (family-wise error), in their order."""
+    m = len(pvalues)
+    order = sorted(range(m), key=lambda i: pvalues[i])
+    adjusted, running = [0.0] * m, 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (m - rank) * pvalues[i]))
+        adjusted[i] = running
+    return adjusted
+
+
+def seed_test(diff: Values) -> dict:
+    """The paired difference with seeds as the units: each seed's mean over its tasks, their
+    mean (``effect``), 95% t-interval (``lo``, ``hi``) and two-sided t-test p-value."""
+    seeds = sorted({s for s, _ in diff})
+    per_seed = [float(np.mean([v for (s, _), v in diff.items() if s == k])) for k in seeds]
+    if len(per_seed) < 2:
+        effect = per_seed[0] if per_seed else np.nan
+        return {"effect": effect, "lo": effect, "hi": effect, "p": np.nan, "seeds": len(seeds),
+                "per_seed": per_seed}
+    effect, lo, hi = t_interval(per_seed)
+    sd = float(np.std(per_seed, ddof=1))
+    t = effect / (sd / np.sqrt(len(per_seed))) if sd > 0 else np.copysign(np.inf, effect)
+    return {"effect": effect, "lo": lo, "hi": hi, "p": t_two_sided_p(t, len(per_seed) - 1),
+            "seeds": len(seeds), "per_seed": per_seed}
+
+
+def holm_verdicts(tests: list[dict], level: float = 0.05) -> list[str]:
+    """The protocol's rule (``docs/PROTOCOL.md``): a comparison *holds* when its
+    Holm-adjusted p-value is below ``level`` and its effect is positive, is *reversed* when
+    below and negative, *inconclusive* otherwise (fewer than 2 seeds: *too few*). Sets each
+    test's ``p_holm``."""
+    usable = [i for i, t in enumerate(tests) if t["seeds"] >= 2]
+    for i, adjusted in zip(usable, holm([tests[i]["p"] for i in usable])):
+        tests[i]["p_holm"] = adjusted
+    out = []
+    for t in tests:
+        if t["seeds"] < 2:
+            out.append("too few")
+        elif t["p_holm"] < level:
+            out.append("holds" if t["effect"] > 0 else "reversed")
+        else:
+            out.append("inconclusive")
+    return out
+
+
 def verdict(lo: float, hi: float, n: int = 2) -> str:
     """``holds`` when the interval lies above 0; ``too few`` with fewer than 2 values."""
     if n < 1 or np.isnan(lo):
@@ -307,3 +386,19 @@ def _curve_tables(per_phase: dict, key: str, fmt: str) -> list[str]:
             text.append(f"| {structure} | " + " | ".join(cells) + " |")
         text.append("")
     return text
+
+
+def protocol_verdicts(run_dirs: list[Path], key: str = "oracle_fraction") -> list[dict]:
+    """The comparisons of ``docs/PROTOCOL.md`` decided by its rule: per comparison the
+    per-seed paired differences, their mean (the effect, in ``key``'s units), 95% t-interval
+    over seeds, the paired t-test's p-value and its Holm adjustment over all comparisons,
+    and the verdict (:func:`holm_verdicts`)."""
+    values = collect(run_dirs, key)
+    tests = []
+    for claim, metric, a, b in PROTOCOL_COMPARISONS:
+        va, vb = values[metric].get(a, {}), values[metric].get(b, {})
+        diff = {k: va[k] - vb[k] for k in sorted(set(va) & set(vb))}
+        tests.append({"claim": claim, "metric": metric, "a": a, "b": b, **seed_test(diff)})
+    for test, v in zip(tests, holm_verdicts(tests)):
+        test["verdict"] = v
+    return tests

@@ -220,3 +220,31 @@ def test_claims_plot_draws_a_comparison_row_with_one_seed_or_many(runs, tmp_path
         assert {c["seeds"] for c in report["return"]["comparisons"]} == {3 if name == "all" else 1}
         png = plot_claims(report, tmp_path / f"{name}.png").read_bytes()
         assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
+
+
+def test_t_test_p_values_and_holms_adjustment_match_their_tables():
+    for df in (1, 4, 9, 29):  # the t quantile's own two-sided 5%
+        assert claims.t_two_sided_p(claims.t_quantile_975(df), df) == pytest.approx(0.05, abs=1e-4)
+    assert claims.t_two_sided_p(3.250, 9) == pytest.approx(0.01, abs=1e-4)  # a t table's 99.5%
+    assert claims.t_two_sided_p(0.0, 9) == 1.0
+    assert claims.holm([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02])
+
+
+def test_the_protocol_decides_each_comparison_over_seeds_with_holm(runs):
+    """Seeds are the units; the Specialist is out of the generalization comparisons."""
+    tests = claims.protocol_verdicts(runs, key="return")
+    assert len(tests) == 8 and not any(t["b"] == "specialist" and t["claim"] != "transfer"
+                                       for t in tests)
+    by = {(t["metric"], t["a"], t["b"]): t for t in tests}
+    # structured - generalist on the training tasks: 30 + seed against 12, 3 seeds
+    t = by["train_mean", "structured", "generalist"]
+    assert t["seeds"] == 3 and t["per_seed"] == pytest.approx([18.0, 19.0, 20.0])
+    assert t["effect"] == pytest.approx(19.0) and t["verdict"] == "holds"
+    assert t["p"] <= t["p_holm"] <= 1
+    # structured - generalist on holdout: 12, 10, 8 over the seeds
+    t = by["holdout_first", "structured", "generalist"]
+    assert t["per_seed"] == pytest.approx([12.0, 10.0, 8.0])
+    assert t["p"] == pytest.approx(claims.t_two_sided_p(10.0 / (2.0 / 3**0.5), 2))
+    assert t["p_holm"] >= t["p"]
+    # joint - generalist on the weak tasks: 14 each seed, no spread: holds
+    assert by["weak_first", "joint", "generalist"]["verdict"] == "holds"
