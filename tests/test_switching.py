@@ -100,7 +100,8 @@ def test_without_a_switch_change_handling_leaves_the_adaptation_as_it_was(smoke_
                "--change-threshold", 1e9, "--quiet")
     assert r.exit_code == 0, r.output
     plain = read_jsonl(smoke_run / "adapt" / "holdout" / "metrics.jsonl")
-    handled = read_jsonl(smoke_run / "adapt" / "holdout_reset" / "metrics.jsonl")
+    handled = read_jsonl(smoke_run / "adapt" / "holdout_reset_threshold-1e+09"
+                         / "metrics.jsonl")
     keys = set(plain[0]) - {"wall_s"}
     assert [{k: m[k] for k in keys} for m in plain] == [{k: m[k] for k in keys}
                                                         for m in handled]
