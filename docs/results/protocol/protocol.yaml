@@ -1,0 +1,9 @@
+# Issue #27's protocol runs (docs/PROTOCOL.md): the cpu preset, with
+env: cartpole-swingup
+preset: cpu
+loop:
+  rounds: 16          # the budget rule on the pilot fits (docs/results/protocol/budget.py)
+train:
+  specialist_steps: 300   # per task model and round: twice the shared model's per transition
+adapt:
+  lr_multiplier: 50   # chosen on the validation split (docs/results/protocol/validation.py)
