@@ -123,17 +123,35 @@ def main(runs: list[str], split_wanted: str | None = None) -> None:
             diffs[kind].append(d)
             print(f"| {kind} | {seed} | {v['continue'][0]:.1f} | {v['factor'][0]:.1f} | "
                   f"{d[0]:+.1f} | {v['continue'][1]:.3f} | {v['factor'][1]:.3f} | {d[1]:+.3f} |")
+    report_intervals("factor - continue", diffs)
+    for other in ("reset",):  # where those runs exist: every latent back to the prior
+        more = defaultdict(list)
+        for (kind, _), v in sorted(per_seed.items()):
+            if {"continue", other} <= set(v):
+                more[kind].append(v[other] - v["continue"])
+        if more:
+            report_intervals(f"{other} - continue", more)
+            means = {(k, m): float(np.mean([per_seed[k2, s][m][0] for k2, s in per_seed
+                                            if k2 == k and m in per_seed[k2, s]]))
+                     for k in more for m in ("continue", "factor", other)}
+            print("\nmean recovery steps over seeds: " + "; ".join(
+                f"{k}: continue {means[k, 'continue']:.1f}, factor {means[k, 'factor']:.1f}, "
+                f"{other} {means[k, other]:.1f}" for k in more))
+
+
+def report_intervals(label: str, diffs: dict) -> None:
+    """The mean per-seed paired difference and its 95% t-interval over seeds, per switch."""
     t975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365}
     for kind, d in diffs.items():
         d = np.array(d)
         n = len(d)
         for col, what, fmt in ((0, "recovery steps", "+.2f"), (1, "oracle fraction after", "+.3f")):
             if n < 2:
-                print(f"\n{kind}: factor - continue, one seed: {d[0, col]:{fmt}} ({what})")
+                print(f"\n{kind}: {label}, one seed: {d[0, col]:{fmt}} ({what})")
                 continue
             mean, sd = float(d[:, col].mean()), float(d[:, col].std(ddof=1))
             half = t975[n - 1] * sd / math.sqrt(n)
-            print(f"\n{kind}: factor - continue over {n} seeds, {what}: mean {mean:{fmt}}, "
+            print(f"\n{kind}: {label} over {n} seeds, {what}: mean {mean:{fmt}}, "
                   f"sd {sd:.3f}, 95% t-interval [{mean - half:{fmt}}, {mean + half:{fmt}}]")
 
 if __name__ == "__main__":
