@@ -28,7 +28,7 @@ from ghp_pyro.cli.common import (
 from ghp_pyro.cli.pearl import pearl
 from ghp_pyro.cli.sweep import sweep
 from ghp_pyro.cli.toy import toy
-from ghp_pyro.config import DEVICES
+from ghp_pyro.config import DEVICES, ON_CHANGE
 from ghp_pyro.envs.families import FAMILIES, get_family
 
 
@@ -232,7 +232,7 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
               help="Change the test tasks during their episodes: after STEP steps of every "
                    "episode (or of episode EPISODE, counted from 1) the named factors take "
                    "new values, the others keep theirs, e.g. 2@50:goal_x=1.0. Repeatable.")
-@click.option("--on-change", type=click.Choice(("continue", "reset", "factor")), default=None,
+@click.option("--on-change", type=click.Choice(ON_CHANGE), default=None,
               help="What adaptation does about a change it detects: continue (as without "
                    "one), reset (every test latent back to its prior) or factor (the "
                    "suspected factors' latents alone), then adapt on the data since. "

@@ -77,6 +77,13 @@ class Agent:
         return self.act_tasks(np.asarray(obs)[None], [0])[0]
 
 
+def check_true_reward(cfg: Config) -> None:
+    """``cfg.true_reward`` needs a family that knows its reward: else a one-line error."""
+    if cfg.true_reward and not get_family(cfg.env).has_known_model:
+        raise ConfigError(f"true_reward: {cfg.env} has no known reward; valid: families with "
+                          "a known model (cartpole-swingup)")
+
+
 def make_planner(structures: Structure | Sequence[Structure], env: gym.Env, cfg: Config,
                  phase: str, tasks: Sequence[Task] | None = None) -> CEMPlanner:
     """A CEM planner on the nets of a structure (or of one structure per task) with the
@@ -85,11 +92,9 @@ def make_planner(structures: Structure | Sequence[Structure], env: gym.Env, cfg:
     family = get_family(cfg.env)
     true_reward = None
     if cfg.true_reward:
+        check_true_reward(cfg)
         if tasks is None:
             raise ValueError("planning with the true reward needs the tasks planned")
-        if not family.has_known_model:
-            raise ConfigError(f"true_reward: {family.name} has no known reward; valid: "
-                              "families with a known model (cartpole-swingup)")
         true_reward = family.known_models(list(tasks), env)[1]
     if isinstance(structures, Structure):
         model = LearnedModel(structures.dynamics, structures.reward, true_reward=true_reward)

@@ -73,6 +73,10 @@ class LoopConfig:
         validation.at_least(self, 0, "rounds")
 
 
+#: What adaptation does about a detected change of a test task (:mod:`ghp_pyro.switching`).
+ON_CHANGE = ("continue", "reset", "factor")
+
+
 @dataclass
 class AdaptConfig:
     """Test-time inference (the paper's protocol by default).
@@ -106,7 +110,7 @@ class AdaptConfig:
         validation.at_least(self, 1, "every", "iterations", "episodes", "eval_episodes")
         validation.positive(self, "lr_multiplier", "change_threshold")
         validation.number(self, "done_penalty")
-        validation.one_of(self, "on_change", ("continue", "reset", "factor"))
+        validation.one_of(self, "on_change", ON_CHANGE)
         if not all(isinstance(s, str) for s in self.switches):
             raise ValueError(f"switches must be strings like 2@50:goal_x=1.0, got "
                              f"{list(self.switches)!r}")

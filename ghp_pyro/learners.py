@@ -21,10 +21,10 @@ import numpy as np
 import pyro
 import torch
 
-from ghp_pyro.agents import Agent, make_agent
+from ghp_pyro.agents import Agent, check_true_reward, make_agent
 from ghp_pyro.buffer import Context, ReplayBuffer, task_context
 from ghp_pyro.checkpoint import CheckpointError, missing_keys
-from ghp_pyro.config import Config, ConfigError
+from ghp_pyro.config import Config
 from ghp_pyro.envs.families import Task, TaskFamily, get_family
 from ghp_pyro.episodes import TaskPolicy, env_dims, reseed
 from ghp_pyro.inference import Adapter, Trainer
@@ -319,9 +319,7 @@ def _check_settings(cfg: Config) -> None:
     if cfg.structure_args and not str(cfg.structure).endswith(".py"):
         raise StructureError(f"structure_args ({', '.join(cfg.structure_args)}) are settings of "
                              f"a structure file; the built-in {cfg.structure} takes none")
-    if cfg.true_reward and not get_family(cfg.env).has_known_model:
-        raise ConfigError(f"true_reward: {cfg.env} has no known reward; valid: families with "
-                          "a known model (cartpole-swingup)")
+    check_true_reward(cfg)
 
 
 def check_builds(cfg: Config) -> None:

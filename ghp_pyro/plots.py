@@ -194,10 +194,7 @@ def _plot_learning(runs: list[RunDir], path: Path) -> Path:
     ax.set_ylabel("episode return (training tasks)")
     ax.set_title("Learning curves (mean, 95% bootstrap CI over (seed, task) pairs)", fontsize=10)
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def _adapt_metrics_paths(rd: RunDir) -> list[Path]:
@@ -242,10 +239,7 @@ def _plot_adaptation(runs: list[RunDir], path: Path) -> Path | None:
         ax.set_xlabel("test episode")
         ax.set_ylabel("return")
         ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def _posterior_run(runs: list[RunDir]):
@@ -292,6 +286,14 @@ def _site_rows(run, site: str, rows: int) -> tuple[list[str], list[int]]:
         if rows == len(values):
             return [str(v) for v in values], _seen_contexts(run, factor)
     return [str(i) for i in range(rows)], list(range(rows))
+
+
+def _save(fig, path: Path) -> Path:
+    """Lay out, write and close a figure; its path."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
 
 
 LINE_STYLES = ("-", "--", ":", "-.")
@@ -349,10 +351,7 @@ def _plot_posteriors(run, posterior: dict, path: Path) -> Path | None:
         ax.set_xlabel("adaptation round")
         ax.set_ylabel("posterior mean")
         ax.legend(fontsize=6)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def _seen_contexts(run, factor: str) -> list[int]:
@@ -410,10 +409,7 @@ def plot_claims(claims: dict, path: Path) -> Path:
         ax.set_title(f"{claim}: thick over pairs, thin over seeds", fontsize=9)
     fig.suptitle("Top: mean and 95% bootstrap interval over (seed, task) pairs. Bottom: the "
                  "claims' paired differences, coloured by the verdict over seeds", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def plot_switch_traces(lines: list[dict], every: int, path: Path) -> Path | None:
@@ -443,7 +439,4 @@ def plot_switch_traces(lines: list[dict], every: int, path: Path) -> Path | None
         ax.set_xlabel("step (red dotted: change detected)")
         ax.set_ylabel("posterior mean")
         ax.legend(fontsize=6)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path)

@@ -31,13 +31,12 @@ from typing import Any
 import numpy as np
 
 from ghp_pyro.buffer import Context, ReplayBuffer
-from ghp_pyro.config import AdaptConfig, ConfigError
+from ghp_pyro.config import ON_CHANGE, AdaptConfig, ConfigError
 from ghp_pyro.envs.families import Task, TaskFamily
 from ghp_pyro.inference import transition_nll
 from ghp_pyro.runs import fraction, rounded
 from ghp_pyro.structure import Structure
 
-ON_CHANGE = ("continue", "reset", "factor")
 NETS = {"dynamics": "delta", "reward": "reward"}  # each net's observed site
 DEFAULT_THRESHOLD = AdaptConfig.change_threshold
 

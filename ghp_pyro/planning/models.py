@@ -132,20 +132,12 @@ class RowLayout:
         return grid.reshape(m, self.rows, d)
 
     def by_task(self, x: Tensor) -> Tensor:
-        """Rows grouped by task, in no particular order within one: ``[M, C * k, ...] ->
-        [T, E * population * k, ...]`` (what a known model's functions take)."""
-        t, rest = self.tasks, x.shape[2:]
-        if self.per_task:
-            return x.reshape(t, -1, *rest)
-        return x.reshape(self.ensemble_size, t, -1, *rest).transpose(0, 1).reshape(t, -1, *rest)
+        """Rows grouped by task (:func:`rows_by_task`)."""
+        return rows_by_task(x, self.tasks, self.per_task)
 
     def from_task(self, y: Tensor) -> Tensor:
-        """The inverse of :meth:`by_task` for values per row: ``[T, E * population * k] ->
-        [M, C * k]``."""
-        if self.per_task:
-            return y.reshape(self.members, self.rows)
-        t, e = self.tasks, self.ensemble_size
-        return y.reshape(t, e, -1).transpose(0, 1).reshape(e, self.rows)
+        """The inverse of :meth:`by_task` for values per row (:func:`rows_from_task`)."""
+        return rows_from_task(y, self.members, self.per_task)
 
     def per_candidate(self, x: Tensor) -> Tensor:
         """Rows back to candidates: ``[M, C * k, ...] -> [T, population, P, ...]``."""
@@ -156,6 +148,24 @@ class RowLayout:
         else:
             grid = x.reshape(e, t, pop, k, *rest).transpose(0, 1)
         return grid.transpose(1, 2).reshape(t, pop, e * k, *rest)
+
+
+def rows_by_task(x: Tensor, tasks: int, per_task: bool) -> Tensor:
+    """Rows ``[M, R, ...]`` of ``tasks`` tasks grouped by task, in no particular order within
+    one: ``[T, M * R / T, ...]`` (what a known model's functions take). A shared model's rows
+    are task-major within each member; a per-task model's members are ``(task, member)``."""
+    rest = x.shape[2:]
+    if per_task:
+        return x.reshape(tasks, -1, *rest)
+    return x.reshape(x.shape[0], tasks, -1, *rest).transpose(0, 1).reshape(tasks, -1, *rest)
+
+
+def rows_from_task(y: Tensor, members: int, per_task: bool) -> Tensor:
+    """The inverse of :func:`rows_by_task` for one value per row: ``[T, M * R / T] ->
+    [M, R]``."""
+    if per_task:
+        return y.reshape(members, -1)
+    return y.reshape(y.shape[0], members, -1).transpose(0, 1).reshape(members, -1)
 
 
 class PlanningModel:
@@ -384,15 +394,11 @@ class LearnedModel(PlanningModel):
 
     def reward(self, obs: Tensor, act: Tensor, next_obs: Tensor, z: Tensor,
                tasks: Tensor) -> Tensor:
-        if self.true_reward is not None:  # rows [M, R] of a shared model: M = E, task-major
-            m, t = obs.shape[0], len(tasks)
-            group = (lambda x: x.reshape(t, -1, x.shape[-1])) if self.per_task else (
-                lambda x: x.reshape(m, t, -1, x.shape[-1]).transpose(0, 1).reshape(
-                    t, -1, x.shape[-1]))
-            r = self.true_reward(group(obs), group(act), group(next_obs), None, tasks)
-            if self.per_task:
-                return r.reshape(m, -1)
-            return r.reshape(t, m, -1).transpose(0, 1).reshape(m, -1)
+        if self.true_reward is not None:
+            t = len(tasks)
+            r = self.true_reward(*(rows_by_task(x, t, self.per_task) for x in (obs, act, next_obs)),
+                                 None, tasks)
+            return rows_from_task(r, obs.shape[0], self.per_task)
         return self.reward_distribution(obs, act, next_obs, z, tasks)[0][..., 0]
 
     def start_rollout(
