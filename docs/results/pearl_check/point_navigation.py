@@ -1,0 +1,66 @@
+"""PEARL on 2-D point navigation, goals on a half circle (issue #28): does the port solve a
+family PEARL is known to solve?
+
+    python docs/results/pearl_check/point_navigation.py [--iterations 60] [--seed 0] \
+        [--hidden 128,128] [--json out.json]
+
+oyster's ``point-robot`` settings (:func:`~ghp_pyro.baselines.pearl.point_navigation.point_config`)
+with smaller nets by default (300 x 3 costs about 0.6 s a gradient step on a busy 2-core CPU).
+Every ``--eval-every`` iterations, PEARL's test protocol (one exploration episode with ``z``
+from the prior, two with ``z`` from the posterior) on the 20 held-out goals and on 20 of the
+training goals; prints and records the mean score (0: stay at the origin, 1: the best episode)
+and final distance to the goal per test episode.
+"""
+
+import argparse
+import json
+import time
+
+import torch
+
+from ghp_pyro.baselines.pearl.point_navigation import NUM_TRAIN, PointNavigationPearl, point_config
+
+
+def main(iterations: int, seed: int, hidden: tuple[int, ...], encoder_hidden: tuple[int, ...],
+         eval_every: int) -> dict:
+    cfg = point_config(seed=seed, hidden=hidden, encoder_hidden=encoder_hidden)
+    pearl = PointNavigationPearl(cfg)
+    curve, start = [], time.perf_counter()
+    for it in range(iterations):
+        losses = pearl.iteration(it)
+        if (it + 1) % eval_every == 0 or it + 1 == iterations:
+            test = pearl.test_goals(pearl.goals[NUM_TRAIN:])
+            train = pearl.test_goals(pearl.train_goals[:20], seed_offset=100)
+            row = {"iteration": it + 1, "total_steps": pearl.total_steps,
+                   "wall_s": round(time.perf_counter() - start, 1),
+                   "train_return": round(losses["train_return"], 3),
+                   "test": test, "train_goals": train}
+            curve.append(row)
+            print(f"iteration {it + 1} steps {pearl.total_steps}: test score per episode "
+                  + " ".join(f"{s:.3f}" for s in test["score"]) + ", final distance "
+                  + " ".join(f"{d:.3f}" for d in test["final_distance"])
+                  + "; train goals " + " ".join(f"{s:.3f}" for s in train["score"]),
+                  flush=True)
+    return {"seed": seed, "iterations": iterations, "hidden": list(hidden),
+            "encoder_hidden": list(encoder_hidden), "threads": torch.get_num_threads(),
+            "config": {k: v for k, v in cfg.to_dict().items()
+                       if k not in ("kind", "env", "tasks", "structure", "oracle_preset")},
+            "curve": curve}
+
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser()
+    p.add_argument("--iterations", type=int, default=60)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--hidden", default="128,128")
+    p.add_argument("--encoder-hidden", default="64,64")
+    p.add_argument("--eval-every", type=int, default=5)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--json", default=None, help="write the result here")
+    a = p.parse_args()
+    torch.set_num_threads(a.threads)
+    result = main(a.iterations, a.seed, tuple(int(x) for x in a.hidden.split(",")),
+                  tuple(int(x) for x in a.encoder_hidden.split(",")), a.eval_every)
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(result, f, indent=1)

@@ -1,0 +1,257 @@
+"""The protocol's report (docs/PROTOCOL.md), rebuilt from the committed per-run files.
+
+    python docs/results/protocol/report.py
+
+Reads the finished runs (a ``summary.json`` and both evaluations) under
+``docs/results/protocol/runs`` and, where there are any, the true-reward runs under
+``docs/results/protocol/true_reward_runs``. Writes into ``docs/results/protocol/``:
+
+- ``verdicts.md`` and ``verdicts.json``: the 8 comparisons decided by the protocol's rule
+  (per-seed paired differences, their t-interval, the paired t-test, Holm's correction), the
+  interval over (seed, task) pairs beside it, and each structure's metrics with the seeds'
+  t-interval, the Specialist's test episodes reported as learning from scratch;
+- ``learning_curves.png``: the training tasks' oracle fraction per round against the
+  environment steps (log axis), and the test episodes of both splits, mean over seeds with
+  the seeds' 95% t-interval;
+- ``true_reward.md`` and ``true_reward.png``: the reward-learning decomposition.
+
+Until every seed of the protocol has finished, the tables say how many have.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from ghp_pyro import claims  # noqa: E402
+from ghp_pyro.runs import RunDir, structure_of  # noqa: E402
+
+HERE = Path(__file__).parent
+SEEDS = 10  # the protocol's seeds per structure
+STRUCTURES = ("joint", "structured", "generalist", "specialist")
+COLOURS = {"joint": "tab:blue", "structured": "tab:red", "generalist": "tab:green",
+           "specialist": "tab:purple"}
+SPLITS = {"eval_weak": "weak (unseen combinations)", "eval_holdout": "holdout (goal x = 0.5)"}
+
+
+def finished(root: Path) -> list[Path]:
+    """The run directories under ``root`` with a summary and both evaluations."""
+    out = []
+    for d in sorted(p for p in root.glob("*_seed*") if p.is_dir()):
+        rd = RunDir(d)
+        if rd.summary.exists() and set(SPLITS) <= set(rd.adaptations()):
+            out.append(d)
+    return out
+
+
+def complete_seeds(runs: list[Path], structures=STRUCTURES) -> list[Path]:
+    """The runs of the seeds whose every structure has finished (a seed's runs are compared
+    with each other, so a seed counts only when whole)."""
+    by_seed = defaultdict(dict)
+    for d in runs:
+        by_seed[claims.seed_of(RunDir(d))][structure_of(RunDir(d))] = d
+    return [d for seed in sorted(by_seed) if set(structures) <= set(by_seed[seed])
+            for d in by_seed[seed].values()]
+
+
+def per_seed_rounds(rd: RunDir) -> tuple[list[float], list[int]]:
+    """The mean oracle fraction over the training tasks per round, and the total steps at
+    each round's end."""
+    planned = [m for m in rd.read_metrics() if m["phase"] == "train"]
+    tasks = len({m["task"] for m in planned})
+    rounds = [planned[i:i + tasks] for i in range(0, len(planned) - len(planned) % tasks, tasks)]
+    return ([float(np.mean([m["oracle_fraction"] or 0.0 for m in r])) for r in rounds],
+            [max(m["total_steps"] for m in r) for r in rounds])
+
+
+def per_seed_test(rd: RunDir, split: str) -> list[float]:
+    """The mean oracle fraction over a split's tasks per test episode."""
+    lines = rd.read_metrics(rd.adaptations()[split] / "metrics.jsonl")
+    by_episode = defaultdict(list)
+    for m in lines:
+        by_episode[m["episode"]].append(m["oracle_fraction"] or 0.0)
+    return [float(np.mean(by_episode[e])) for e in sorted(by_episode)]
+
+
+def interval_cells(values: list[float]) -> tuple[float, float, float]:
+    return claims.t_interval(values) if values else (np.nan, np.nan, np.nan)
+
+
+def pair_interval(runs: list[Path], metric: str, a: str, b: str) -> tuple[float, float]:
+    """The bootstrap interval over (seed, task) pairs of ``a - b`` (shown, deciding nothing)."""
+    values = claims.collect(runs, "oracle_fraction")[metric]
+    va, vb = values.get(a, {}), values.get(b, {})
+    diff = [va[k] - vb[k] for k in sorted(set(va) & set(vb))]
+    if not diff:
+        return np.nan, np.nan
+    _, lo, hi = claims.bootstrap_interval(diff)
+    return lo, hi
+
+
+def metric_table(runs: list[Path]) -> list[dict]:
+    """Each structure's metrics: mean over seeds of the per-seed means, t-interval."""
+    values = claims.collect(runs, "oracle_fraction")
+    rows = []
+    for structure in STRUCTURES:
+        row = {"structure": structure}
+        for metric in claims.METRICS:
+            per_pair = values[metric].get(structure, {})
+            seeds = sorted({s for s, _ in per_pair})
+            per_seed = [float(np.mean([v for (s, _), v in per_pair.items() if s == k]))
+                        for k in seeds]
+            row[metric] = interval_cells(per_seed)
+        rows.append(row)
+    return rows
+
+
+def verdict_markdown(tests: list[dict], pairs: list[tuple[float, float]], metrics: list[dict],
+                     seeds: list[int], commits: set, cpus: set) -> str:
+    status = ("all of the protocol's seeds" if len(seeds) >= SEEDS else
+              f"**provisional: {len(seeds)} of the protocol's {SEEDS} seeds** (the verdicts are "
+              f"decided only when all {SEEDS} are in)")
+    out = [f"Seeds {', '.join(map(str, seeds))}: {status}. CPU: {', '.join(sorted(cpus))}; "
+           f"commit: {', '.join(sorted(commits))}. Oracle fraction; effect = mean over seeds "
+           "of the per-seed paired difference a - b; interval: 95% t over seeds; p: paired "
+           "t-test over seeds, Holm-adjusted over the 8 comparisons.", "",
+           "| claim | comparison (metric) | effect | 95% interval (seeds) | Holm p | verdict | "
+           "(seed, task) pairs 95% |",
+           "|---|---|---:|---|---:|---|---|"]
+    for t, (plo, phi) in zip(tests, pairs):
+        p = t.get("p_holm", np.nan)
+        out.append(f"| {t['claim']} | {t['a']} - {t['b']} ({t['metric']}) | {t['effect']:+.3f} "
+                   f"| [{t['lo']:+.3f}, {t['hi']:+.3f}] | {p:.3f} | **{t['verdict']}** | "
+                   f"[{plo:+.3f}, {phi:+.3f}] |")
+    out += ["", "Each structure's metrics (mean over seeds, 95% t-interval over seeds). The "
+            "Specialist's test episodes are learning from scratch (a fresh model per test "
+            "task), not generalization, and enter no comparison.", "",
+            "| structure | " + " | ".join(claims.METRICS) + " |",
+            "|---|" + "---|" * len(claims.METRICS)]
+    for row in metrics:
+        cells = [f"{m:.3f} [{lo:.3f}, {hi:.3f}]" for m, lo, hi in
+                 (row[k] for k in claims.METRICS)]
+        out.append(f"| {row['structure']} | " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"
+
+
+def plot_curves(by_structure: dict[str, list[RunDir]], path: Path, title: str,
+                dashed: dict[str, list[RunDir]] | None = None) -> Path:
+    """Training oracle fraction per round against steps (log), then each split's episodes."""
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2), gridspec_kw={"width_ratios": [2, 1, 1]})
+    for style, groups in (("-", by_structure), ("--", dashed or {})):
+        for structure, rds in groups.items():
+            colour = COLOURS[structure]
+            label = structure if style == "-" else f"{structure}, true reward"
+            curves = [per_seed_rounds(rd) for rd in rds]
+            n = min(len(c[0]) for c in curves)
+            y = np.array([c[0][:n] for c in curves])
+            x = np.mean([c[1][:n] for c in curves], axis=0)
+            stats = np.array([interval_cells(list(y[:, r])) for r in range(n)])
+            axes[0].plot(x, stats[:, 0], style, color=colour, label=f"{label} ({len(rds)})")
+            axes[0].fill_between(x, stats[:, 1], stats[:, 2], color=colour, alpha=0.15)
+            if style == "--":
+                continue
+            for ax, split in zip(axes[1:], SPLITS):
+                y = np.array([per_seed_test(rd, split) for rd in rds])
+                stats = np.array([interval_cells(list(y[:, e])) for e in range(y.shape[1])])
+                e = np.arange(1, y.shape[1] + 1)
+                ax.plot(e, stats[:, 0], "-o", color=colour, ms=3, label=structure)
+                ax.fill_between(e, stats[:, 1], stats[:, 2], color=colour, alpha=0.15)
+    axes[0].set_xscale("log")
+    axes[0].set_xlabel("environment steps (all training tasks)")
+    axes[0].set_ylabel("oracle fraction, training tasks")
+    axes[0].legend(fontsize=8, title="structure (seeds)", title_fontsize=8)
+    for ax, split in zip(axes[1:], SPLITS):
+        ax.set_xlabel("test episode")
+        ax.set_title(SPLITS[split], fontsize=9)
+    axes[1].set_ylabel("oracle fraction")
+    if not dashed:
+        axes[2].legend(fontsize=8)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.suptitle(title + " (mean over seeds, 95% t-interval over seeds)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def grouped(runs: list[Path]) -> dict[str, list[RunDir]]:
+    out = defaultdict(list)
+    for d in runs:
+        out[structure_of(RunDir(d))].append(RunDir(d))
+    return {s: out[s] for s in STRUCTURES if s in out}
+
+
+def true_reward_report(protocol: list[Path], true_runs: list[Path]) -> str:
+    """Per (structure, seed): the training tasks' mean oracle fraction over the rounds with
+    the learned reward (the protocol's run) and with the true reward, and the share of the
+    learned-reward run's gap to the oracle that the true reward closes."""
+    learned = {(structure_of(RunDir(d)), claims.seed_of(RunDir(d))): RunDir(d) for d in protocol}
+    rows, shares = [], defaultdict(list)
+    for d in true_runs:
+        rd = RunDir(d)
+        key = (structure_of(rd), claims.seed_of(rd))
+        if key not in learned:
+            continue
+        lr, tr = (float(np.mean(per_seed_rounds(r)[0])) for r in (learned[key], rd))
+        share = (tr - lr) / (1.0 - lr)
+        shares[key[0]].append(share)
+        rows.append(f"| {key[0]} | {key[1]} | {lr:.3f} | {tr:.3f} | {share:.2f} |")
+    out = ["Training tasks, mean oracle fraction over all rounds (`train_mean`), the protocol's "
+           "run (learned reward) against the same seed with the planner on the true reward; "
+           "share = (true - learned) / (1 - learned), the part of the gap to the oracle that "
+           "knowing the reward closes.", "",
+           "| structure | seed | learned reward | true reward | share of the gap |",
+           "|---|---:|---:|---:|---:|", *rows, ""]
+    for structure, values in shares.items():
+        m, lo, hi = interval_cells(values)
+        out.append(f"- {structure}: share {m:.2f} [{lo:.2f}, {hi:.2f}] (95% t over "
+                   f"{len(values)} seeds)")
+    return "\n".join(out) + "\n"
+
+
+def main(runs_root: Path, true_root: Path, out: Path) -> None:
+    runs = complete_seeds(finished(runs_root))
+    if not runs:
+        raise SystemExit("no seed of the protocol has finished all four structures yet")
+    summaries = [json.loads(RunDir(d).summary.read_text()) for d in runs]
+    seeds = sorted({claims.seed_of(RunDir(d)) for d in runs})
+    tests = claims.protocol_verdicts(runs)
+    pairs = [pair_interval(runs, t["metric"], t["a"], t["b"]) for t in tests]
+    md = verdict_markdown(tests, pairs, metric_table(runs), seeds,
+                          {s.get("commit", "?") for s in summaries},
+                          {s.get("cpu", "?") for s in summaries})
+    (out / "verdicts.md").write_text(md)
+    (out / "verdicts.json").write_text(json.dumps(
+        {"seeds": seeds, "comparisons": tests}, indent=1, default=float) + "\n")
+    plot_curves(grouped(runs), out / "learning_curves.png",
+                f"cartpole-swingup, protocol budget, seeds {seeds[0]}-{seeds[-1]}")
+    print(md)
+    true_runs = finished(true_root) if true_root.is_dir() else []
+    if true_runs:
+        tr = true_reward_report(runs, true_runs)
+        (out / "true_reward.md").write_text(tr)
+        true_groups = grouped(true_runs)
+        tr_seeds = {claims.seed_of(rd) for rds in true_groups.values() for rd in rds}
+        plot_curves({s: [rd for rd in rds if claims.seed_of(rd) in tr_seeds]
+                     for s, rds in grouped(runs).items() if s in true_groups},
+                    out / "true_reward.png", "learned (solid) and true (dashed) reward",
+                    dashed=true_groups)
+        print(tr)
+
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--runs", type=Path, default=HERE / "runs")
+    p.add_argument("--true-reward-runs", type=Path, default=HERE / "true_reward_runs")
+    p.add_argument("--out", type=Path, default=HERE)
+    a = p.parse_args()
+    main(a.runs, a.true_reward_runs, a.out)
