@@ -1,11 +1,13 @@
 """PEARL on 2-D point navigation, goals on a half circle (issue #28): does the port solve a
 family PEARL is known to solve?
 
-    python docs/results/pearl_check/point_navigation.py [--iterations 60] [--seed 0] \
-        [--hidden 128,128] [--json out.json]
+    python docs/results/pearl_check/point_navigation.py [--iterations 150] [--seed 0] \
+        [--hidden 128,128] [--batch-size 64] [--json out.json]
 
 oyster's ``point-robot`` settings (:func:`~ghp_pyro.baselines.pearl.point_navigation.point_config`)
-with smaller nets by default (300 x 3 costs about 0.6 s a gradient step on a busy 2-core CPU).
+with smaller nets and RL batches by default (2 x 128 nets, 2 x 64 encoder, 64 RL transitions
+per task: oyster's 300 x 3 nets and 256 transitions cost about 0.6 s a gradient step on a busy
+2-core CPU, and 2 x 128 with 256 about 0.1 s).
 Every ``--eval-every`` iterations, PEARL's test protocol (one exploration episode with ``z``
 from the prior, two with ``z`` from the posterior) on the 20 held-out goals and on 20 of the
 training goals; prints and records the mean score (0: stay at the origin, 1: the best episode)
@@ -22,10 +24,16 @@ from ghp_pyro.baselines.pearl.point_navigation import NUM_TRAIN, PointNavigation
 
 
 def main(iterations: int, seed: int, hidden: tuple[int, ...], encoder_hidden: tuple[int, ...],
-         eval_every: int) -> dict:
-    cfg = point_config(seed=seed, hidden=hidden, encoder_hidden=encoder_hidden)
+         batch_size: int, eval_every: int, out: str | None = None) -> dict:
+    cfg = point_config(seed=seed, hidden=hidden, encoder_hidden=encoder_hidden,
+                       batch_size=batch_size)
     pearl = PointNavigationPearl(cfg)
     curve, start = [], time.perf_counter()
+    result = {"seed": seed, "iterations": iterations, "hidden": list(hidden),
+              "encoder_hidden": list(encoder_hidden), "threads": torch.get_num_threads(),
+              "config": {k: v for k, v in cfg.to_dict().items()
+                         if k not in ("kind", "env", "tasks", "structure", "oracle_preset")},
+              "curve": curve}
     for it in range(iterations):
         losses = pearl.iteration(it)
         if (it + 1) % eval_every == 0 or it + 1 == iterations:
@@ -41,26 +49,23 @@ def main(iterations: int, seed: int, hidden: tuple[int, ...], encoder_hidden: tu
                   + " ".join(f"{d:.3f}" for d in test["final_distance"])
                   + "; train goals " + " ".join(f"{s:.3f}" for s in train["score"]),
                   flush=True)
-    return {"seed": seed, "iterations": iterations, "hidden": list(hidden),
-            "encoder_hidden": list(encoder_hidden), "threads": torch.get_num_threads(),
-            "config": {k: v for k, v in cfg.to_dict().items()
-                       if k not in ("kind", "env", "tasks", "structure", "oracle_preset")},
-            "curve": curve}
+            if out:  # after every evaluation, so that a stopped run keeps its curve
+                with open(out, "w") as f:
+                    json.dump(result, f, indent=1)
+    return result
 
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser()
-    p.add_argument("--iterations", type=int, default=60)
+    p.add_argument("--iterations", type=int, default=150)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--hidden", default="128,128")
     p.add_argument("--encoder-hidden", default="64,64")
+    p.add_argument("--batch-size", type=int, default=64, help="RL transitions per task")
     p.add_argument("--eval-every", type=int, default=5)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", default=None, help="write the result here")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
-    result = main(a.iterations, a.seed, tuple(int(x) for x in a.hidden.split(",")),
-                  tuple(int(x) for x in a.encoder_hidden.split(",")), a.eval_every)
-    if a.json:
-        with open(a.json, "w") as f:
-            json.dump(result, f, indent=1)
+    main(a.iterations, a.seed, tuple(int(x) for x in a.hidden.split(",")),
+         tuple(int(x) for x in a.encoder_hidden.split(",")), a.batch_size, a.eval_every, a.json)
