@@ -52,6 +52,10 @@ def _iteration_postfix(line: dict) -> str:
               help="train: the family's training tasks (PEARL); wide: the larger 'wide' task "
                    "set, never the weak or holdout tasks (PEARL-N). Default: train.")
 @click.option("--seed", type=int, default=None, help="Run seed (default 0).")
+@click.option("--reward-scale", type=float, default=None,
+              help="The reward's multiplier in SAC's Bellman target, which sets the entropy "
+                   "trade-off (SAC in its first form has no learned temperature): larger is "
+                   "greedier. Default: the preset's, 5 as in the original.")
 @click.option("--run-dir", default=None,
               help="Run directory (default: runs/<env>_pearl_seed<seed>, or "
                    "runs/<env>_pearl-wide_seed<seed> with --tasks wide).")
@@ -60,7 +64,8 @@ def _iteration_postfix(line: dict) -> str:
 @threads_option
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def pearl(env_name: str | None, preset_name: str | None, task_set: str | None,
-          seed: int | None, run_dir: str | None, resume: bool, quiet: bool) -> None:
+          seed: int | None, reward_scale: float | None, run_dir: str | None, resume: bool,
+          quiet: bool) -> None:
     """Train PEARL (Rakelly et al., ICML 2019), the model-free meta-RL baseline.
 
     SAC with twin Q nets, a value net and a tanh-Gaussian policy, conditioned on a task latent
@@ -80,7 +85,8 @@ def pearl(env_name: str | None, preset_name: str | None, task_set: str | None,
                 fail(f"unknown {what} {value!r}; valid: {', '.join(valid)}")
         if env_name is not None:
             env_name = get_family(env_name).name
-        cfg, run_dir = _resolve(env_name, preset_name, task_set, seed, run_dir, resume)
+        cfg, run_dir = _resolve(env_name, preset_name, task_set, seed, reward_scale, run_dir,
+                                resume)
 
     banner = (f"pearl ({cfg.structure}) on {cfg.env} ({cfg.preset} preset, seed {cfg.seed}) "
               f"-> {run_dir}")
@@ -99,10 +105,12 @@ def pearl(env_name: str | None, preset_name: str | None, task_set: str | None,
 
 
 def _resolve(env_name: str | None, preset_name: str | None, task_set: str | None,
-             seed: int | None, run_dir: str | None, resume: bool) -> tuple[PearlConfig, str]:
+             seed: int | None, reward_scale: float | None, run_dir: str | None, resume: bool
+             ) -> tuple[PearlConfig, str]:
     """The config and run directory of the command (bad input raises one-line errors)."""
+    top = {k: v for k, v in (("seed", seed), ("reward_scale", reward_scale)) if v is not None}
     fresh = pearl_preset(env_name or DEFAULT_ENV, preset_name or "cpu", task_set or "train",
-                         **({} if seed is None else {"seed": seed}))
+                         **top)
     run_dir = run_dir or str(default_run_dir(fresh))
     path = Path(run_dir)
     if not resume:
@@ -116,8 +124,10 @@ def _resolve(env_name: str | None, preset_name: str | None, task_set: str | None
     if RunDir(path).kind != KIND:
         fail(f"--resume: {run_dir} holds a GHP-MDP run, not a PEARL run")
     cfg = PearlConfig.load(path / "config.yaml")
-    held = {"env": cfg.env, "task set": cfg.tasks, "seed": cfg.seed, "preset": cfg.preset}
-    given = {what: value for what, value in zip(held, (env_name, task_set, seed, preset_name))
+    held = {"env": cfg.env, "task set": cfg.tasks, "seed": cfg.seed, "preset": cfg.preset,
+            "reward scale": cfg.reward_scale}
+    given = {what: value for what, value in
+             zip(held, (env_name, task_set, seed, preset_name, reward_scale))
              if value is not None}
     if diff := first_difference({what: held[what] for what in given}, given):
         what, saved, value = diff

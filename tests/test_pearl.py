@@ -11,6 +11,7 @@ from click.testing import CliRunner
 
 from ghp_pyro.baselines.pearl import (
     ContextEncoder,
+    PearlConfig,
     PearlLearner,
     PearlRun,
     TaskBuffers,
@@ -215,12 +216,15 @@ def test_resume_continues_exactly_and_a_bad_checkpoint_is_named(tmp_path):
 
 def test_cli_smoke_run_then_evaluate(tmp_path):
     run = tmp_path / "run"
-    r = CliRunner().invoke(pearl, ["--preset", "smoke", "--run-dir", str(run), "--quiet"],
-                           catch_exceptions=False)
+    r = CliRunner().invoke(pearl, ["--preset", "smoke", "--run-dir", str(run), "--quiet",
+                                   "--reward-scale", "20"], catch_exceptions=False)
     assert r.exit_code == 0, r.output
     for name in ("config.yaml", "metrics.jsonl", "summary.json", "checkpoint.pt"):
         assert (run / name).exists(), name
     assert is_pearl_run(run)
+    assert PearlConfig.load(run / "config.yaml").reward_scale == 20.0
+    r = CliRunner().invoke(pearl, ["--resume", "--run-dir", str(run), "--reward-scale", "5"])
+    assert r.exit_code == 2 and "holds a run of reward scale 20.0, not 5.0" in r.output, r.output
     cfg = pearl_preset("cartpole-swingup", "smoke")
     tasks = get_family("cartpole-swingup").split("train")
     metrics = read_jsonl(run / "metrics.jsonl")
@@ -273,6 +277,7 @@ def test_cli_bad_inputs_are_one_line_exit_2(tmp_path):
         (["--preset", "huge"], "unknown preset 'huge'; valid: smoke, cpu, paper"),
         (["--resume", "--run-dir", str(tmp_path / "nowhere")], "holds no run to resume"),
         (["--seed", "-1", "--run-dir", str(tmp_path / "neg")], "seed must be an integer >= 0"),
+        (["--reward-scale", "0", "--run-dir", str(tmp_path / "neg")], "reward_scale must be"),
     ]:
         r = CliRunner().invoke(pearl, args)
         assert r.exit_code == 2, (args, r.output)
