@@ -34,6 +34,13 @@ def test_env_moves_at_most_a_tenth_per_axis_and_rewards_minus_the_distance():
     np.testing.assert_allclose(obs, [0.1, -0.05], atol=1e-7)
     assert np.isclose(reward, -np.hypot(0.9, 0.05))
     assert not terminated and not truncated
+    seeing = PointNavigation(observe_goal=True)
+    obs, _ = seeing.reset(options={"goal": (0.0, 1.0)})
+    np.testing.assert_array_equal(obs, [0.0, 0.0, 0.0, 1.0])
+    assert seeing.observation_space.shape == (4,)
+    obs, reward, *_ = seeing.step(np.array([0.0, 1.0]))
+    np.testing.assert_allclose(obs, [0.0, 0.1, 0.0, 1.0], atol=1e-7)
+    assert np.isclose(reward, -0.9)
 
 
 def test_oracle_is_the_best_return_and_scores_are_normalised():

@@ -24,12 +24,14 @@ from ghp_pyro.baselines.pearl.point_navigation import NUM_TRAIN, PointNavigation
 
 
 def main(iterations: int, seed: int, hidden: tuple[int, ...], encoder_hidden: tuple[int, ...],
-         batch_size: int, eval_every: int, out: str | None = None) -> dict:
+         batch_size: int, eval_every: int, out: str | None = None,
+         observe_goal: bool = False) -> dict:
     cfg = point_config(seed=seed, hidden=hidden, encoder_hidden=encoder_hidden,
                        batch_size=batch_size)
-    pearl = PointNavigationPearl(cfg)
+    pearl = PointNavigationPearl(cfg, observe_goal)
     curve, start = [], time.perf_counter()
-    result = {"seed": seed, "iterations": iterations, "hidden": list(hidden),
+    result = {"seed": seed, "iterations": iterations, "observe_goal": observe_goal,
+              "hidden": list(hidden),
               "encoder_hidden": list(encoder_hidden), "threads": torch.get_num_threads(),
               "config": {k: v for k, v in cfg.to_dict().items()
                          if k not in ("kind", "env", "tasks", "structure", "oracle_preset")},
@@ -64,8 +66,11 @@ if __name__ == "__main__":
     p.add_argument("--batch-size", type=int, default=64, help="RL transitions per task")
     p.add_argument("--eval-every", type=int, default=5)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--observe-goal", action="store_true",
+                   help="diagnostic: the goal in the observation (SAC without inference)")
     p.add_argument("--json", default=None, help="write the result here")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     main(a.iterations, a.seed, tuple(int(x) for x in a.hidden.split(",")),
-         tuple(int(x) for x in a.encoder_hidden.split(",")), a.batch_size, a.eval_every, a.json)
+         tuple(int(x) for x in a.encoder_hidden.split(",")), a.batch_size, a.eval_every, a.json,
+         a.observe_goal)

@@ -42,26 +42,36 @@ NUM_GOALS, NUM_TRAIN = 100, 80
 
 
 class PointNavigation(gym.Env):
-    """A point on the plane moved toward a goal given in ``reset(options={"goal": (x, y)})``."""
+    """A point on the plane moved toward a goal given in ``reset(options={"goal": (x, y)})``.
 
-    observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
+    :param observe_goal: append the goal to the observation (a diagnostic: the task is then
+        in the state, and the policy needs no inference).
+    """
+
     action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
 
-    def __init__(self) -> None:
+    def __init__(self, observe_goal: bool = False) -> None:
+        self.observe_goal = observe_goal
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (4 if observe_goal else 2,),
+                                                np.float32)
         self.goal = np.zeros(2, np.float32)
         self.position = np.zeros(2, np.float32)
+
+    def _obs(self) -> np.ndarray:
+        return np.concatenate([self.position, self.goal]) if self.observe_goal \
+            else self.position.copy()
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         if options and "goal" in options:
             self.goal = np.asarray(options["goal"], np.float32)
         self.position = np.zeros(2, np.float32)
-        return self.position.copy(), {}
+        return self._obs(), {}
 
     def step(self, action):
         self.position = self.position + MAX_STEP * np.clip(action, -1.0, 1.0).astype(np.float32)
         reward = -float(np.linalg.norm(self.position - self.goal))
-        return self.position.copy(), reward, False, False, {}
+        return self._obs(), reward, False, False, {}
 
 
 def goals() -> np.ndarray:
@@ -113,15 +123,18 @@ class PointNavigationPearl:
     """PEARL trained on the 80 training goals and tested on any goals.
 
     :param cfg: the settings (:func:`point_config`).
+    :param observe_goal: let the nets see the goal (:class:`PointNavigation`): SAC on a
+        goal-conditioned task, which separates the RL from the inference.
     """
 
-    def __init__(self, cfg: PearlConfig) -> None:
-        self.cfg, self.env, self.goals = cfg, PointNavigation(), goals()
+    def __init__(self, cfg: PearlConfig, observe_goal: bool = False) -> None:
+        self.cfg, self.env, self.goals = cfg, PointNavigation(observe_goal), goals()
         self.train_goals = self.goals[:NUM_TRAIN]
+        obs_dim = self.env.observation_space.shape[0]
         reseed(seed_for(cfg, "init", 0))
-        self.learner = PearlLearner(cfg, 2, 2)
-        self.replay = TaskBuffers(NUM_TRAIN, 2, 2, cfg.buffer_size)
-        self.context = TaskBuffers(NUM_TRAIN, 2, 2, cfg.buffer_size)
+        self.learner = PearlLearner(cfg, obs_dim, 2)
+        self.replay = TaskBuffers(NUM_TRAIN, obs_dim, 2, cfg.buffer_size)
+        self.context = TaskBuffers(NUM_TRAIN, obs_dim, 2, cfg.buffer_size)
         self.total_steps, self.episodes_done = 0, 0
 
     def _episode(self, goal: np.ndarray, policy: Callable[[np.ndarray], np.ndarray],
