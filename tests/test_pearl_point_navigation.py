@@ -1,6 +1,7 @@
 """PEARL's point-navigation check (issue #28): the family, its oracle and score, and the loop."""
 
 import numpy as np
+import torch
 
 from ghp_pyro.baselines.pearl.point_navigation import (
     EPISODE_STEPS,
@@ -79,3 +80,21 @@ def test_an_iteration_fills_the_buffers_as_the_collection_plan_says_and_tests_th
     assert all(np.isfinite(line["return"]) and line["final_distance"] >= 0 for line in lines)
     # the same seed, the same episodes
     assert lines == pearl.test(pearl.goals[-1], seed=0)
+
+
+def test_a_restored_state_goes_on_as_an_uninterrupted_run():
+    cfg = point_config(hidden=(16, 16), encoder_hidden=(16,), train_steps=3, meta_batch=4,
+                       batch_size=16, context_batch=8, initial_episodes=1, prior_episodes=1,
+                       extra_posterior_episodes=1, tasks_per_iteration=2)
+    straight = PointNavigationPearl(cfg)
+    straight.iteration(0)
+    straight.iteration(1)
+    first = PointNavigationPearl(cfg)
+    first.iteration(0)
+    resumed = PointNavigationPearl(cfg)
+    resumed.load_state_dict(first.state_dict())
+    resumed.iteration(1)
+    for a, b in zip(straight.learner.policy.parameters(), resumed.learner.policy.parameters()):
+        assert torch.equal(a, b)
+    assert resumed.total_steps == straight.total_steps
+    assert straight.test(straight.goals[-1], seed=3) == resumed.test(resumed.goals[-1], seed=3)

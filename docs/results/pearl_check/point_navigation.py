@@ -11,16 +11,21 @@ per task: oyster's 300 x 3 nets and 256 transitions cost about 0.6 s a gradient 
 Every ``--eval-every`` iterations, PEARL's test protocol (one exploration episode with ``z``
 from the prior, two with ``z`` from the posterior) on the 20 held-out goals and on 20 of the
 training goals; prints and records the mean score (0: stay at the origin, 1: the best episode)
-and final distance to the goal per test episode.
+and final distance to the goal per test episode. With ``--json OUT``, the curve is written there
+and the state (nets, optimizers, buffers) beside it as ``OUT`` with ``.pt`` after every
+evaluation; the same command then goes on from there, to ``--iterations`` in all, as an
+uninterrupted run would (every draw is seeded by the episode or iteration).
 """
 
 import argparse
 import json
 import time
+from pathlib import Path
 
 import torch
 
 from ghp_pyro.baselines.pearl.point_navigation import NUM_TRAIN, PointNavigationPearl, point_config
+from ghp_pyro.checkpoint import load_checkpoint, save_checkpoint
 
 
 def main(iterations: int, seed: int, hidden: tuple[int, ...], encoder_hidden: tuple[int, ...],
@@ -29,14 +34,21 @@ def main(iterations: int, seed: int, hidden: tuple[int, ...], encoder_hidden: tu
     cfg = point_config(seed=seed, hidden=hidden, encoder_hidden=encoder_hidden,
                        batch_size=batch_size)
     pearl = PointNavigationPearl(cfg, observe_goal)
-    curve, start = [], time.perf_counter()
+    curve, start, first = [], time.perf_counter(), 0
+    checkpoint = Path(out).with_suffix(".pt") if out else None
+    if checkpoint and checkpoint.exists():  # go on from the last evaluation
+        state = load_checkpoint(checkpoint)
+        pearl.load_state_dict(state["pearl"])
+        first, curve = state["iteration"], json.load(open(out))["curve"]
+        start -= curve[-1]["wall_s"]
+        print(f"resumed at iteration {first}", flush=True)
     result = {"seed": seed, "iterations": iterations, "observe_goal": observe_goal,
               "hidden": list(hidden),
               "encoder_hidden": list(encoder_hidden), "threads": torch.get_num_threads(),
               "config": {k: v for k, v in cfg.to_dict().items()
                          if k not in ("kind", "env", "tasks", "structure", "oracle_preset")},
               "curve": curve}
-    for it in range(iterations):
+    for it in range(first, iterations):
         losses = pearl.iteration(it)
         if (it + 1) % eval_every == 0 or it + 1 == iterations:
             test = pearl.test_goals(pearl.goals[NUM_TRAIN:])
@@ -54,6 +66,7 @@ def main(iterations: int, seed: int, hidden: tuple[int, ...], encoder_hidden: tu
             if out:  # after every evaluation, so that a stopped run keeps its curve
                 with open(out, "w") as f:
                     json.dump(result, f, indent=1)
+                save_checkpoint(checkpoint, {"iteration": it + 1, "pearl": pearl.state_dict()})
     return result
 
 

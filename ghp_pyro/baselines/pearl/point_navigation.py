@@ -137,6 +137,19 @@ class PointNavigationPearl:
         self.context = TaskBuffers(NUM_TRAIN, obs_dim, 2, cfg.buffer_size)
         self.total_steps, self.episodes_done = 0, 0
 
+    def state_dict(self) -> dict:
+        """The learner, both buffers and the counters (to go on later)."""
+        return {"learner": self.learner.state_dict(), "replay": self.replay.state_dict(),
+                "context": self.context.state_dict(), "total_steps": self.total_steps,
+                "episodes_done": self.episodes_done}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore a :meth:`state_dict` of the same settings."""
+        self.learner.load_state_dict(state["learner"])
+        self.replay.load_state_dict(state["replay"])
+        self.context.load_state_dict(state["context"])
+        self.total_steps, self.episodes_done = state["total_steps"], state["episodes_done"]
+
     def _episode(self, goal: np.ndarray, policy: Callable[[np.ndarray], np.ndarray],
                  seed: int) -> Episode:
         return play(self.env, policy, self.cfg.episode_steps, seed, {"goal": goal})
