@@ -4,9 +4,11 @@
 # (DEST defaults to docs/results/protocol/runs; a run counts as finished once evaluated).
 set -euo pipefail
 src=$1
-dest=${2:-$(dirname "$0")/runs}
+dest=$(realpath -m "${2:-$(dirname "$0")/runs}")
 for run in "$src"/*_seed*/; do
   [ -f "$run/evaluation.json" ] || continue
-  rsync -a --exclude checkpoint.pt --exclude transitions --exclude '*.tmp' "$run" "$dest/$(basename "$run")/"
+  out="$dest/$(basename "$run")"
+  (cd "$run" && find . -type f ! -name checkpoint.pt ! -name '*.tmp' ! -path './transitions/*' \
+     -exec install -D -m 644 {} "$out/{}" \;)
 done
 ls "$dest"
