@@ -5,9 +5,10 @@ family PEARL is known to solve?
         [--hidden 128,128] [--batch-size 64] [--json out.json]
 
 oyster's ``point-robot`` settings (:func:`~ghp_pyro.baselines.pearl.point_navigation.point_config`)
-with smaller nets and RL batches by default (2 x 128 nets, 2 x 64 encoder, 64 RL transitions
-per task: oyster's 300 x 3 nets and 256 transitions cost about 0.6 s a gradient step on a busy
-2-core CPU, and 2 x 128 with 256 about 0.1 s).
+with smaller SAC nets and RL batches by default (2 x 128 policy, Q and V nets and 64 RL
+transitions per task; oyster's 3 x 300 nets with 256 transitions cost about 0.6 s a gradient
+step on a busy 2-core CPU, and 2 x 128 with 256 about 0.1 s), and oyster's encoder, 3 x 200
+(a 2 x 64 encoder learned much more slowly: docs/RESULTS.md).
 Every ``--eval-every`` iterations, PEARL's test protocol (one exploration episode with ``z``
 from the prior, two with ``z`` from the posterior) on the 20 held-out goals and on 20 of the
 training goals; prints and records the mean score (0: stay at the origin, 1: the best episode)
@@ -75,7 +76,7 @@ if __name__ == "__main__":
     p.add_argument("--iterations", type=int, default=150)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--hidden", default="128,128")
-    p.add_argument("--encoder-hidden", default="64,64")
+    p.add_argument("--encoder-hidden", default="200,200,200")
     p.add_argument("--batch-size", type=int, default=64, help="RL transitions per task")
     p.add_argument("--eval-every", type=int, default=5)
     p.add_argument("--threads", type=int, default=1)

@@ -125,18 +125,18 @@ def verdict_markdown(tests: list[dict], pairs: list[tuple[float, float]], metric
            "(seed, task) pairs 95% |",
            "|---|---|---:|---|---:|---|---|"]
     for t, (plo, phi) in zip(tests, pairs):
-        p = t.get("p_holm", np.nan)
+        seed_cells = (f"[{t['lo']:+.3f}, {t['hi']:+.3f}] | {t['p_holm']:.3f}" if t["seeds"] >= 2
+                      else "(one seed) | ")
         out.append(f"| {t['claim']} | {t['a']} - {t['b']} ({t['metric']}) | {t['effect']:+.3f} "
-                   f"| [{t['lo']:+.3f}, {t['hi']:+.3f}] | {p:.3f} | **{t['verdict']}** | "
-                   f"[{plo:+.3f}, {phi:+.3f}] |")
+                   f"| {seed_cells} | **{t['verdict']}** | [{plo:+.3f}, {phi:+.3f}] |")
     out += ["", "Each structure's metrics (mean over seeds, 95% t-interval over seeds). The "
             "Specialist's test episodes are learning from scratch (a fresh model per test "
             "task), not generalization, and enter no comparison.", "",
             "| structure | " + " | ".join(claims.METRICS) + " |",
             "|---|" + "---|" * len(claims.METRICS)]
     for row in metrics:
-        cells = [f"{m:.3f} [{lo:.3f}, {hi:.3f}]" for m, lo, hi in
-                 (row[k] for k in claims.METRICS)]
+        cells = [f"{m:.3f} [{lo:.3f}, {hi:.3f}]" if len(seeds) >= 2 else f"{m:.3f}"
+                 for m, lo, hi in (row[k] for k in claims.METRICS)]
         out.append(f"| {row['structure']} | " + " | ".join(cells) + " |")
     return "\n".join(out) + "\n"
 
@@ -233,7 +233,7 @@ def main(runs_root: Path, true_root: Path, out: Path) -> None:
     (out / "verdicts.json").write_text(json.dumps(
         {"seeds": seeds, "comparisons": tests}, indent=1, default=float) + "\n")
     plot_curves(grouped(runs), out / "learning_curves.png",
-                f"cartpole-swingup, protocol budget, seeds {seeds[0]}-{seeds[-1]}")
+                f"cartpole-swingup, protocol budget, seeds {', '.join(map(str, seeds))}")
     print(md)
     true_runs = finished(true_root) if true_root.is_dir() else []
     if true_runs:
