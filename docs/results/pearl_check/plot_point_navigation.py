@@ -19,18 +19,21 @@ STYLES = ("-", "--", ":")
 
 
 def main(paths: list[str], out: str) -> None:
-    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
+    fig, axes = plt.subplots(1, 3, figsize=(15, 5))
     for k, path in enumerate(paths):
         result = json.load(open(path))
         colour = f"C{k}"
+        run = ("goal observed" if result.get("observe_goal") else
+               "encoder " + "x".join(map(str, result["encoder_hidden"])))
+        run += f", seed {result['seed']}"
         steps = [row["total_steps"] for row in result["curve"]]
         for ax, goal_set in zip(axes[:2], ("test", "train_goals")):
             for ep in range(len(result["curve"][0][goal_set]["score"])):
                 name = "prior z" if ep == 0 else f"posterior z, episode {ep + 1}"
                 ax.plot(steps, [row[goal_set]["score"][ep] for row in result["curve"]],
-                        STYLES[ep % 3], color=colour, label=f"seed {result['seed']}, {name}")
+                        STYLES[ep % 3], color=colour, label=f"{run}: {name}")
         axes[2].plot(steps, [row["test"]["final_distance"][-1] for row in result["curve"]],
-                     color=colour, label=f"seed {result['seed']}")
+                     color=colour, label=run)
     axes[0].set_title("20 held-out goals: score", fontsize=10)
     axes[1].set_title("20 training goals: score", fontsize=10)
     axes[2].set_title("held-out goals: final distance, last episode", fontsize=10)
@@ -42,7 +45,7 @@ def main(paths: list[str], out: str) -> None:
     for ax in axes:
         ax.set_xlabel("environment steps")
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7)
+    axes[0].legend(fontsize=6)
     axes[2].legend(fontsize=7)
     fig.suptitle("PEARL on point navigation, goals on the half circle (mean over goals)",
                  fontsize=10)

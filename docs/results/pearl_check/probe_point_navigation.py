@@ -4,7 +4,8 @@ posterior means carry, from a state the check script saved.
     python docs/results/pearl_check/probe_point_navigation.py RESULT.json
 
 For the 80 training goals, ``q(z | c)`` of 64 transitions of each goal's encoder buffer; for
-the 20 held-out goals, ``q(z | c)`` of the exploration episode of the test protocol. Prints
+the training and the 20 held-out goals, ``q(z | c)`` of the exploration episode of the test
+protocol (one episode with ``z`` from the prior, the policy's mean acting). Prints
 the R^2 of a least-squares linear map from the posterior means (with a constant) to the
 goal's (x, y), fitted on the training goals and applied to both, and the mean posterior
 standard deviation. R^2 near 1: the latent locates the goal; near 0 or below: it does not.
@@ -53,19 +54,28 @@ def main(path: str) -> None:
         loc, var = learner.posterior(context_of(batch, cfg.use_next_obs_in_context)[0])
         train_means.append(loc.numpy())
         train_sd.append(var.sqrt().mean().item())
-    test_means, test_sd = [], []
-    for goal in pearl.goals[NUM_TRAIN:]:
-        z = learner.sample_z(*learner.prior())
-        episode = pearl._episode(goal, lambda o, z=z: learner.act(o, z, deterministic=True), 0)
-        loc, var = learner.posterior(context_of(episode.tensors(), cfg.use_next_obs_in_context))
-        test_means.append(loc.numpy())
-        test_sd.append(var.sqrt().mean().item())
+    def after_exploration(goal_set: np.ndarray) -> tuple[np.ndarray, float]:
+        means, sds = [], []
+        for goal in goal_set:
+            z = learner.sample_z(*learner.prior())
+            episode = pearl._episode(goal, lambda o, z=z: learner.act(o, z, deterministic=True),
+                                     0)
+            loc, var = learner.posterior(context_of(episode.tensors(),
+                                                    cfg.use_next_obs_in_context))
+            means.append(loc.numpy())
+            sds.append(var.sqrt().mean().item())
+        return np.array(means), float(np.mean(sds))
+
     coef = linear_map(np.array(train_means), pearl.train_goals)
-    print(f"iteration {state['iteration']}: training goals R^2 "
-          f"{r_squared(np.array(train_means), pearl.train_goals, coef):.3f} (posterior sd "
-          f"{np.mean(train_sd):.3f}); held-out goals after the exploration episode, the same "
-          f"map: R^2 {r_squared(np.array(test_means), pearl.goals[NUM_TRAIN:], coef):.3f} "
-          f"(sd {np.mean(test_sd):.3f})")
+    explored_train, sd_train = after_exploration(pearl.train_goals)
+    explored_test, sd_test = after_exploration(pearl.goals[NUM_TRAIN:])
+    fitted = r_squared(np.array(train_means), pearl.train_goals, coef)
+    print(f"iteration {state['iteration']}, R^2 of the map fitted on the training goals' "
+          f"encoder buffers: on them {fitted:.3f}"
+          f" (posterior sd {np.mean(train_sd):.3f}); after the exploration episode, training "
+          f"goals {r_squared(explored_train, pearl.train_goals, coef):.3f} (sd {sd_train:.3f}), "
+          f"held-out goals {r_squared(explored_test, pearl.goals[NUM_TRAIN:], coef):.3f} "
+          f"(sd {sd_test:.3f})")
 
 
 if __name__ == "__main__":
