@@ -32,7 +32,7 @@ import torch
 from ghp_pyro.baselines.pearl.buffers import TaskBuffers, context_of
 from ghp_pyro.baselines.pearl.config import PearlConfig
 from ghp_pyro.baselines.pearl.learner import PearlLearner
-from ghp_pyro.baselines.pearl.run import collection_plan
+from ghp_pyro.baselines.pearl.run import buffer_posterior, collection_plan
 from ghp_pyro.episodes import Episode, play, reseed, seed_for
 
 #: oyster's point robot: the largest move along an axis per step, and the episode length.
@@ -164,12 +164,10 @@ class PointNavigationPearl:
             for phase in phases:
                 seed = seed_for(cfg, "episode", self.episodes_done)
                 reseed(seed)
-                if phase in ("initial", "prior") or int(self.context.size[ti]) == 0:
+                if phase in ("initial", "prior"):
                     loc, var = learner.prior()
                 else:
-                    batch = self.context.sample(torch.tensor([ti]), cfg.context_batch)
-                    loc, var = learner.posterior(
-                        context_of(batch, cfg.use_next_obs_in_context)[0])
+                    loc, var = buffer_posterior(learner, self.context, ti, cfg)
                 z = learner.sample_z(loc, var)
                 episode = self._episode(self.train_goals[ti],
                                         lambda o, z=z: learner.act(o, z), seed)

@@ -89,6 +89,16 @@ def collection_plan(cfg: PearlConfig, iteration: int, num_tasks: int
     return blocks
 
 
+def buffer_posterior(learner: PearlLearner, context: TaskBuffers, task_index: int,
+                     cfg: PearlConfig) -> tuple[Tensor, Tensor]:
+    """``q(z | c)`` of ``context_batch`` transitions from a task's encoder buffer (the prior
+    when it is empty): the ``z`` of a training episode with ``z`` from the posterior."""
+    if int(context.size[task_index]) == 0:
+        return learner.prior()
+    batch = context.sample(torch.tensor([task_index]), cfg.context_batch)
+    return learner.posterior(context_of(batch, cfg.use_next_obs_in_context)[0])
+
+
 def is_pearl_run(run_dir: str | os.PathLike) -> bool:
     """Whether ``run_dir`` holds a PEARL run (its ``config.yaml`` says ``kind: pearl``)."""
     return RunDir(run_dir).kind == KIND
@@ -216,11 +226,7 @@ class PearlRun(TestableRun):
     # Training -----------------------------------------------------------------------------
     def context_posterior(self, task_index: int) -> tuple[Tensor, Tensor]:
         """``q(z | c)`` of ``context_batch`` transitions from the task's encoder buffer."""
-        if int(self.context.size[task_index]) == 0:
-            return self.learner.prior()
-        batch = self.context.sample(torch.tensor([task_index]), self.cfg.context_batch)
-        ctx = context_of(batch, self.cfg.use_next_obs_in_context)[0]
-        return self.learner.posterior(ctx)
+        return buffer_posterior(self.learner, self.context, task_index, self.cfg)
 
     def collect(self, task_index: int, phase: str, seed: int) -> Episode:
         """One training episode of ``phase`` on a training task, added to its buffers."""
