@@ -29,6 +29,7 @@ from ghp_pyro.cli.common import (
     threads_option,
     user_errors,
 )
+from ghp_pyro.config import read_yaml
 from ghp_pyro.envs.families import DEFAULT_ENV, FAMILIES, get_family
 from ghp_pyro.runs import RunDir, first_difference
 
@@ -56,6 +57,10 @@ def _iteration_postfix(line: dict) -> str:
               help="The reward's multiplier in SAC's Bellman target, which sets the entropy "
                    "trade-off (SAC in its first form has no learned temperature): larger is "
                    "greedier. Default: the preset's, 5 as in the original.")
+@click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
+              help="YAML file setting any PEARL config value over the preset's, e.g. "
+                   "'encoder_hidden: [200, 200, 200]' or 'iterations: 160' (its env, preset "
+                   "and tasks pick the preset when the flags are not given; the flags win).")
 @click.option("--run-dir", default=None,
               help="Run directory (default: runs/<env>_pearl_seed<seed>, or "
                    "runs/<env>_pearl-wide_seed<seed> with --tasks wide).")
@@ -64,8 +69,8 @@ def _iteration_postfix(line: dict) -> str:
 @threads_option
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def pearl(env_name: str | None, preset_name: str | None, task_set: str | None,
-          seed: int | None, reward_scale: float | None, run_dir: str | None, resume: bool,
-          quiet: bool) -> None:
+          seed: int | None, reward_scale: float | None, config_file: str | None,
+          run_dir: str | None, resume: bool, quiet: bool) -> None:
     """Train PEARL (Rakelly et al., ICML 2019), the model-free meta-RL baseline.
 
     SAC with twin Q nets, a value net and a tanh-Gaussian policy, conditioned on a task latent
@@ -85,8 +90,8 @@ def pearl(env_name: str | None, preset_name: str | None, task_set: str | None,
                 fail(f"unknown {what} {value!r}; valid: {', '.join(valid)}")
         if env_name is not None:
             env_name = get_family(env_name).name
-        cfg, run_dir = _resolve(env_name, preset_name, task_set, seed, reward_scale, run_dir,
-                                resume)
+        cfg, run_dir = _resolve(env_name, preset_name, task_set, seed, reward_scale,
+                                config_file, run_dir, resume)
 
     banner = (f"pearl ({cfg.structure}) on {cfg.env} ({cfg.preset} preset, seed {cfg.seed}) "
               f"-> {run_dir}")
@@ -105,12 +110,12 @@ def pearl(env_name: str | None, preset_name: str | None, task_set: str | None,
 
 
 def _resolve(env_name: str | None, preset_name: str | None, task_set: str | None,
-             seed: int | None, reward_scale: float | None, run_dir: str | None, resume: bool
-             ) -> tuple[PearlConfig, str]:
+             seed: int | None, reward_scale: float | None, config_file: str | None,
+             run_dir: str | None, resume: bool) -> tuple[PearlConfig, str]:
     """The config and run directory of the command (bad input raises one-line errors)."""
-    top = {k: v for k, v in (("seed", seed), ("reward_scale", reward_scale)) if v is not None}
-    fresh = pearl_preset(env_name or DEFAULT_ENV, preset_name or "cpu", task_set or "train",
-                         **top)
+    if resume and config_file is not None:
+        fail("--resume continues a run with its own config.yaml; drop --config")
+    fresh = _fresh_config(env_name, preset_name, task_set, seed, reward_scale, config_file)
     run_dir = run_dir or str(default_run_dir(fresh))
     path = Path(run_dir)
     if not resume:
@@ -133,3 +138,21 @@ def _resolve(env_name: str | None, preset_name: str | None, task_set: str | None
         what, saved, value = diff
         fail(f"{run_dir} holds a run of {what} {saved}, not {value}")
     return cfg, run_dir
+
+
+def _fresh_config(env_name: str | None, preset_name: str | None, task_set: str | None,
+                  seed: int | None, reward_scale: float | None, config_file: str | None
+                  ) -> PearlConfig:
+    """The preset, then the ``--config`` file's values, then the flags' (the last wins)."""
+    values = read_yaml(config_file) if config_file is not None else {}
+    picks = {"env": env_name, "preset": preset_name, "tasks": task_set}
+    for key, flag in picks.items():  # the file's env, preset and task set, unless flagged
+        picks[key] = flag if flag is not None else values.pop(key, None)
+    for value, valid, what in ((picks["preset"], PRESETS, "preset"),
+                               (picks["tasks"], TASK_SETS, "task set")):
+        if value is not None and value not in valid:
+            fail(f"unknown {what} {value!r} in {config_file}; valid: {', '.join(valid)}")
+    preset = pearl_preset(get_family(picks["env"] or DEFAULT_ENV).name, picks["preset"] or "cpu",
+                          picks["tasks"] or "train")
+    flags = {k: v for k, v in (("seed", seed), ("reward_scale", reward_scale)) if v is not None}
+    return PearlConfig.from_dict({**preset.to_dict(), **values, **flags})

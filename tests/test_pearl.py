@@ -296,6 +296,38 @@ def test_cli_bad_inputs_are_one_line_exit_2(tmp_path):
     assert r.exit_code == 2 and "holds a PEARL run, not a GHP-MDP run" in r.output, r.output
 
 
+def test_cli_config_file_sets_values_over_the_preset_and_flags_win(tmp_path):
+    file = tmp_path / "pearl.yaml"
+    file.write_text("preset: smoke\nencoder_hidden: [8, 8]\niterations: 1\nseed: 4\n"
+                    "lr: 1e-3\n")
+    run = tmp_path / "run"
+    r = CliRunner().invoke(pearl, ["--config", str(file), "--seed", "2", "--run-dir", str(run),
+                                   "--quiet"], catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    cfg = PearlConfig.load(run / "config.yaml")
+    smoke = pearl_preset("cartpole-swingup", "smoke")
+    assert (cfg.preset, cfg.encoder_hidden, cfg.iterations, cfg.lr) == ("smoke", (8, 8), 1, 1e-3)
+    assert cfg.seed == 2  # the flag over the file
+    assert (cfg.hidden, cfg.train_steps) == (smoke.hidden, smoke.train_steps)  # the preset's
+    state = torch.load(run / "checkpoint.pt", weights_only=True)
+    assert state["iteration"] == 1
+    encoder = state["learner"]["nets"]["encoder"]
+    widths = [w.shape[0] for k, w in encoder.items() if k.endswith("weight")]
+    assert widths == [8, 8, 2 * cfg.latent_dim]  # the file's layers, then the mean and scale
+
+    for text, message in [("encoder_hiden: [8]\n", "unknown key(s) encoder_hiden in config; "
+                                                    "valid: kind, env"),
+                          ("preset: huge\n", "unknown preset 'huge' in"),
+                          ("iterations: -1\n", "iterations must be")]:
+        file.write_text(text)
+        r = CliRunner().invoke(pearl, ["--config", str(file), "--run-dir", str(tmp_path / "bad")])
+        assert r.exit_code == 2 and message in r.output, (text, r.output)
+        assert len(r.output.strip().splitlines()) == 1
+    assert not (tmp_path / "bad").exists()
+    r = CliRunner().invoke(pearl, ["--resume", "--run-dir", str(run), "--config", str(file)])
+    assert r.exit_code == 2 and "drop --config" in r.output, r.output
+
+
 def test_wide_task_set_never_trains_on_test_tasks():
     family = get_family("cartpole-swingup")
     cfg = pearl_preset("cartpole-swingup", "cpu", tasks="wide", seed=3)
