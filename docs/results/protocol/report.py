@@ -13,7 +13,10 @@ Reads the finished runs (a ``summary.json`` and both evaluations) under
 - ``learning_curves.png``: the training tasks' oracle fraction per round against the
   environment steps (log axis), and the test episodes of both splits, mean over seeds with
   the seeds' 95% t-interval;
-- ``true_reward.md`` and ``true_reward.png``: the reward-learning decomposition.
+- ``true_reward.md`` and ``true_reward.png``: the reward-learning decomposition;
+- ``pearl.md``, ``pearl.json`` and ``pearl.png``: issue #28's PEARL and PEARL-N seeds
+  (``docs/results/protocol/pearl_runs``, config ``pearl.yaml``) beside the protocol's
+  structures, and the sample-efficiency ratio.
 
 Until every seed of the protocol has finished, the tables say how many have.
 """
@@ -38,7 +41,10 @@ HERE = Path(__file__).parent
 SEEDS = 10  # the protocol's seeds per structure
 STRUCTURES = ("joint", "structured", "generalist", "specialist")
 COLOURS = {"joint": "tab:blue", "structured": "tab:red", "generalist": "tab:green",
-           "specialist": "tab:purple"}
+           "specialist": "tab:purple", "pearl": "tab:orange", "pearl-wide": "tab:brown"}
+PEARL_KINDS = ("pearl", "pearl-wide")
+#: PEARL's episodes that show what it has learned: z from the posterior (prior-z ones explore).
+PEARL_LEARNED = ("posterior", "posterior_rl")
 SPLITS = {"eval_weak": "weak (unseen combinations)", "eval_holdout": "holdout (goal x = 0.5)"}
 
 
@@ -183,11 +189,15 @@ def plot_curves(by_structure: dict[str, list[RunDir]], path: Path, title: str,
     return path
 
 
-def grouped(runs: list[Path]) -> dict[str, list[RunDir]]:
+def grouped_any(runs: list[Path], kinds: tuple[str, ...]) -> dict[str, list[RunDir]]:
     out = defaultdict(list)
     for d in runs:
         out[structure_of(RunDir(d))].append(RunDir(d))
-    return {s: out[s] for s in STRUCTURES if s in out}
+    return {s: out[s] for s in kinds if s in out}
+
+
+def grouped(runs: list[Path]) -> dict[str, list[RunDir]]:
+    return grouped_any(runs, STRUCTURES)
 
 
 def true_reward_report(protocol: list[Path], true_runs: list[Path]) -> str:
@@ -218,7 +228,142 @@ def true_reward_report(protocol: list[Path], true_runs: list[Path]) -> str:
     return "\n".join(out) + "\n"
 
 
-def main(runs_root: Path, true_root: Path, out: Path) -> None:
+def pearl_curve(rd: RunDir, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """PEARL's training curve: at each posterior-``z`` episode, the total steps so far and the
+    mean oracle fraction of the last ``window`` such episodes (as many as a latent model's
+    round has, one per training task)."""
+    lines = [m for m in rd.read_metrics() if m["phase"] in PEARL_LEARNED]
+    fraction = np.array([m["oracle_fraction"] or 0.0 for m in lines])
+    steps = np.array([m["total_steps"] for m in lines])
+    rolling = np.convolve(fraction, np.ones(window) / window, mode="valid")
+    return steps[window - 1:], rolling
+
+
+def pearl_test(rd: RunDir) -> dict[str, list[float]]:
+    """Per split, the mean oracle fraction over its tasks per test episode (the first acts
+    with ``z`` from the prior, the rest from the posterior of the task's episodes so far)."""
+    return {split: per_seed_test(rd, split) for split in SPLITS}
+
+
+def sample_efficiency(protocol: list[Path], pearl_runs: list[Path]) -> dict:
+    """Steps PEARL needs until its learning curve reaches the structured model's final
+    training oracle fraction (mean over the protocol's seeds), over the structured model's
+    steps (mean over seeds); a seed that never reaches it gives a lower bound, its budget."""
+    structured = [RunDir(d) for d in protocol if structure_of(RunDir(d)) == "structured"]
+    rounds = [per_seed_rounds(rd) for rd in structured]
+    target = float(np.mean([fractions[-1] for fractions, _ in rounds]))
+    model_steps = float(np.mean([steps[-1] for _, steps in rounds]))
+    window = len({m["task"] for m in structured[0].read_metrics() if m["phase"] == "train"})
+    out = {"target_oracle_fraction": target, "model_steps": model_steps, "window": window,
+           "model_seeds": sorted(claims.seed_of(rd) for rd in structured), "runs": {}}
+    for kind in PEARL_KINDS:
+        rows = []
+        for d in pearl_runs:
+            rd = RunDir(d)
+            if structure_of(rd) != kind:
+                continue
+            steps, curve = pearl_curve(rd, window)
+            hit = np.flatnonzero(curve >= target)
+            reached = bool(len(hit))
+            at = int(steps[hit[0]]) if reached else int(rd.read_metrics()[-1]["total_steps"])
+            rows.append({"seed": claims.seed_of(rd), "reached": reached, "steps": at,
+                         "ratio": at / model_steps, "final": float(curve[-1]),
+                         "best": float(curve.max()), "total_steps": int(steps[-1])})
+        if rows:
+            out["runs"][kind] = sorted(rows, key=lambda r: r["seed"])
+    return out
+
+
+def pearl_report(protocol: list[Path], pearl_runs: list[Path], out: Path) -> str:
+    """``pearl.md``/``.json``/``.png``: PEARL's seeds, the ratio, the curves beside the models'."""
+    eff = sample_efficiency(protocol, pearl_runs)
+    (out / "pearl.json").write_text(json.dumps(eff, indent=1) + "\n")
+    lines = [f"Target: the structured model's last training round, oracle fraction "
+             f"{eff['target_oracle_fraction']:.3f} (mean over protocol seeds "
+             f"{', '.join(map(str, eff['model_seeds']))}), reached by it in "
+             f"{eff['model_steps']:,.0f} steps. PEARL's curve: the mean oracle fraction of its "
+             f"last {eff['window']} posterior-z training episodes. Ratio = PEARL's steps to "
+             "reach the target / the structured model's; a seed that never reaches it gives "
+             "its budget over the model's steps, a lower bound (\u2265).", "",
+             "| method | seed | steps | final | best | reached at (steps) | ratio |",
+             "|---|---:|---:|---:|---:|---:|---:|"]
+    for kind, rows in eff["runs"].items():
+        for r in rows:
+            reach = f"{r['steps']:,}" if r["reached"] else "never"
+            ratio = f"{r['ratio']:.1f}" if r["reached"] else f"\u2265 {r['ratio']:.1f}"
+            lines.append(f"| {kind} | {r['seed']} | {r['total_steps']:,} | {r['final']:.3f} | "
+                         f"{r['best']:.3f} | {reach} | {ratio} |")
+    lines.append("")
+    for kind, rows in eff["runs"].items():
+        final = interval_cells([r["final"] for r in rows])
+        ratios = [r["ratio"] for r in rows]
+        if all(r["reached"] for r in rows):
+            m, lo, hi = (float(np.exp(v)) for v in interval_cells(list(np.log(ratios))))
+            ratio = (f"ratio {m:.1f}x (geometric mean, 95% t-interval over seeds of the log "
+                     f"ratio: [{lo:.1f}, {hi:.1f}])")
+        else:
+            missed = sum(not r["reached"] for r in rows)
+            ratio = (f"ratio at least {min(ratios):.1f}x for every seed ({missed} of "
+                     f"{len(rows)} never reached the target: their ratio is only bounded "
+                     "below by the budget)")
+        lines.append(f"- {kind} ({len(rows)} seeds): final training oracle fraction "
+                     f"{final[0]:.3f} [{final[1]:.3f}, {final[2]:.3f}] (95% t over seeds); "
+                     f"{ratio}.")
+    lines += ["", "Test episodes (oracle fraction, mean over the split's tasks, then over seeds; "
+              "PEARL's episode 1 acts with z from the prior, the rest with the posterior of "
+              "the task's episodes so far):", "",
+              "| method | seeds | " + " | ".join(f"{SPLITS[s].split(' ')[0]} ep. 1 / mean 2-5"
+                                               for s in SPLITS) + " |",
+              "|---|---:|" + "---|" * len(SPLITS)]
+    pearl_groups = grouped_any(pearl_runs, PEARL_KINDS)
+    for kind, rds in {**grouped(protocol), **pearl_groups}.items():
+        cells = []
+        for split in SPLITS:
+            y = np.array([per_seed_test(rd, split) for rd in rds])
+            cells.append(f"{y[:, 0].mean():.3f} / {y[:, 1:].mean():.3f}")
+        lines.append(f"| {kind} | {len(rds)} | " + " | ".join(cells) + " |")
+    plot_pearl(grouped(protocol), pearl_groups, eff, out / "pearl.png")
+    md = "\n".join(lines) + "\n"
+    (out / "pearl.md").write_text(md)
+    return md
+
+
+def plot_pearl(models: dict[str, list[RunDir]], pearls: dict[str, list[RunDir]], eff: dict,
+               path: Path) -> Path:
+    """Training oracle fraction against steps (log): the protocol's structures per round,
+    PEARL's rolling curve per seed (thin) and its mean over seeds (thick)."""
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for structure, rds in models.items():
+        curves = [per_seed_rounds(rd) for rd in rds]
+        n = min(len(c[0]) for c in curves)
+        y = np.array([c[0][:n] for c in curves])
+        x = np.mean([c[1][:n] for c in curves], axis=0)
+        ax.plot(x, y.mean(axis=0), "-o", ms=3, color=COLOURS[structure],
+                label=f"{structure} ({len(rds)})")
+    for kind, rds in pearls.items():
+        curves = [pearl_curve(rd, eff["window"]) for rd in rds]
+        for x, y in curves:
+            ax.plot(x, y, color=COLOURS[kind], lw=0.6, alpha=0.5)
+        n = min(len(y) for _, y in curves)
+        ax.plot(np.mean([x[:n] for x, _ in curves], axis=0),
+                np.mean([y[:n] for _, y in curves], axis=0), color=COLOURS[kind], lw=2,
+                label=f"{kind} ({len(rds)})")
+    ax.axhline(eff["target_oracle_fraction"], color="grey", ls=":", lw=1,
+               label="structured, last round (the target)")
+    ax.set_xscale("log")
+    ax.set_xlabel("environment steps (all training tasks)")
+    ax.set_ylabel("oracle fraction, training tasks")
+    ax.set_title("PEARL (posterior-z episodes, rolling mean) beside the protocol's structures "
+                 "(mean over seeds)", fontsize=9)
+    ax.legend(fontsize=8, title="method (seeds)", title_fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def main(runs_root: Path, true_root: Path, out: Path, pearl_root: Path | None = None) -> None:
     runs = complete_seeds(finished(runs_root))
     if not runs:
         raise SystemExit("no seed of the protocol has finished all four structures yet")
@@ -246,12 +391,16 @@ def main(runs_root: Path, true_root: Path, out: Path) -> None:
                     out / "true_reward.png", "learned (solid) and true (dashed) reward",
                     dashed=true_groups)
         print(tr)
+    pearl_runs = finished(pearl_root) if pearl_root and pearl_root.is_dir() else []
+    if pearl_runs:
+        print(pearl_report(runs, pearl_runs, out))
 
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--runs", type=Path, default=HERE / "runs")
     p.add_argument("--true-reward-runs", type=Path, default=HERE / "true_reward_runs")
+    p.add_argument("--pearl-runs", type=Path, default=HERE / "pearl_runs")
     p.add_argument("--out", type=Path, default=HERE)
     a = p.parse_args()
-    main(a.runs, a.true_reward_runs, a.out)
+    main(a.runs, a.true_reward_runs, a.out, a.pearl_runs)
