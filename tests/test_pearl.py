@@ -2,6 +2,8 @@
 
 import json
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -214,8 +216,8 @@ def test_resume_continues_exactly_and_a_bad_checkpoint_is_named(tmp_path):
 # 5. The command line and the evaluation
 
 
-def test_cli_smoke_run_then_evaluate(tmp_path):
-    run = tmp_path / "run"
+def test_cli_smoke_run_then_evaluate_then_the_protocol_report(tmp_path):
+    run = tmp_path / "pearl_runs" / "cartpole-swingup_pearl_seed0"
     r = CliRunner().invoke(pearl, ["--preset", "smoke", "--run-dir", str(run), "--quiet",
                                    "--reward-scale", "20"], catch_exceptions=False)
     assert r.exit_code == 0, r.output
@@ -263,6 +265,23 @@ def test_cli_smoke_run_then_evaluate(tmp_path):
         assert s["first_episode_return"] == pytest.approx(np.mean(firsts), abs=1e-4)
     summary = json.loads((run / "summary.json").read_text())
     assert {"weak", "holdout"} <= set(summary)
+
+    # The protocol's report puts the run beside the committed protocol runs.
+    out = tmp_path / "report"
+    out.mkdir()
+    script = Path(__file__).parents[1] / "docs" / "results" / "protocol" / "report.py"
+    done = subprocess.run([sys.executable, str(script), "--pearl-runs", str(run.parent),
+                           "--true-reward-runs", str(tmp_path / "none"), "--out", str(out)],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    eff = json.loads((out / "pearl.json").read_text())
+    (row,) = eff["runs"]["pearl"]
+    assert 0 < eff["target_oracle_fraction"] < 1 and eff["window"] == 10
+    if not row["reached"]:  # a lower bound: the whole budget over the model's steps
+        assert row["steps"] == metrics[-1]["total_steps"]
+    assert row["ratio"] == pytest.approx(row["steps"] / eff["model_steps"])
+    assert "| pearl | 0 |" in (out / "pearl.md").read_text()
+    assert (out / "pearl.png").stat().st_size > 10_000
 
 
 def test_cli_bad_inputs_are_one_line_exit_2(tmp_path):

@@ -231,10 +231,11 @@ def true_reward_report(protocol: list[Path], true_runs: list[Path]) -> str:
 def pearl_curve(rd: RunDir, window: int) -> tuple[np.ndarray, np.ndarray]:
     """PEARL's training curve: at each posterior-``z`` episode, the total steps so far and the
     mean oracle fraction of the last ``window`` such episodes (as many as a latent model's
-    round has, one per training task)."""
+    round has, one per training task; all of them in a run that has fewer)."""
     lines = [m for m in rd.read_metrics() if m["phase"] in PEARL_LEARNED]
     fraction = np.array([m["oracle_fraction"] or 0.0 for m in lines])
     steps = np.array([m["total_steps"] for m in lines])
+    window = max(1, min(window, len(lines)))
     rolling = np.convolve(fraction, np.ones(window) / window, mode="valid")
     return steps[window - 1:], rolling
 
@@ -265,10 +266,11 @@ def sample_efficiency(protocol: list[Path], pearl_runs: list[Path]) -> dict:
             steps, curve = pearl_curve(rd, window)
             hit = np.flatnonzero(curve >= target)
             reached = bool(len(hit))
-            at = int(steps[hit[0]]) if reached else int(rd.read_metrics()[-1]["total_steps"])
+            total = int(rd.read_metrics()[-1]["total_steps"])
+            at = int(steps[hit[0]]) if reached else total
             rows.append({"seed": claims.seed_of(rd), "reached": reached, "steps": at,
                          "ratio": at / model_steps, "final": float(curve[-1]),
-                         "best": float(curve.max()), "total_steps": int(steps[-1])})
+                         "best": float(curve.max()), "total_steps": total})
         if rows:
             out["runs"][kind] = sorted(rows, key=lambda r: r["seed"])
     return out
