@@ -231,9 +231,12 @@ def true_reward_report(protocol: list[Path], true_runs: list[Path]) -> str:
 def pearl_curve(rd: RunDir, window: int) -> tuple[np.ndarray, np.ndarray]:
     """PEARL's training curve: at each posterior-``z`` episode, the total steps so far and the
     mean oracle fraction of the last ``window`` such episodes (as many as a latent model's
-    round has, one per training task; all of them in a run that has fewer)."""
-    lines = [m for m in rd.read_metrics() if m["phase"] in PEARL_LEARNED]
-    fraction = np.array([m["oracle_fraction"] or 0.0 for m in lines])
+    round has, one per training task; all of them in a run that has fewer). Episodes on a task
+    whose oracle scores nothing (no fraction: one of the ``wide`` tasks at the ``cpu``
+    preset's planner) are left out."""
+    lines = [m for m in rd.read_metrics()
+             if m["phase"] in PEARL_LEARNED and m["oracle_fraction"] is not None]
+    fraction = np.array([m["oracle_fraction"] for m in lines])
     steps = np.array([m["total_steps"] for m in lines])
     window = max(1, min(window, len(lines)))
     rolling = np.convolve(fraction, np.ones(window) / window, mode="valid")
