@@ -280,6 +280,7 @@ def test_cli_smoke_run_then_evaluate_then_the_protocol_report(tmp_path):
     if not row["reached"]:  # a lower bound: the whole budget over the model's steps
         assert row["steps"] == metrics[-1]["total_steps"]
     assert row["ratio"] == pytest.approx(row["steps"] / eff["model_steps"])
+    assert 0 < row["level_steps"] <= row["total_steps"] and row["level_ratio"] > 0
     assert "| pearl | 0 |" in (out / "pearl.md").read_text()
     assert (out / "pearl.png").stat().st_size > 10_000
 

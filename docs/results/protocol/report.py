@@ -45,6 +45,8 @@ COLOURS = {"joint": "tab:blue", "structured": "tab:red", "generalist": "tab:gree
 PEARL_KINDS = ("pearl", "pearl-wide")
 #: PEARL's episodes that show what it has learned: z from the posterior (prior-z ones explore).
 PEARL_LEARNED = ("posterior", "posterior_rl")
+#: PEARL's level: the mean of its last 50 posterior-z episodes (10 iterations at the cpu preset).
+LAST_EPISODES = 50
 SPLITS = {"eval_weak": "weak (unseen combinations)", "eval_holdout": "holdout (goal x = 0.5)"}
 
 
@@ -249,16 +251,32 @@ def pearl_test(rd: RunDir) -> dict[str, list[float]]:
     return {split: per_seed_test(rd, split) for split in SPLITS}
 
 
+def first_reach(steps, curve, level: float) -> int | None:
+    """The steps at the first point of ``curve`` at or above ``level`` (``None``: never)."""
+    hit = np.flatnonzero(np.asarray(curve) >= level)
+    return int(np.asarray(steps)[hit[0]]) if len(hit) else None
+
+
 def sample_efficiency(protocol: list[Path], pearl_runs: list[Path]) -> dict:
-    """Steps PEARL needs until its learning curve reaches the structured model's final
-    training oracle fraction (mean over the protocol's seeds), over the structured model's
-    steps (mean over seeds); a seed that never reaches it gives a lower bound, its budget."""
+    """PEARL's data against the structured model's, both ways round.
+
+    - To the structured model's level: the steps PEARL needs until its curve reaches the
+      structured model's last-round training oracle fraction (mean over the protocol's
+      seeds), over the structured model's steps (mean over seeds); a seed that never reaches
+      it gives a lower bound, its budget.
+    - To PEARL's own level (the paper's framing: the latent models reach PEARL's performance
+      with less data): PEARL's level is the mean of its last ``LAST_EPISODES`` posterior-z
+      episodes; the ratio is the steps PEARL's curve first reaches it over the steps the
+      structured model's rounds first reach it (mean over seeds). A noisy curve first
+      crosses its own mean early, so this ratio leans in PEARL's favour.
+    """
     structured = [RunDir(d) for d in protocol if structure_of(RunDir(d)) == "structured"]
     rounds = [per_seed_rounds(rd) for rd in structured]
     target = float(np.mean([fractions[-1] for fractions, _ in rounds]))
     model_steps = float(np.mean([steps[-1] for _, steps in rounds]))
     window = len({m["task"] for m in structured[0].read_metrics() if m["phase"] == "train"})
     out = {"target_oracle_fraction": target, "model_steps": model_steps, "window": window,
+           "last_episodes": LAST_EPISODES,
            "model_seeds": sorted(claims.seed_of(rd) for rd in structured), "runs": {}}
     for kind in PEARL_KINDS:
         rows = []
@@ -267,16 +285,26 @@ def sample_efficiency(protocol: list[Path], pearl_runs: list[Path]) -> dict:
             if structure_of(rd) != kind:
                 continue
             steps, curve = pearl_curve(rd, window)
-            hit = np.flatnonzero(curve >= target)
-            reached = bool(len(hit))
             total = int(rd.read_metrics()[-1]["total_steps"])
-            at = int(steps[hit[0]]) if reached else total
-            rows.append({"seed": claims.seed_of(rd), "reached": reached, "steps": at,
-                         "ratio": at / model_steps, "final": float(curve[-1]),
-                         "best": float(curve.max()), "total_steps": total})
+            at = first_reach(steps, curve, target)
+            level = float(np.mean(pearl_curve(rd, 1)[1][-LAST_EPISODES:]))
+            model_at = [first_reach(s, f, level) for f, s in rounds]
+            model_at = [a if a is not None else s[-1] for a, (_, s) in zip(model_at, rounds)]
+            level_at = first_reach(steps, curve, level - 1e-9)  # it does: level is a mean
+            rows.append({"seed": claims.seed_of(rd), "reached": at is not None,
+                         "steps": at if at is not None else total,
+                         "ratio": (at if at is not None else total) / model_steps,
+                         "level": level, "best": float(curve.max()), "total_steps": total,
+                         "level_steps": level_at, "model_level_steps": float(np.mean(model_at)),
+                         "level_ratio": level_at / float(np.mean(model_at))})
         if rows:
             out["runs"][kind] = sorted(rows, key=lambda r: r["seed"])
     return out
+
+
+def geometric_interval(ratios: list[float]) -> tuple[float, float, float]:
+    """The geometric mean of ratios and the 95% t-interval over seeds of their logs."""
+    return tuple(float(np.exp(v)) for v in interval_cells(list(np.log(ratios))))
 
 
 def pearl_report(protocol: list[Path], pearl_runs: list[Path], out: Path) -> str:
@@ -289,21 +317,26 @@ def pearl_report(protocol: list[Path], pearl_runs: list[Path], out: Path) -> str
              f"{eff['model_steps']:,.0f} steps. PEARL's curve: the mean oracle fraction of its "
              f"last {eff['window']} posterior-z training episodes. Ratio = PEARL's steps to "
              "reach the target / the structured model's; a seed that never reaches it gives "
-             "its budget over the model's steps, a lower bound (\u2265).", "",
-             "| method | seed | steps | final | best | reached at (steps) | ratio |",
-             "|---|---:|---:|---:|---:|---:|---:|"]
+             "its budget over the model's steps, a lower bound (\u2265). PEARL's level: the "
+             f"mean of its last {eff['last_episodes']} posterior-z episodes; level ratio = the "
+             "steps PEARL's curve first reaches its level over the steps the structured "
+             "model's rounds first do (mean over its seeds).", "",
+             "| method | seed | steps | level | best | reached target at | ratio | "
+             "level reached at: PEARL / structured | level ratio |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for kind, rows in eff["runs"].items():
         for r in rows:
             reach = f"{r['steps']:,}" if r["reached"] else "never"
             ratio = f"{r['ratio']:.1f}" if r["reached"] else f"\u2265 {r['ratio']:.1f}"
-            lines.append(f"| {kind} | {r['seed']} | {r['total_steps']:,} | {r['final']:.3f} | "
-                         f"{r['best']:.3f} | {reach} | {ratio} |")
+            lines.append(f"| {kind} | {r['seed']} | {r['total_steps']:,} | {r['level']:.3f} | "
+                         f"{r['best']:.3f} | {reach} | {ratio} | {r['level_steps']:,} / "
+                         f"{r['model_level_steps']:,.0f} | {r['level_ratio']:.1f} |")
     lines.append("")
     for kind, rows in eff["runs"].items():
-        final = interval_cells([r["final"] for r in rows])
+        level = interval_cells([r["level"] for r in rows])
         ratios = [r["ratio"] for r in rows]
         if all(r["reached"] for r in rows):
-            m, lo, hi = (float(np.exp(v)) for v in interval_cells(list(np.log(ratios))))
+            m, lo, hi = geometric_interval(ratios)
             ratio = (f"ratio {m:.1f}x (geometric mean, 95% t-interval over seeds of the log "
                      f"ratio: [{lo:.1f}, {hi:.1f}])")
         else:
@@ -311,9 +344,11 @@ def pearl_report(protocol: list[Path], pearl_runs: list[Path], out: Path) -> str
             ratio = (f"ratio at least {min(ratios):.1f}x for every seed ({missed} of "
                      f"{len(rows)} never reached the target: their ratio is only bounded "
                      "below by the budget)")
-        lines.append(f"- {kind} ({len(rows)} seeds): final training oracle fraction "
-                     f"{final[0]:.3f} [{final[1]:.3f}, {final[2]:.3f}] (95% t over seeds); "
-                     f"{ratio}.")
+        m, lo, hi = geometric_interval([r["level_ratio"] for r in rows])
+        lines.append(f"- {kind} ({len(rows)} seeds): level {level[0]:.3f} [{level[1]:.3f}, "
+                     f"{level[2]:.3f}] of the oracle (95% t over seeds); {ratio}; level ratio "
+                     f"{m:.1f}x [{lo:.1f}, {hi:.1f}] (geometric mean, 95% t over seeds of the "
+                     "log).")
     lines += ["", "Test episodes (oracle fraction, mean over the split's tasks, then over seeds; "
               "PEARL's episode 1 acts with z from the prior, the rest with the posterior of "
               "the task's episodes so far):", "",
