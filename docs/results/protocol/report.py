@@ -371,7 +371,8 @@ def pearl_report(protocol: list[Path], pearl_runs: list[Path], out: Path) -> str
 def plot_pearl(models: dict[str, list[RunDir]], pearls: dict[str, list[RunDir]], eff: dict,
                path: Path) -> Path:
     """Training oracle fraction against steps (log): the protocol's structures per round,
-    PEARL's rolling curve per seed (thin) and its mean over seeds (thick)."""
+    PEARL's rolling curve (over its level's episodes) per seed (thin) and its mean over seeds
+    (thick)."""
     fig, ax = plt.subplots(figsize=(8, 4.5))
     for structure, rds in models.items():
         curves = [per_seed_rounds(rd) for rd in rds]
@@ -381,7 +382,7 @@ def plot_pearl(models: dict[str, list[RunDir]], pearls: dict[str, list[RunDir]],
         ax.plot(x, y.mean(axis=0), "-o", ms=3, color=COLOURS[structure],
                 label=f"{structure} ({len(rds)})")
     for kind, rds in pearls.items():
-        curves = [pearl_curve(rd, eff["window"]) for rd in rds]
+        curves = [pearl_curve(rd, LAST_EPISODES) for rd in rds]  # smoother to the eye
         for x, y in curves:
             ax.plot(x, y, color=COLOURS[kind], lw=0.6, alpha=0.5)
         n = min(len(y) for _, y in curves)
@@ -393,8 +394,8 @@ def plot_pearl(models: dict[str, list[RunDir]], pearls: dict[str, list[RunDir]],
     ax.set_xscale("log")
     ax.set_xlabel("environment steps (all training tasks)")
     ax.set_ylabel("oracle fraction, training tasks")
-    ax.set_title("PEARL (posterior-z episodes, rolling mean) beside the protocol's structures "
-                 "(mean over seeds)", fontsize=9)
+    ax.set_title(f"PEARL (rolling mean of {LAST_EPISODES} posterior-z episodes; thin: each "
+                 "seed) beside the protocol's structures (mean over seeds)", fontsize=9)
     ax.legend(fontsize=8, title="method (seeds)", title_fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
