@@ -89,6 +89,15 @@ def per_seed_test(rd: RunDir, split: str) -> list[float]:
     return [float(np.mean(by_episode[e])) for e in sorted(by_episode)]
 
 
+def round_curves(rds: list[RunDir]) -> tuple[np.ndarray, np.ndarray]:
+    """The seeds' per-round training curves over the rounds all of them have: the mean steps
+    at each round's end, and a (seeds, rounds) array of oracle fractions."""
+    curves = [per_seed_rounds(rd) for rd in rds]
+    n = min(len(c[0]) for c in curves)
+    return (np.mean([c[1][:n] for c in curves], axis=0),
+            np.array([c[0][:n] for c in curves]))
+
+
 def interval_cells(values: list[float]) -> tuple[float, float, float]:
     return claims.t_interval(values) if values else (np.nan, np.nan, np.nan)
 
@@ -157,11 +166,8 @@ def plot_curves(by_structure: dict[str, list[RunDir]], path: Path, title: str,
         for structure, rds in groups.items():
             colour = COLOURS[structure]
             label = structure if style == "-" else f"{structure}, true reward"
-            curves = [per_seed_rounds(rd) for rd in rds]
-            n = min(len(c[0]) for c in curves)
-            y = np.array([c[0][:n] for c in curves])
-            x = np.mean([c[1][:n] for c in curves], axis=0)
-            stats = np.array([interval_cells(list(y[:, r])) for r in range(n)])
+            x, y = round_curves(rds)
+            stats = np.array([interval_cells(list(y[:, r])) for r in range(y.shape[1])])
             axes[0].plot(x, stats[:, 0], style, color=colour, label=f"{label} ({len(rds)})")
             axes[0].fill_between(x, stats[:, 1], stats[:, 2], color=colour, alpha=0.15)
             if style == "--":
@@ -243,12 +249,6 @@ def pearl_curve(rd: RunDir, window: int) -> tuple[np.ndarray, np.ndarray]:
     window = max(1, min(window, len(lines)))
     rolling = np.convolve(fraction, np.ones(window) / window, mode="valid")
     return steps[window - 1:], rolling
-
-
-def pearl_test(rd: RunDir) -> dict[str, list[float]]:
-    """Per split, the mean oracle fraction over its tasks per test episode (the first acts
-    with ``z`` from the prior, the rest from the posterior of the task's episodes so far)."""
-    return {split: per_seed_test(rd, split) for split in SPLITS}
 
 
 def first_reach(steps, curve, level: float) -> int | None:
@@ -375,10 +375,7 @@ def plot_pearl(models: dict[str, list[RunDir]], pearls: dict[str, list[RunDir]],
     (thick)."""
     fig, ax = plt.subplots(figsize=(8, 4.5))
     for structure, rds in models.items():
-        curves = [per_seed_rounds(rd) for rd in rds]
-        n = min(len(c[0]) for c in curves)
-        y = np.array([c[0][:n] for c in curves])
-        x = np.mean([c[1][:n] for c in curves], axis=0)
+        x, y = round_curves(rds)
         ax.plot(x, y.mean(axis=0), "-o", ms=3, color=COLOURS[structure],
                 label=f"{structure} ({len(rds)})")
     for kind, rds in pearls.items():
