@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+import json
 import math
 import pickle
+import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import gymnasium
 import mujoco
@@ -318,3 +323,50 @@ def test_ant_termination_agrees_with_env() -> None:
     assert any(terminated) and not all(terminated)
     predicted = ant_termination(torch.as_tensor(np.stack(next_obs)))
     assert predicted.tolist() == terminated
+
+
+# --------------------------------------------------------------------------- walking report
+
+
+def _reward_parts_script(args: list[str]) -> subprocess.CompletedProcess:
+    script = Path(__file__).parents[1] / "docs" / "results" / "ant_sweep" / "reward_parts.py"
+    return subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True,
+                          timeout=120)
+
+
+def test_walking_report_on_the_committed_pilot_and_a_walking_copy(tmp_path) -> None:
+    """The Ant's walking verdict on real run files: the committed DirectionAnt pilot does not
+    walk; the same runs with every forward part scaled up past the threshold do."""
+    pilot = Path(__file__).parents[1] / "docs" / "results" / "direction_ant_pilot"
+    done = _reward_parts_script([str(pilot), "--plot", "--out", str(tmp_path / "pilot.png")])
+    assert done.returncode == 0, done.stderr
+    rows = {line.split(" | ")[0].strip("| "): line.split(" | ")
+            for line in done.stdout.splitlines() if line.startswith("| structured")}
+    metrics = [json.loads(line) for line in
+               (pilot / "direction-ant_structured_seed0" / "metrics.jsonl").open()]
+    rounds = [[m for m in metrics if m["phase"] == "train"][i:i + 7] for i in range(0, 56, 7)]
+    speeds = [sum(m["reward_parts"]["forward"] for m in r) / sum(m["steps"] for m in r)
+              for r in rounds]  # 8 rounds of the 7 training directions
+    assert float(rows["structured"][3]) == pytest.approx(np.mean(speeds[-3:]), abs=1e-3)
+    assert rows["structured"][6] == "no"
+    assert (tmp_path / "pilot.png").stat().st_size > 10_000
+
+    # Three seeds, as #29 runs: the pilot's runs with 0.4, 0.45 and 0.5 m/s more along
+    # the direction in every training step.
+    walking = tmp_path / "walking"
+    for run in pilot.glob("*_seed0"):
+        for seed, faster in ((0, 0.4), (1, 0.45), (2, 0.5)):
+            copy = walking / run.name.replace("seed0", f"seed{seed}")
+            shutil.copytree(run, copy)
+            config = (copy / "config.yaml").read_text()
+            (copy / "config.yaml").write_text(config.replace("\nseed: 0\n", f"\nseed: {seed}\n"))
+            lines = [json.loads(line) for line in (run / "metrics.jsonl").open()]
+            for m in lines:
+                if m["phase"] == "train":
+                    m["reward_parts"]["forward"] += faster * m["steps"]
+            (copy / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in lines))
+    done = _reward_parts_script([str(walking)])
+    assert done.returncode == 0, done.stderr
+    walks = [line.split(" | ")[1:7:5] for line in done.stdout.splitlines()
+             if line.startswith(("| structured", "| generalist"))]
+    assert walks == [["3", "yes"], ["3", "yes"]]

@@ -1,65 +1,210 @@
-"""How much of the Ant sweep's returns is walking: each return split into the parts the env
+"""How much of an Ant study's returns is walking: each return split into the parts the env
 reports (``reward_parts`` in every metrics line): velocity along the task's direction
 (``forward``), control cost (``ctrl``) and healthy bonus (``survive``), mean over (seed, task)
-pairs, per structure.
+pairs, per structure; then whether the ant walks, with seeds as the units.
 
-    python docs/results/ant_sweep/reward_parts.py [ROOT]     # default: docs/results/ant_sweep
+    python docs/results/ant_sweep/reward_parts.py [ROOT] [--plot] [--out PNG]
 
-Prints a markdown table (seconds; reads only the committed per-run files).
+Prints two markdown tables and, with ``--plot``, writes ``ROOT/reward_parts.png`` (the return
+and the speed along the direction per training round, each seed thin, their mean thick). Reads
+only the committed per-run files (ROOT defaults to ``docs/results/ant_sweep``); seconds.
+
+*Speed* is the episodes' ``forward`` parts divided by their steps: the torso's mean velocity
+along the task's direction in m/s, per step, so that an episode that ends in a fall after a few
+steps counts for those steps only. The ant **walks** when the mean speed of a structure's last
+:data:`LAST_ROUNDS` training rounds is at least :data:`WALKING_SPEED` with the lower end of its
+95% t-interval over seeds above the random episodes' speed (what flailing gives). The *trend*
+is each seed's least-squares slope of the round speeds over the second half of its rounds; where
+the slope's interval is above 0, the rounds still needed to reach :data:`WALKING_SPEED` at that
+rate are an extrapolation.
 """
 
 from __future__ import annotations
 
+import argparse
+import math
 import sys
 from collections import defaultdict
 from pathlib import Path
 
+import numpy as np
+
+from ghp_pyro.claims import seed_of, t_interval
 from ghp_pyro.runs import RunDir, structure_of
 
 PARTS = ("forward", "ctrl", "survive")
+#: m/s along the direction: 2.5 m in a 200-step (10 s) episode, a few body lengths.
+WALKING_SPEED = 0.25
+LAST_ROUNDS = 3
 
 
-def main(root: Path) -> None:
-    # (structure, row label) -> part -> values over (seed, task) pairs
-    values: dict[tuple[str, str], dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
-    structures = set()
+def speed(episodes: list[dict]) -> float:
+    """Mean velocity along the direction over the episodes' steps (m/s)."""
+    return (sum(m["reward_parts"]["forward"] for m in episodes)
+            / sum(m["steps"] for m in episodes))
+
+
+def read_runs(root: Path) -> list[tuple[str, int, RunDir]]:
+    runs = []
     for run in sorted(p for p in root.glob("*_seed*") if p.is_dir()):
         if not (run / "evaluation.json").exists():
             print(f"skipped {run.name}: not evaluated yet", file=sys.stderr)
             continue
         rd = RunDir(run)
-        structure = structure_of(rd)
-        structures.add(structure)
-        train = [m for m in rd.read_metrics() if m["phase"] == "train"]
-        tasks = len({m["task"] for m in train})
-        rows = [(f"training round {i // tasks + 1}", m) for i, m in enumerate(train)]
-        for split in ("weak", "holdout"):
-            seen = set()
-            for m in rd.read_metrics(run / "adapt" / f"eval_{split}" / "metrics.jsonl"):
-                if m["task"] not in seen:  # each task's first test episode
-                    seen.add(m["task"])
-                    rows.append((f"{split}, first episode", m))
-        for label, m in rows:
+        for m in rd.read_metrics():
             if "reward_parts" not in m:
                 raise SystemExit(f"{run}: no reward_parts in its metrics (a run from before "
                                  "they were recorded)")
+        runs.append((structure_of(rd), seed_of(rd), rd))
+    if not runs:
+        raise SystemExit(f"{root}: no evaluated runs (*_seed*/evaluation.json)")
+    return runs
+
+
+def training_rounds(rd: RunDir) -> list[list[dict]]:
+    """The planned training episodes, grouped into rounds (one episode per task each)."""
+    train = [m for m in rd.read_metrics() if m["phase"] == "train"]
+    tasks = len({m["task"] for m in train})
+    return [train[i:i + tasks] for i in range(0, len(train), tasks)]
+
+
+def first_test_episodes(rd: RunDir, split: str) -> list[dict]:
+    path = rd.path / "adapt" / f"eval_{split}" / "metrics.jsonl"
+    first: dict[str, dict] = {}
+    for m in rd.read_metrics(path) if path.exists() else []:
+        first.setdefault(m["task"], m)
+    return list(first.values())
+
+
+def parts_table(runs) -> list[str]:
+    # (structure, row label) -> part -> values over (seed, task) pairs
+    values: dict[tuple[str, str], dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for structure, _, rd in runs:
+        rows = [(f"training round {i + 1}", m)
+                for i, episodes in enumerate(training_rounds(rd)) for m in episodes]
+        rows += [(f"{split}, first episode", m) for split in ("weak", "holdout")
+                 for m in first_test_episodes(rd, split)]
+        for label, m in rows:
             for part in PARTS:
                 values[(structure, label)][part].append(m["reward_parts"][part])
             values[(structure, label)]["return"].append(m["return"])
+    structures = sorted({s for s, _, _ in runs})
     labels = list(dict.fromkeys(label for _, label in values))
-    print("| | " + " | ".join(sorted(structures)) + " |")
-    print("|---|" + "---|" * len(structures))
+    lines = ["| | " + " | ".join(structures) + " |", "|---|" + "---|" * len(structures)]
     for label in labels:
         cells = []
-        for s in sorted(structures):
-            v = values[(s, label)]
-            mean = {k: sum(x) / len(x) for k, x in v.items()}
+        for s in structures:
+            mean = {k: float(np.mean(x)) for k, x in values[(s, label)].items()}
             cells.append(f"{mean['return']:.1f} = {mean['forward']:+.1f} {mean['ctrl']:+.1f} "
-                         f"{mean['survive']:+.1f}")
-        print(f"| {label} | " + " | ".join(cells) + " |")
-    print("\nEach cell: return = forward (velocity along the direction) + ctrl (control cost) "
-          "+ survive (healthy bonus), means over (seed, task) pairs.")
+                         f"{mean['survive']:+.1f}" if mean else "")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines.append("\nEach cell: return = forward (velocity along the direction) + ctrl (control "
+                 "cost) + survive (healthy bonus), summed over an episode; means over "
+                 "(seed, task) pairs.")
+    return lines
+
+
+def seed_speeds(runs) -> dict[str, dict[int, np.ndarray]]:
+    """structure -> seed -> the speed of each training round (over its tasks' steps)."""
+    out: dict[str, dict[int, np.ndarray]] = defaultdict(dict)
+    for structure, seed, rd in runs:
+        out[structure][seed] = np.array([speed(r) for r in training_rounds(rd)])
+    return out
+
+
+def _slope(y: np.ndarray) -> float:
+    half = y[len(y) // 2:]
+    return float(np.polyfit(np.arange(len(half)), half, 1)[0]) if len(half) > 1 else math.nan
+
+
+def _interval(values: list[float]) -> str:
+    mean, lo, hi = t_interval(values)
+    return f"{mean:+.3f} [{lo:+.3f}, {hi:+.3f}]" if len(values) > 1 else f"{mean:+.3f}"
+
+
+def random_speed(runs) -> float:
+    """The mean speed of the runs' random episodes: what flailing gives."""
+    return speed([m for _, _, rd in runs for m in rd.read_metrics() if m["phase"] == "random"])
+
+
+def walking_table(runs) -> list[str]:
+    flailing = random_speed(runs)
+    lines = [f"| structure | seeds | rounds | speed, last {LAST_ROUNDS} rounds (m/s) | "
+             "slope, 2nd half (m/s per round) | holdout speed, first episode | walks? | "
+             f"rounds to {WALKING_SPEED} m/s at the slope |",
+             "|---|---:|---:|---|---|---|---|---|"]
+    for structure, by_seed in sorted(seed_speeds(runs).items()):
+        levels = [float(np.mean(y[-LAST_ROUNDS:])) for y in by_seed.values()]
+        slopes = [_slope(y) for y in by_seed.values()]
+        holdout = [speed(first_test_episodes(rd, "holdout")) for s, _, rd in runs
+                   if s == structure]
+        level, level_lo, _ = t_interval(levels) if len(levels) > 1 else (levels[0], -math.inf, 0)
+        walks = level >= WALKING_SPEED and level_lo > flailing
+        slope, slope_lo, _ = t_interval(slopes) if len(slopes) > 1 else (slopes[0], -math.inf, 0)
+        if walks:
+            needed = "walks"
+        elif slope_lo > 0:
+            needed = f"{(WALKING_SPEED - level) / slope:.0f} more (extrapolated)"
+        else:
+            needed = "no rising trend to extrapolate"
+        rounds = sorted({len(y) for y in by_seed.values()})
+        lines.append(f"| {structure} | {len(by_seed)} | {'/'.join(map(str, rounds))} | "
+                     f"{_interval(levels)} | {_interval(slopes)} | {_interval(holdout)} | "
+                     f"{'yes' if walks else 'no'} | {needed} |")
+    lines.append(f"\nSpeed = forward parts / steps (mean torso velocity along the direction); "
+                 f"intervals are 95% t over seeds. The random episodes' speed is "
+                 f"{flailing:+.3f} m/s. Walks = last-rounds speed >= {WALKING_SPEED} m/s "
+                 "with its interval's lower end above the random speed.")
+    return lines
+
+
+def plot(runs, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    returns: dict[str, dict[int, np.ndarray]] = defaultdict(dict)
+    for structure, seed, rd in runs:
+        returns[structure][seed] = np.array([np.mean([m["return"] for m in r])
+                                             for r in training_rounds(rd)])
+    speeds = seed_speeds(runs)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for k, structure in enumerate(sorted(speeds)):
+        colour = plt.get_cmap("tab10")(k)
+        for ax, series in ((axes[0], returns[structure]), (axes[1], speeds[structure])):
+            for y in series.values():
+                ax.plot(np.arange(1, len(y) + 1), y, color=colour, alpha=0.3, lw=0.8)
+            length = min(len(y) for y in series.values())
+            mean = np.mean([y[:length] for y in series.values()], axis=0)
+            ax.plot(np.arange(1, length + 1), mean, color=colour, lw=2,
+                    label=f"{structure} ({len(series)} seed{'s' if len(series) > 1 else ''})")
+    axes[1].axhline(WALKING_SPEED, color="k", ls="--", lw=1, label=f"walking, {WALKING_SPEED} m/s")
+    axes[1].axhline(random_speed(runs), color="k", ls=":", lw=1, label="random episodes")
+    axes[1].axhline(0, color="grey", lw=0.5)
+    axes[0].set(xlabel="training round", ylabel="return per episode (mean over tasks)",
+                title="return")
+    axes[1].set(xlabel="training round", ylabel="speed along the direction (m/s)",
+                title="forward progress (forward part / steps)")
+    axes[1].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("root", nargs="?", type=Path, default=Path("docs/results/ant_sweep"))
+    parser.add_argument("--plot", action="store_true", help="also write ROOT/reward_parts.png")
+    parser.add_argument("--out", type=Path, help="where --plot writes (default: in ROOT)")
+    args = parser.parse_args(argv)
+    runs = read_runs(args.root)
+    print("\n".join(parts_table(runs)) + "\n")
+    print("\n".join(walking_table(runs)))
+    if args.plot:
+        print(f"\nwrote {plot(runs, args.out or args.root / 'reward_parts.png')}")
 
 
 if __name__ == "__main__":
-    main(Path(sys.argv[1] if len(sys.argv) > 1 else "docs/results/ant_sweep"))
+    main()
