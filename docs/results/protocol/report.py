@@ -158,6 +158,19 @@ def verdict_markdown(tests: list[dict], pairs: list[tuple[float, float]], metric
     return "\n".join(out) + "\n"
 
 
+def _spread(ax, x, y: np.ndarray, colour, style: str, label: str, marker: str = "") -> None:
+    """The mean over seeds (rows of ``y``), with each seed as a thin line while there are
+    fewer than 3 (a t-interval on 1 degree of freedom spans the axis many times), then the
+    95% t-interval over seeds as a band."""
+    stats = np.array([interval_cells(list(y[:, c])) for c in range(y.shape[1])])
+    ax.plot(x, stats[:, 0], style + marker, color=colour, ms=3, label=label)
+    if len(y) < 3:
+        for row in y:
+            ax.plot(x, row, style, color=colour, lw=0.7, alpha=0.45)
+    else:
+        ax.fill_between(x, stats[:, 1], stats[:, 2], color=colour, alpha=0.15)
+
+
 def plot_curves(by_structure: dict[str, list[RunDir]], path: Path, title: str,
                 dashed: dict[str, list[RunDir]] | None = None) -> Path:
     """Training oracle fraction per round against steps (log), then each split's episodes."""
@@ -167,17 +180,12 @@ def plot_curves(by_structure: dict[str, list[RunDir]], path: Path, title: str,
             colour = COLOURS[structure]
             label = structure if style == "-" else f"{structure}, true reward"
             x, y = round_curves(rds)
-            stats = np.array([interval_cells(list(y[:, r])) for r in range(y.shape[1])])
-            axes[0].plot(x, stats[:, 0], style, color=colour, label=f"{label} ({len(rds)})")
-            axes[0].fill_between(x, stats[:, 1], stats[:, 2], color=colour, alpha=0.15)
+            _spread(axes[0], x, y, colour, style, f"{label} ({len(rds)})")
             if style == "--":
                 continue
             for ax, split in zip(axes[1:], SPLITS):
                 y = np.array([per_seed_test(rd, split) for rd in rds])
-                stats = np.array([interval_cells(list(y[:, e])) for e in range(y.shape[1])])
-                e = np.arange(1, y.shape[1] + 1)
-                ax.plot(e, stats[:, 0], "-o", color=colour, ms=3, label=structure)
-                ax.fill_between(e, stats[:, 1], stats[:, 2], color=colour, alpha=0.15)
+                _spread(ax, np.arange(1, y.shape[1] + 1), y, colour, style, structure, "o")
     axes[0].set_xscale("log")
     axes[0].set_xlabel("environment steps (all training tasks)")
     axes[0].set_ylabel("oracle fraction, training tasks")
@@ -190,7 +198,10 @@ def plot_curves(by_structure: dict[str, list[RunDir]], path: Path, title: str,
         axes[2].legend(fontsize=8)
     for ax in axes:
         ax.grid(alpha=0.3)
-    fig.suptitle(title + " (mean over seeds, 95% t-interval over seeds)", fontsize=10)
+        ax.set_ylim(-0.1, 1.05)  # the oracle fraction's range; wide bands are cut at it
+    seeds = min(len(rds) for rds in by_structure.values())
+    spread = "each seed thin" if seeds < 3 else "95% t-interval over seeds"
+    fig.suptitle(f"{title} (mean over seeds, {spread})", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
