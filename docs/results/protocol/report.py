@@ -230,20 +230,24 @@ def true_reward_report(protocol: list[Path], true_runs: list[Path]) -> str:
         key = (structure_of(rd), claims.seed_of(rd))
         if key not in learned:
             continue
-        lr, tr = (float(np.mean(per_seed_rounds(r)[0])) for r in (learned[key], rd))
+        (lr, lr_last), (tr, tr_last) = ((float(np.mean(y)), float(y[-1])) for y in
+                                        (per_seed_rounds(r)[0] for r in (learned[key], rd)))
         share = (tr - lr) / (1.0 - lr)
         shares[key[0]].append(share)
-        rows.append(f"| {key[0]} | {key[1]} | {lr:.3f} | {tr:.3f} | {share:.2f} |")
+        rows.append(f"| {key[0]} | {key[1]} | {lr:.3f} | {tr:.3f} | {share:.2f} | "
+                    f"{lr_last:.3f} / {tr_last:.3f} |")
     out = ["Training tasks, mean oracle fraction over all rounds (`train_mean`), the protocol's "
            "run (learned reward) against the same seed with the planner on the true reward; "
            "share = (true - learned) / (1 - learned), the part of the gap to the oracle that "
-           "knowing the reward closes.", "",
-           "| structure | seed | learned reward | true reward | share of the gap |",
-           "|---|---:|---:|---:|---:|", *rows, ""]
+           "knowing the reward closes. Last column: the last round alone.", "",
+           "| structure | seed | learned reward | true reward | share of the gap | "
+           "last round: learned / true |",
+           "|---|---:|---:|---:|---:|---:|", *rows, ""]
     for structure, values in shares.items():
         m, lo, hi = interval_cells(values)
-        out.append(f"- {structure}: share {m:.2f} [{lo:.2f}, {hi:.2f}] (95% t over "
-                   f"{len(values)} seeds)")
+        spread = (f"[{lo:.2f}, {hi:.2f}] (95% t over {len(values)} seeds)" if len(values) > 1
+                  else "(1 seed: no interval)")
+        out.append(f"- {structure}: share {m:.2f} {spread}")
     return "\n".join(out) + "\n"
 
 
