@@ -199,9 +199,8 @@ def plot_curves(by_structure: dict[str, list[RunDir]], path: Path, title: str,
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.set_ylim(-0.1, 1.05)  # the oracle fraction's range; wide bands are cut at it
-    seeds = min(len(rds) for rds in by_structure.values())
-    spread = "each seed thin" if seeds < 3 else "95% t-interval over seeds"
-    fig.suptitle(f"{title} (mean over seeds, {spread})", fontsize=10)
+    fig.suptitle(f"{title} (mean over seeds; 95% t-interval over seeds, or each seed thin "
+                 "while there are fewer than 3)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -228,7 +227,10 @@ def true_reward_report(protocol: list[Path], true_runs: list[Path]) -> str:
     for d in true_runs:
         rd = RunDir(d)
         key = (structure_of(rd), claims.seed_of(rd))
-        if key not in learned:
+        if key not in learned:  # its protocol seed has not run yet
+            y = per_seed_rounds(rd)[0]
+            rows.append(f"| {key[0]} | {key[1]} | not run yet | {np.mean(y):.3f} | | - / "
+                        f"{y[-1]:.3f} |")
             continue
         (lr, lr_last), (tr, tr_last) = ((float(np.mean(y)), float(y[-1])) for y in
                                         (per_seed_rounds(r)[0] for r in (learned[key], rd)))
