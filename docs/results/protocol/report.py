@@ -159,9 +159,9 @@ def verdict_markdown(tests: list[dict], pairs: list[tuple[float, float]], metric
 
 
 def _spread(ax, x, y: np.ndarray, colour, style: str, label: str, marker: str = "") -> None:
-    """The mean over seeds (rows of ``y``), with each seed as a thin line while there are
-    fewer than 3 (a t-interval on 1 degree of freedom spans the axis many times), then the
-    95% t-interval over seeds as a band."""
+    """The mean over seeds (rows of ``y``) with the 95% t-interval over seeds as a band, or
+    with each seed as a thin line while there are fewer than 3 (a t-interval on 1 degree of
+    freedom spans the axis many times)."""
     stats = np.array([interval_cells(list(y[:, c])) for c in range(y.shape[1])])
     ax.plot(x, stats[:, 0], style + marker, color=colour, ms=3, label=label)
     if len(y) < 3:
