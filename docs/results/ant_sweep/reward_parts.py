@@ -117,8 +117,13 @@ def _slope(y: np.ndarray) -> float:
     return float(np.polyfit(np.arange(len(half)), half, 1)[0]) if len(half) > 1 else math.nan
 
 
+def _seed_interval(values: list[float]) -> tuple[float, float, float]:
+    """Mean and 95% t-interval over seeds; one seed has no interval (-inf, inf)."""
+    return t_interval(values) if len(values) > 1 else (values[0], -math.inf, math.inf)
+
+
 def _interval(values: list[float]) -> str:
-    mean, lo, hi = t_interval(values)
+    mean, lo, hi = _seed_interval(values)
     return f"{mean:+.3f} [{lo:+.3f}, {hi:+.3f}]" if len(values) > 1 else f"{mean:+.3f}"
 
 
@@ -138,9 +143,9 @@ def walking_table(runs) -> list[str]:
         slopes = [_slope(y) for y in by_seed.values()]
         holdout = [speed(first_test_episodes(rd, "holdout")) for s, _, rd in runs
                    if s == structure]
-        level, level_lo, _ = t_interval(levels) if len(levels) > 1 else (levels[0], -math.inf, 0)
+        level, level_lo, _ = _seed_interval(levels)
         walks = level >= WALKING_SPEED and level_lo > flailing
-        slope, slope_lo, _ = t_interval(slopes) if len(slopes) > 1 else (slopes[0], -math.inf, 0)
+        slope, slope_lo, _ = _seed_interval(slopes)
         if walks:
             needed = "walks"
         elif slope_lo > 0:

@@ -218,6 +218,12 @@ def grouped(runs: list[Path]) -> dict[str, list[RunDir]]:
     return grouped_any(runs, STRUCTURES)
 
 
+def mean_and_last_round(rd: RunDir) -> tuple[float, float]:
+    """The training tasks' oracle fraction: mean over the rounds, and the last round's."""
+    y = per_seed_rounds(rd)[0]
+    return float(np.mean(y)), float(y[-1])
+
+
 def true_reward_report(protocol: list[Path], true_runs: list[Path]) -> str:
     """Per (structure, seed): the training tasks' mean oracle fraction over the rounds with
     the learned reward (the protocol's run) and with the true reward, and the share of the
@@ -227,13 +233,11 @@ def true_reward_report(protocol: list[Path], true_runs: list[Path]) -> str:
     for d in true_runs:
         rd = RunDir(d)
         key = (structure_of(rd), claims.seed_of(rd))
+        tr, tr_last = mean_and_last_round(rd)
         if key not in learned:  # its protocol seed has not run yet
-            y = per_seed_rounds(rd)[0]
-            rows.append(f"| {key[0]} | {key[1]} | not run yet | {np.mean(y):.3f} | | - / "
-                        f"{y[-1]:.3f} |")
+            rows.append(f"| {key[0]} | {key[1]} | not run yet | {tr:.3f} | | - / {tr_last:.3f} |")
             continue
-        (lr, lr_last), (tr, tr_last) = ((float(np.mean(y)), float(y[-1])) for y in
-                                        (per_seed_rounds(r)[0] for r in (learned[key], rd)))
+        lr, lr_last = mean_and_last_round(learned[key])
         share = (tr - lr) / (1.0 - lr)
         shares[key[0]].append(share)
         rows.append(f"| {key[0]} | {key[1]} | {lr:.3f} | {tr:.3f} | {share:.2f} | "
