@@ -274,6 +274,13 @@ def test_cli_smoke_run_then_evaluate_then_the_protocol_report(tmp_path):
                            "--true-reward-runs", str(tmp_path / "none"), "--out", str(out)],
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
+    # Each comparison's seed-by-seed differences are the ones its verdict rests on.
+    verdicts = json.loads((out / "verdicts.json").read_text())
+    table = (out / "verdicts.md").read_text()
+    for t in verdicts["comparisons"]:
+        row = f"| {t['a']} - {t['b']} ({t['metric']}) | "
+        cells = " | ".join(f"{v:+.3f}" for v in t["per_seed"])
+        assert row + cells + " |" in table and len(t["per_seed"]) == len(verdicts["seeds"])
     eff = json.loads((out / "pearl.json").read_text())
     (row,) = eff["runs"]["pearl"]
     assert 0 < eff["target_oracle_fraction"] < 1 and eff["window"] == 10

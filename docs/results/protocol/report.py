@@ -130,7 +130,8 @@ def metric_table(runs: list[Path]) -> list[dict]:
 
 
 def verdict_markdown(tests: list[dict], pairs: list[tuple[float, float]], metrics: list[dict],
-                     seeds: list[int], commits: set, cpus: set) -> str:
+                     last_rounds: dict[str, dict[int, float]], seeds: list[int], commits: set,
+                     cpus: set) -> str:
     status = ("all of the protocol's seeds" if len(seeds) >= SEEDS else
               f"**provisional: {len(seeds)} of the protocol's {SEEDS} seeds** (the verdicts are "
               f"decided only when all {SEEDS} are in)")
@@ -155,6 +156,17 @@ def verdict_markdown(tests: list[dict], pairs: list[tuple[float, float]], metric
         cells = [f"{m:.3f} [{lo:.3f}, {hi:.3f}]" if len(seeds) >= 2 else f"{m:.3f}"
                  for m, lo, hi in (row[k] for k in claims.METRICS)]
         out.append(f"| {row['structure']} | " + " | ".join(cells) + " |")
+    seed_header = [" | ".join(map(str, seeds)) + " |", "---:|" * len(seeds)]
+    out += ["", "Seed by seed: each comparison's paired difference (the units the verdicts "
+            "rest on).", "", "| comparison (metric) | " + seed_header[0],
+            "|---|" + seed_header[1]]
+    for t in tests:  # per_seed follows the sorted seeds every structure of which has run
+        out.append(f"| {t['a']} - {t['b']} ({t['metric']}) | "
+                   + " | ".join(f"{v:+.3f}" for v in t["per_seed"]) + " |")
+    out += ["", "Seed by seed: the training tasks' oracle fraction in the last round.", "",
+            "| structure | " + seed_header[0], "|---|" + seed_header[1]]
+    for structure, by_seed in last_rounds.items():
+        out.append(f"| {structure} | " + " | ".join(f"{by_seed[k]:.3f}" for k in seeds) + " |")
     return "\n".join(out) + "\n"
 
 
@@ -430,7 +442,9 @@ def main(runs_root: Path, true_root: Path, out: Path, pearl_root: Path | None = 
     seeds = sorted({claims.seed_of(RunDir(d)) for d in runs})
     tests = claims.protocol_verdicts(runs)
     pairs = [pair_interval(runs, t["metric"], t["a"], t["b"]) for t in tests]
-    md = verdict_markdown(tests, pairs, metric_table(runs), seeds,
+    last_rounds = {structure: {claims.seed_of(rd): mean_and_last_round(rd)[1] for rd in rds}
+                   for structure, rds in grouped(runs).items()}
+    md = verdict_markdown(tests, pairs, metric_table(runs), last_rounds, seeds,
                           {s.get("commit", "?") for s in summaries},
                           {s.get("cpu", "?") for s in summaries})
     (out / "verdicts.md").write_text(md)
