@@ -9,7 +9,8 @@ Reads the finished runs (a ``summary.json`` and both evaluations) under
 - ``verdicts.md`` and ``verdicts.json``: the 8 comparisons decided by the protocol's rule
   (per-seed paired differences, their t-interval, the paired t-test, Holm's correction), the
   interval over (seed, task) pairs beside it, and each structure's metrics with the seeds'
-  t-interval, the Specialist's test episodes reported as learning from scratch;
+  t-interval, the Specialist's test episodes reported as learning from scratch; then seed by
+  seed, each comparison's paired difference and each structure's last training round;
 - ``learning_curves.png``: the training tasks' oracle fraction per round against the
   environment steps (log axis), and the test episodes of both splits, mean over seeds with
   the seeds' 95% t-interval;
@@ -160,7 +161,7 @@ def verdict_markdown(tests: list[dict], pairs: list[tuple[float, float]], metric
     out += ["", "Seed by seed: each comparison's paired difference (the units the verdicts "
             "rest on).", "", "| comparison (metric) | " + seed_header[0],
             "|---|" + seed_header[1]]
-    for t in tests:  # per_seed follows the sorted seeds every structure of which has run
+    for t in tests:  # per_seed is in the order of seeds: every seed here has all 4 structures
         out.append(f"| {t['a']} - {t['b']} ({t['metric']}) | "
                    + " | ".join(f"{v:+.3f}" for v in t["per_seed"]) + " |")
     out += ["", "Seed by seed: the training tasks' oracle fraction in the last round.", "",
