@@ -140,8 +140,8 @@ def verdict_markdown(tests: list[dict], pairs: list[tuple[float, float]], metric
            f"commit: {', '.join(sorted(commits))}. Oracle fraction; effect = mean over seeds "
            "of the per-seed paired difference a - b; interval: 95% t over seeds; p: paired "
            "t-test over seeds, Holm-adjusted over the 8 comparisons.", "",
-           "| claim | comparison (metric) | effect | 95% interval (seeds) | Holm p | verdict | "
-           "(seed, task) pairs 95% |",
+           "| claim | comparison (metric) | effect | 95% interval (seeds) | Holm p | "
+           f"{'verdict' if len(seeds) >= SEEDS else 'verdict so far'} | (seed, task) pairs 95% |",
            "|---|---|---:|---|---:|---|---|"]
     for t, (plo, phi) in zip(tests, pairs):
         seed_cells = (f"[{t['lo']:+.3f}, {t['hi']:+.3f}] | {t['p_holm']:.3f}" if t["seeds"] >= 2
