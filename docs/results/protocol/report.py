@@ -157,15 +157,14 @@ def verdict_markdown(tests: list[dict], pairs: list[tuple[float, float]], metric
         cells = [f"{m:.3f} [{lo:.3f}, {hi:.3f}]" if len(seeds) >= 2 else f"{m:.3f}"
                  for m, lo, hi in (row[k] for k in claims.METRICS)]
         out.append(f"| {row['structure']} | " + " | ".join(cells) + " |")
-    seed_header = [" | ".join(map(str, seeds)) + " |", "---:|" * len(seeds)]
+    seed_columns, seed_rule = " | ".join(map(str, seeds)) + " |", "---:|" * len(seeds)
     out += ["", "Seed by seed: each comparison's paired difference (the units the verdicts "
-            "rest on).", "", "| comparison (metric) | " + seed_header[0],
-            "|---|" + seed_header[1]]
+            "rest on).", "", "| comparison (metric) | " + seed_columns, "|---|" + seed_rule]
     for t in tests:  # per_seed is in the order of seeds: every seed here has all 4 structures
         out.append(f"| {t['a']} - {t['b']} ({t['metric']}) | "
                    + " | ".join(f"{v:+.3f}" for v in t["per_seed"]) + " |")
     out += ["", "Seed by seed: the training tasks' oracle fraction in the last round.", "",
-            "| structure | " + seed_header[0], "|---|" + seed_header[1]]
+            "| structure | " + seed_columns, "|---|" + seed_rule]
     for structure, by_seed in last_rounds.items():
         out.append(f"| {structure} | " + " | ".join(f"{by_seed[k]:.3f}" for k in seeds) + " |")
     return "\n".join(out) + "\n"
@@ -443,15 +442,16 @@ def main(runs_root: Path, true_root: Path, out: Path, pearl_root: Path | None = 
     seeds = sorted({claims.seed_of(RunDir(d)) for d in runs})
     tests = claims.protocol_verdicts(runs)
     pairs = [pair_interval(runs, t["metric"], t["a"], t["b"]) for t in tests]
+    groups = grouped(runs)
     last_rounds = {structure: {claims.seed_of(rd): mean_and_last_round(rd)[1] for rd in rds}
-                   for structure, rds in grouped(runs).items()}
+                   for structure, rds in groups.items()}
     md = verdict_markdown(tests, pairs, metric_table(runs), last_rounds, seeds,
                           {s.get("commit", "?") for s in summaries},
                           {s.get("cpu", "?") for s in summaries})
     (out / "verdicts.md").write_text(md)
     (out / "verdicts.json").write_text(json.dumps(
         {"seeds": seeds, "comparisons": tests}, indent=1, default=float) + "\n")
-    plot_curves(grouped(runs), out / "learning_curves.png",
+    plot_curves(groups, out / "learning_curves.png",
                 f"cartpole-swingup, protocol budget, seeds {', '.join(map(str, seeds))}")
     print(md)
     true_runs = finished(true_root) if true_root.is_dir() else []
@@ -461,7 +461,7 @@ def main(runs_root: Path, true_root: Path, out: Path, pearl_root: Path | None = 
         true_groups = grouped(true_runs)
         tr_seeds = {claims.seed_of(rd) for rds in true_groups.values() for rd in rds}
         plot_curves({s: [rd for rd in rds if claims.seed_of(rd) in tr_seeds]
-                     for s, rds in grouped(runs).items() if s in true_groups},
+                     for s, rds in groups.items() if s in true_groups},
                     out / "true_reward.png", "learned (solid) and true (dashed) reward",
                     dashed=true_groups)
         print(tr)
