@@ -23,8 +23,7 @@ if TYPE_CHECKING:
 
 # One table for every kind of run, so that runs of different kinds share the seeds of the
 # purposes they share (PEARL's oracle episodes are the fit's).
-_PURPOSES = {"episode": 0, "train": 1, "adapt": 2, "oracle": 3, "init": 4, "tasks": 5,
-             "collect": 6}
+_PURPOSES = {"episode": 0, "train": 1, "adapt": 2, "oracle": 3, "init": 4, "tasks": 5}
 
 
 def seed_for(cfg: Any, purpose: str, index: int) -> int:
