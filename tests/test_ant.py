@@ -158,7 +158,7 @@ def test_invalid_direction_and_leg() -> None:
     with pytest.raises(ValueError, match="valid factors"):
         env.set_task(speed=1.0)
     # A failed switch leaves the task untouched, even when only one factor was bad.
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="Unknown direction 'bogus'; valid choices are E, NE, N"):
         env.set_task(leg=1, direction="bogus")
     assert env.task == {"leg": 0, "direction": "S"}
     env.close()

@@ -112,9 +112,10 @@ def test_reset_options_switch_task():
         env.reset(options={"mass": 2.0})
 
 
-def test_an_oracle_return_is_its_tasks_alone_and_is_shared_between_runs(tmp_path):
+def test_an_oracle_return_is_its_tasks_alone_and_is_shared_between_runs(tmp_path, monkeypatch):
     """A task's oracle return does not depend on the tasks planned beside it, so that runs
     can share the machine-wide cache whatever order they fill it in."""
+    from ghp_pyro import oracle
     from ghp_pyro.config import resolve
     from ghp_pyro.envs.families import get_family
     from ghp_pyro.oracle import oracle_returns, shared_cache_dir
@@ -129,8 +130,10 @@ def test_an_oracle_return_is_its_tasks_alone_and_is_shared_between_runs(tmp_path
         f.unlink()  # plan again, beside another task
     again = oracle_returns(cfg, env, [c, a], "train", tmp_path / "two.json")
     assert again[1] == together[0]
-    # a third run finds both in the shared cache (and records them as its own)
-    third = oracle_returns(cfg, env, [a, c], "train", tmp_path / "three.json")
+    # a third run finds both in the shared cache (and records them as its own), planning none
+    with monkeypatch.context() as m:
+        m.setattr(oracle, "_plan_oracle", lambda *a, **k: pytest.fail("planned a cached task"))
+        third = oracle_returns(cfg, env, [a, c], "train", tmp_path / "three.json")
     assert third == [together[0], again[0]]
     assert len(json.loads((tmp_path / "three.json").read_text())) == 2
     # another seed is another oracle

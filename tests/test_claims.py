@@ -240,11 +240,11 @@ def test_the_protocol_decides_each_comparison_over_seeds_with_holm(runs):
     t = by["train_mean", "structured", "generalist"]
     assert t["seeds"] == 3 and t["per_seed"] == pytest.approx([18.0, 19.0, 20.0])
     assert t["effect"] == pytest.approx(19.0) and t["verdict"] == "holds"
-    assert t["p"] <= t["p_holm"] <= 1
+    # Holm over the 8 comparisons together (holm itself is checked against a table above)
+    assert [u["p_holm"] for u in tests] == pytest.approx(claims.holm([u["p"] for u in tests]))
     # structured - generalist on holdout: 12, 10, 8 over the seeds
     t = by["holdout_first", "structured", "generalist"]
     assert t["per_seed"] == pytest.approx([12.0, 10.0, 8.0])
     assert t["p"] == pytest.approx(claims.t_two_sided_p(10.0 / (2.0 / 3**0.5), 2))
-    assert t["p_holm"] >= t["p"]
     # joint - generalist on the weak tasks: 14 each seed, no spread: holds
     assert by["weak_first", "joint", "generalist"]["verdict"] == "holds"

@@ -38,7 +38,6 @@ def test_unknown_env_is_one_line_exit_2():
     (["bench", "svi", "--hidden", "0"], "expected sizes >= 1"),
     (["bench", "svi", "--hidden", "wide"], "expected sizes >= 1"),
     (["bench", "planner", "--ensemble", "0"], "0 is not in the range x>=1"),
-    (["bench", "planner", "--device", "tpu"], "invalid --device 'tpu'; valid: cpu, cuda, cuda:N"),
 ])
 def test_bad_bench_sizes_are_one_line_exit_2(args, message):
     result = CliRunner().invoke(main, args)
@@ -50,7 +49,8 @@ def test_bad_bench_sizes_are_one_line_exit_2(args, message):
     (["fit", "--preset", "laptop"], "'laptop' is not one of 'smoke', 'cpu', 'paper'", "fit"),
     (["fit", "--no-such-flag"], "No such option '--no-such-flag'", "fit"),
     (["fitt"], "No such command 'fitt'. Did you mean 'fit'?", ""),
-    (["bench", "planner", "--device", "tpu"], "invalid --device 'tpu'", "bench planner"),
+    (["bench", "planner", "--device", "tpu"], "invalid --device 'tpu'; valid: cpu, cuda, cuda:N",
+     "bench planner"),
 ])
 def test_click_usage_errors_are_one_line_naming_the_command(args, message, command):
     result = CliRunner().invoke(main, args, prog_name="ghp-pyro")

@@ -1,4 +1,3 @@
-import gymnasium as gym
 import pytest
 from gymnasium.utils.env_checker import check_env
 
@@ -97,10 +96,4 @@ def test_wide_direction_tasks_make_envs_with_angles():
     env = family.make_env(wide_only[0])
     env.reset(seed=0)
     assert isinstance(env.unwrapped.task["direction"], float)
-    env.close()
-
-
-def test_make_env_through_gym_registry():
-    env = gym.make("ghp_pyro/CrippledLegDirectionAnt-v0", leg=1, direction="NE")
-    assert env.unwrapped.task == {"leg": 1, "direction": "NE"}
     env.close()

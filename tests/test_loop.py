@@ -557,10 +557,21 @@ def test_the_posterior_trace_gives_each_site_its_own_colour(smoke_run, monkeypat
     assert len({next(iter(c)) for c in colours.values()}) == 3
 
 
-def test_a_fit_plans_with_the_true_reward_where_the_family_knows_it(tmp_path):
+def test_a_fit_plans_with_the_true_reward_where_the_family_knows_it(tmp_path, monkeypatch):
     """``true_reward: true`` (the reward-learning diagnostic): the cartpole plans every phase
     on its true reward; a family without a known model is refused before anything is
     written."""
+    from ghp_pyro import agents
+
+    planners = []  # (phase, plans on a true reward) of every planner made
+
+    def recording(*args, **kwargs):
+        planner = make_planner(*args, **kwargs)
+        planners.append((args[3], planner.model.true_reward is not None))
+        return planner
+
+    make_planner = agents.make_planner
+    monkeypatch.setattr(agents, "make_planner", recording)
     config = tmp_path / "c.yaml"
     config.write_text("true_reward: true\n")
     run = tmp_path / "run"
@@ -568,6 +579,12 @@ def test_a_fit_plans_with_the_true_reward_where_the_family_knows_it(tmp_path):
     assert r.exit_code == 0, r.output
     assert yaml.safe_load((run / "config.yaml").read_text())["true_reward"] is True
     assert invoke("evaluate", "--run-dir", run, "--episodes", 1, "--quiet").exit_code == 0
+    assert {phase for phase, _ in planners} == {"train", "test"}
+    assert all(on_true_reward for _, on_true_reward in planners), planners
+    planners.clear()  # and a plain fit plans on its reward net
+    assert invoke("fit", "--preset", "smoke", "--run-dir", tmp_path / "plain",
+                  "--quiet").exit_code == 0
+    assert planners and not any(on_true_reward for _, on_true_reward in planners)
     ant = tmp_path / "ant"
     r = invoke("fit", "--env", "crippled-leg-direction-ant", "--preset", "smoke", "--config",
                config, "--run-dir", ant, "--quiet")

@@ -27,9 +27,8 @@ from ghp_pyro.baselines.pearl import (
 from ghp_pyro.checkpoint import CheckpointError, save_checkpoint
 from ghp_pyro.cli.main import main
 from ghp_pyro.cli.pearl import ENV_NAMES, PRESETS, TASK_SETS, pearl
-from ghp_pyro.config import PRESETS as GHP_PRESETS
 from ghp_pyro.config import ConfigError
-from ghp_pyro.envs.families import FAMILIES, get_family
+from ghp_pyro.envs.families import get_family
 from ghp_pyro.episodes import Progress, reseed
 
 
@@ -294,8 +293,8 @@ def test_cli_smoke_run_then_evaluate_then_the_protocol_report(tmp_path):
 
 def test_cli_bad_inputs_are_one_line_exit_2(tmp_path):
     run = tmp_path / "run"
-    assert ENV_NAMES == tuple(FAMILIES) and PRESETS == GHP_PRESETS
-    assert TASK_SETS == ("train", "wide")
+    assert ENV_NAMES == ("cartpole-swingup", "direction-ant", "crippled-leg-direction-ant")
+    assert PRESETS == ("smoke", "cpu", "paper") and TASK_SETS == ("train", "wide")
     r = CliRunner().invoke(pearl, ["--help"])
     assert r.exit_code == 0 and "Rakelly" in r.output and "--tasks" in r.output
     for args, message in [

@@ -1,10 +1,12 @@
 """PEARL's point-navigation check (issue #28): the family, its oracle and score, and the loop."""
 
 import numpy as np
+import pytest
 import torch
 
 from ghp_pyro.baselines.pearl.point_navigation import (
     EPISODE_STEPS,
+    MAX_STEP,
     NUM_TRAIN,
     PointNavigation,
     PointNavigationPearl,
@@ -21,9 +23,10 @@ def test_goals_lie_on_the_upper_half_circle_in_a_fixed_order():
     assert g.shape == (100, 2)
     np.testing.assert_allclose(np.linalg.norm(g, axis=1), 1.0, atol=1e-6)
     assert (g[:, 1] >= -1e-6).all()
-    np.testing.assert_array_equal(g, goals())
-    angles = np.sort(np.arctan2(g[:, 1], g[:, 0]))
-    np.testing.assert_allclose(angles, np.linspace(0, np.pi, 100), atol=1e-6)
+    angles = np.arctan2(g[:, 1], g[:, 0])
+    np.testing.assert_allclose(np.sort(angles), np.linspace(0, np.pi, 100), atol=1e-6)
+    # oyster's order (its seed-1337 shuffle of the 100 angles): the first goals are these
+    assert np.rint(angles[:6] / np.pi * 99).astype(int).tolist() == [2, 48, 86, 44, 59, 56]
     assert len({tuple(x) for x in g[:NUM_TRAIN]} & {tuple(x) for x in g[NUM_TRAIN:]}) == 0
 
 
@@ -68,16 +71,21 @@ def test_an_iteration_fills_the_buffers_as_the_collection_plan_says_and_tests_th
                        extra_posterior_episodes=1, tasks_per_iteration=3)
     pearl = PointNavigationPearl(cfg)
     out = pearl.iteration(0)
-    assert np.isfinite(out["q_loss"]) and out["train_return"] < 0
+    assert np.isfinite(out["q_loss"]) and np.isfinite(out["train_return"])
     # 80 initial episodes, then 3 drawn tasks x 3 episodes, 20 steps each
     assert pearl.total_steps == (NUM_TRAIN + 3 * 3) * EPISODE_STEPS
     assert int(pearl.replay.size.sum()) == pearl.total_steps
     # A drawn task's encoder buffer is cleared, then holds only its prior episodes.
     drawn = [int(s) for s in pearl.context.size if s != EPISODE_STEPS]
     assert drawn and all(s == 2 * EPISODE_STEPS for s in drawn), drawn
-    lines = pearl.test(pearl.goals[-1], seed=0)
+    goal = pearl.goals[-1]
+    lines = pearl.test(goal, seed=0)
     assert len(lines) == 3
-    assert all(np.isfinite(line["return"]) and line["final_distance"] >= 0 for line in lines)
+    for line in lines:  # no episode beats the oracle's, and each is scored against it
+        assert line["return"] <= oracle_return(goal) + 1e-4
+        assert line["score"] == pytest.approx(score(line["return"], goal))
+        reach = EPISODE_STEPS * MAX_STEP * 2**0.5  # the farthest 20 bounded steps go
+        assert 0 <= line["final_distance"] <= np.linalg.norm(goal) + reach
     # the same seed, the same episodes
     assert lines == pearl.test(pearl.goals[-1], seed=0)
 

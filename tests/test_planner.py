@@ -348,10 +348,16 @@ def test_a_task_planned_alone_and_in_a_batch_of_ten_gets_the_same_plan(per_task:
         # The final CEM mean (what the elites refitted) is the same, not just its first step.
         torch.testing.assert_close(alone._previous_plans[0], batch._previous_plans[t],
                                    rtol=1e-12, atol=1e-12)
-        if not per_task:  # the single-task API plans the same
-            alone.reset()
+        if not per_task:  # the single-task API plans as a batch of one, draw for draw
+            alone.reset(1)
+            torch.manual_seed(11)
             single = alone.plan(obs[t], alone_latents)
+            alone.reset(1)
+            torch.manual_seed(11)
+            batched = alone.plan_tasks(obs[t:t + 1],
+                                       {k: v[None] for k, v in alone_latents.items()})
             assert single.shape == (2,)
+            torch.testing.assert_close(single, batched[0], rtol=1e-12, atol=1e-12)
 
 
 def test_a_task_that_drops_out_leaves_the_others_their_plans() -> None:
@@ -368,6 +374,7 @@ def test_a_task_that_drops_out_leaves_the_others_their_plans() -> None:
     for planner in (full, dropped):
         planner.reset(4)
         planner.plan_tasks(obs, latents, noise=steps[0])
+    step_1_plan = dropped._previous_plans[1].clone()
     # Step 2: task 1 has terminated and drops out of one batch; the others get the same.
     a_full = full.plan_tasks(obs, latents, noise=steps[1])
     keep = [0, 2, 3]
@@ -375,7 +382,8 @@ def test_a_task_that_drops_out_leaves_the_others_their_plans() -> None:
                                 tasks=keep, noise=[n[keep] for n in steps[1]])
     torch.testing.assert_close(a_kept, a_full[keep], rtol=1e-12, atol=1e-12)
     # Its warm start is untouched: the slot still holds its step-1 plan.
-    assert not torch.equal(dropped._previous_plans[1], full._previous_plans[1])
+    assert torch.equal(dropped._previous_plans[1], step_1_plan)
+    assert not torch.equal(full._previous_plans[1], step_1_plan)
 
 
 def test_per_task_known_models_plan_each_task_on_its_own_dynamics() -> None:

@@ -92,10 +92,15 @@ def test_smoke_sweep_writes_runs_table_and_plots(swept):
     for structure in ("joint", "generalist"):
         row = report["table"][structure]
         assert row["n"] == 2 and row["seeds"] == [0, 1]
+        summaries = [json.loads((run_dir(root, structure, seed) / "summary.json").read_text())
+                     for seed in (0, 1)]
         for key in ("train.return", "train.oracle_fraction", "weak.first_episode_return",
                     "weak.return", "holdout.first_episode_return", "holdout.return"):
-            stat = row[key]
-            assert stat["n"] == 2 and stat["lo"] <= stat["mean"] <= stat["hi"], key
+            split, value = key.split(".")
+            stat = row[key]  # the mean over seeds of what each run's summary says
+            assert stat["n"] == 2 and stat["mean"] == pytest.approx(
+                sum(sm[split][value] for sm in summaries) / 2), key
+            assert stat["lo"] <= stat["mean"] <= stat["hi"], key
     assert "| joint | 2 |" in output and "| joint | 2 |" in (root / "sweep.md").read_text()
     claims = report["claims"]["return"]  # smoke episodes are too short for oracle fractions
     train_tasks = len(get_family(ENV).split("train"))
@@ -217,7 +222,7 @@ def test_bad_inputs_are_one_line_exit_2(swept, tmp_path):
         assert len(r.output.strip().splitlines()) == 1 and "Traceback" not in r.output
     assert not fresh.exists()
     assert parse_seeds("0-2,7") == [0, 1, 2, 7] and parse_seeds("0,2,5") == [0, 2, 5]
-    with pytest.raises(SweepError):
+    with pytest.raises(SweepError, match=r"bad seeds '-1'.*valid: a range like 0-4"):
         parse_seeds("-1")
 
 

@@ -205,6 +205,7 @@ def test_a_switched_episode_is_scored_against_the_switched_oracle(smoke_run):
     assert r.exit_code == 0, r.output
     lines = read_jsonl(smoke_run / "adapt" / "holdout_switch-2@6-goal_x--1.0_continue"
                        / "metrics.jsonl")
+    assert {m["episode"] for m in lines} == {0, 1}
     assert all("oracle_return_after_switch" not in m for m in lines if m["episode"] == 0)
     for m in (m for m in lines if m["episode"] == 1):
         assert m["switch"] == "2@6:goal_x=-1.0"

@@ -14,7 +14,7 @@ from ghp_pyro.cli.main import main
 from ghp_pyro.envs.families import get_family
 from ghp_pyro.inference import Adapter
 from ghp_pyro.models import load_structure
-from ghp_pyro.structure import ModelConfig
+from ghp_pyro.structure import ModelConfig, StructureError
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 FAMILY = get_family("cartpole-swingup")
@@ -133,7 +133,7 @@ BROKEN = {
                           "raises AttributeError"),
     "a duplicate site": (GOOD.replace('        self.likelihood', '        pyro.sample("z_goal_x", '
                                       'self.standard_normal(2))\n        self.likelihood'),
-                         "z_goal_x"),
+                         "Multiple sample sites named 'z_goal_x'"),
     "a reserved plate": (GOOD.replace('"goal_x_values"', '"transitions"'),
                          "plate name 'transitions' is reserved"),
     "a reserved site": (GOOD.replace('"z_goal_x"', '"reward"'), "site name 'reward' is reserved"),
@@ -141,11 +141,10 @@ BROKEN = {
         GOOD.replace("        self.likelihood", '        pyro.param("scale", torch.ones(1))\n'
                      "        self.likelihood"),
         "calls pyro.param('scale')"),
-    "an unknown factor": (GOOD.replace('"z_goal_x", self', '"z_goal_x", self')
-                          .replace("def model", "def latent_dims(self):\n"
-                                   '        return 0, 2 * len(self.family.factors_affecting('
-                                   '"rewards"))\n\n    def model'),
-                          "raises"),
+    "an unknown factor": (GOOD.replace("def model", "def latent_dims(self):\n"
+                                       '        return 0, 2 * len(self.family.factors_affecting('
+                                       '"rewards"))\n\n    def model'),
+                          "raises KeyError: 'rewards'"),
 }
 
 
@@ -270,5 +269,5 @@ def test_a_global_site_marked_for_refitting_gets_a_fresh_guide_at_test_time(tmp_
     assert fresh["z_goal_x"][1][0].tolist() == pytest.approx([math.hypot(1.0, 0.5)] * 2,
                                                              abs=0.05)
     wrong = type("Wrong", (cls,), {"refit_at_test": ("z_goal_x",)})
-    with pytest.raises(Exception, match="refit_at_test names 'z_goal_x', not a global"):
+    with pytest.raises(StructureError, match="refit_at_test names 'z_goal_x', not a global"):
         wrong(FAMILY, FAMILY.split("train"), 5, 1, SMALL)
