@@ -79,6 +79,13 @@ def _interrupted_before_first_episode(run_dir: str) -> bool:
                                                       "evaluation.json")))
 
 
+def _check_cuda(cfg) -> None:
+    import torch
+
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        fail("device cuda: CUDA is not available here; valid: cpu")
+
+
 @contextmanager
 def _unfinished_on_interrupt(command: str):
     """Ctrl-C: one line and exit code 130 (the adaptation is left without its summary, so that
@@ -132,7 +139,6 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
     in lockstep (one planning step plans every task); a fit killed mid-round reruns that round
     on --resume.
     """
-    import torch
 
     from ghp_pyro import loop
     from ghp_pyro.config import Config, check_structure_name, resolve
@@ -151,6 +157,7 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
                 fail(f"--resume: {run_dir} holds a PEARL run, not a GHP-MDP run; continue it "
                      f"with: ghp-pyro pearl --resume --run-dir {run_dir}")
             cfg = Config.load(Path(run_dir) / "config.yaml")
+            _check_cuda(cfg)
             if env_name and get_family(env_name).name != cfg.env:
                 fail(f"{run_dir} holds a run of {cfg.env}, not {env_name}")
             given = {"structure": structure, "seed": seed, "device": device,
@@ -176,6 +183,7 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
             if cfg.structure.endswith(".py"):  # from the flag or the file: loads from anywhere
                 path = str(Path(cfg.structure).expanduser().resolve())
                 cfg = dataclasses.replace(cfg, structure=path)
+            _check_cuda(cfg)  # before the structure is built on it
             from ghp_pyro.learners import check_builds
 
             check_builds(cfg)  # a structure that cannot be built: one line, nothing written
@@ -190,8 +198,6 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
                 if held:
                     fail(f"{run_dir} already holds a run ({', '.join(held)}); pass --resume "
                          "to continue it, or --run-dir for a new one")
-        if cfg.device == "cuda" and not torch.cuda.is_available():
-            fail("device cuda: CUDA is not available here; valid: cpu")
         if threads is not None or cfg.threads is None:  # given, else the run's own count
             from ghp_pyro.machine import default_threads
 

@@ -41,6 +41,7 @@ class Run(TestableRun):
     family: TaskFamily
     env: gym.Env
     learner: Learner
+    takes_schedule = True
 
     @classmethod
     def load(cls, run_dir: str | os.PathLike, device: str | None = None, *,

@@ -48,6 +48,8 @@ class TestableRun:
     family: TaskFamily
     #: What the progress bar calls an adaptation of this kind of run.
     progress_name = "adapt"
+    #: Whether :meth:`adapt_tasks` takes a schedule of changes (``--switch``, ``--on-change``).
+    takes_schedule = False
 
     def test_episodes(self, evaluation: bool) -> int:
         """The default number of test episodes per task (of ``evaluate`` or of ``adapt``)."""
@@ -64,9 +66,8 @@ class TestableRun:
         """Meet every task of a split, yielding the metrics lines in a fixed order. By
         default one task after another (:meth:`adapt_task`); a run kind that can meet them
         together (a GHP-MDP fit, in lockstep) overrides this instead, and may take a
-        ``schedule`` of changes (:mod:`ghp_pyro.switching`)."""
-        if schedule is not None and not schedule.is_plain:
-            raise RunError(f"a {self.progress_name} run takes no --switch or --on-change")
+        ``schedule`` of changes (:mod:`ghp_pyro.switching`; it then sets
+        :attr:`takes_schedule`)."""
         for ti, task in enumerate(tasks):
             yield from self.adapt_task(ti, task, episodes, clock)
 
@@ -82,6 +83,8 @@ class TestableRun:
         if episodes < 1:
             raise RunError(f"episodes must be at least 1, not {episodes}")
         plain = schedule is None or schedule.is_plain
+        if not plain and not self.takes_schedule:  # refused before anything is written
+            raise RunError(f"a {self.progress_name} run takes no --switch or --on-change")
         if not plain:
             last = max((s.episode for s in schedule.switches if s.episode is not None),
                        default=None)

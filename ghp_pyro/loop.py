@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import os
 import time
-from pathlib import Path
 
 import pyro
 import torch
@@ -95,6 +94,7 @@ def fit(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
     """
     progress = progress or Progress()
     rd = RunDir(run_dir)
+    summary_writer = _summary_writer() if tensorboard else None  # before anything is written
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)
     pyro.clear_param_store()
@@ -123,7 +123,7 @@ def fit(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
         keep_structure(rd, cfg.structure)
         rd.write_metrics([])
     point_latest(rd.path)  # now, so that a fit still running or killed is the latest too
-    writer = _tensorboard(rd.path) if tensorboard else None
+    writer = summary_writer(str(rd.path / "tensorboard")) if summary_writer else None
     plan = schedule(cfg, tasks)
     agent = None  # planning all training tasks in lockstep, kept between rounds
     t_start = time.perf_counter() - wall_before
@@ -186,13 +186,14 @@ def fit(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
     return summarize_fit(cfg, rd, total_steps, time.perf_counter() - t_start)
 
 
-def _tensorboard(path: Path):
+def _summary_writer() -> type:
+    """TensorBoard's ``SummaryWriter``, or a one-line error naming the extra to install."""
     try:
         from torch.utils.tensorboard import SummaryWriter
     except ImportError as e:
         raise RunError("--tensorboard needs the tensorboard package: "
                        "pip install 'ghp-pyro[tensorboard]'") from e
-    return SummaryWriter(str(path / "tensorboard"))
+    return SummaryWriter
 
 
 def summarize_fit(cfg: Config, rd: RunDir, total_steps: int, wall: float) -> dict:

@@ -445,3 +445,27 @@ def test_a_run_config_that_is_not_utf8_is_one_line(smoke_run, command):
     r = invoke(*command.split(), "--run-dir", smoke_run, "--quiet")
     assert_one_line(r, 2, str(smoke_run / "config.yaml"), "not UTF-8")
     assert_untouched(smoke_run, before)
+
+
+def test_fit_on_cuda_without_it_is_one_line_before_the_structure_is_built(tmp_path, monkeypatch):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    r = invoke("fit", "--preset", "smoke", "--device", "cuda", "--run-dir", tmp_path / "run")
+    assert_one_line(r, 2, "device cuda: CUDA is not available here; valid: cpu")
+    assert not (tmp_path / "run").exists()
+
+
+def test_fit_tensorboard_without_the_package_is_one_line_before_any_file(smoke_run, tmp_path,
+                                                                          monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)  # import -> ImportError
+    r = invoke("fit", "--preset", "smoke", "--tensorboard", "--run-dir", tmp_path / "new",
+               "--quiet")
+    assert_one_line(r, 2, "--tensorboard needs the tensorboard package", "ghp-pyro[tensorboard]")
+    assert not (tmp_path / "new").exists()
+    before = good_files(smoke_run)  # a resume's metrics are not cut back either
+    r = invoke("fit", "--resume", "--tensorboard", "--run-dir", smoke_run, "--quiet")
+    assert_one_line(r, 2, "--tensorboard needs the tensorboard package")
+    assert_untouched(smoke_run, before)

@@ -383,6 +383,12 @@ def test_main_cli_treats_a_pearl_run_like_a_fit(tmp_path):
     out = ghp("adapt", "--run-dir", pearl_run, "--task", "holdout", "--quiet")
     assert out.startswith("holdout: return")
     assert (pearl_run / "adapt" / "holdout" / "summary.json").exists()
+    before = sorted(p.name for p in (pearl_run / "adapt").iterdir())
+    r = CliRunner().invoke(main, ["adapt", "--run-dir", str(pearl_run), "--switch",
+                                  "6:goal_x=1.0"])
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert "a pearl run takes no --switch or --on-change" in r.output
+    assert sorted(p.name for p in (pearl_run / "adapt").iterdir()) == before  # nothing written
     out = ghp("plot", pearl_run, fit_run, "--out", tmp_path / "plots").splitlines()
     written = [line for line in out if not line.startswith(" ")]
     assert any(p.endswith("learning_curves.png") for p in written), written
