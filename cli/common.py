@@ -84,6 +84,14 @@ def os_failure(e: OSError) -> NoReturn:
     raise e
 
 
+def check_cuda(device: str) -> None:
+    """A run on ``cuda`` where there is none: one line, before anything is built on it."""
+    import torch
+
+    if device == "cuda" and not torch.cuda.is_available():
+        fail("device cuda: CUDA is not available here; valid: cpu")
+
+
 def check_dir(path: str | Path, option: str) -> None:
     """``option path`` must be a directory or able to become one: the first of it and its
     parents that exists must be a directory (not a file), else one line, exit code 2."""

@@ -18,6 +18,7 @@ from ghp_pyro.cli.common import (
     THREADS_HELP,
     OneLineErrorGroup,
     announced,
+    check_cuda,
     check_dir,
     fail,
     oracle_part,
@@ -77,13 +78,6 @@ def _interrupted_before_first_episode(run_dir: str) -> bool:
     return ((path / "config.yaml").exists() and (path / "metrics.jsonl").exists()
             and not any((path / n).exists() for n in ("checkpoint.pt", "summary.json",
                                                       "evaluation.json")))
-
-
-def _check_cuda(cfg) -> None:
-    import torch
-
-    if cfg.device == "cuda" and not torch.cuda.is_available():
-        fail("device cuda: CUDA is not available here; valid: cpu")
 
 
 @contextmanager
@@ -157,7 +151,7 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
                 fail(f"--resume: {run_dir} holds a PEARL run, not a GHP-MDP run; continue it "
                      f"with: ghp-pyro pearl --resume --run-dir {run_dir}")
             cfg = Config.load(Path(run_dir) / "config.yaml")
-            _check_cuda(cfg)
+            check_cuda(cfg.device)
             if env_name and get_family(env_name).name != cfg.env:
                 fail(f"{run_dir} holds a run of {cfg.env}, not {env_name}")
             given = {"structure": structure, "seed": seed, "device": device,
@@ -183,7 +177,7 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
             if cfg.structure.endswith(".py"):  # from the flag or the file: loads from anywhere
                 path = str(Path(cfg.structure).expanduser().resolve())
                 cfg = dataclasses.replace(cfg, structure=path)
-            _check_cuda(cfg)  # before the structure is built on it
+            check_cuda(cfg.device)  # before the structure is built on it
             from ghp_pyro.learners import check_builds
 
             check_builds(cfg)  # a structure that cannot be built: one line, nothing written

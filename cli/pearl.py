@@ -22,6 +22,7 @@ from ghp_pyro.baselines.pearl import TASK_SETS as PEARL_TASK_SETS
 from ghp_pyro.cli.common import (
     ENV_HELP,
     announced,
+    check_cuda,
     check_dir,
     fail,
     oracle_part,
@@ -92,6 +93,7 @@ def pearl(env_name: str | None, preset_name: str | None, task_set: str | None,
             env_name = get_family(env_name).name
         cfg, run_dir = _resolve(env_name, preset_name, task_set, seed, reward_scale,
                                 config_file, run_dir, resume)
+        check_cuda(cfg.device)
 
     banner = (f"pearl ({cfg.structure}) on {cfg.env} ({cfg.preset} preset, seed {cfg.seed}) "
               f"-> {run_dir}")
@@ -100,8 +102,12 @@ def pearl(env_name: str | None, preset_name: str | None, task_set: str | None,
             bar = announced(progress_bar(quiet, "iteration", _iteration_postfix), banner)
             summary = fit_pearl(cfg, run_dir, resume=resume, progress=bar)
     except KeyboardInterrupt:
-        click.echo(f"interrupted; the last completed iteration is saved. Continue with: "
-                   f"ghp-pyro pearl --resume --run-dir {run_dir}", err=True)
+        if (Path(run_dir) / "checkpoint.pt").exists():
+            click.echo(f"interrupted; the last completed iteration is saved. Continue with: "
+                       f"ghp-pyro pearl --resume --run-dir {run_dir}", err=True)
+        else:
+            click.echo(f"interrupted before the first iteration was saved; `ghp-pyro pearl "
+                       f"--run-dir {run_dir}` starts it over", err=True)
         sys.exit(130)
     train = summary["train"]
     click.echo(f"done in {summary['wall_s']:.0f} s, {summary['total_steps']} steps; "

@@ -447,13 +447,19 @@ def test_a_run_config_that_is_not_utf8_is_one_line(smoke_run, command):
     assert_untouched(smoke_run, before)
 
 
-def test_fit_on_cuda_without_it_is_one_line_before_the_structure_is_built(tmp_path, monkeypatch):
+def test_fit_or_pearl_on_cuda_without_it_is_one_line_before_anything_is_built(tmp_path,
+                                                                             monkeypatch):
     import torch
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     r = invoke("fit", "--preset", "smoke", "--device", "cuda", "--run-dir", tmp_path / "run")
     assert_one_line(r, 2, "device cuda: CUDA is not available here; valid: cpu")
     assert not (tmp_path / "run").exists()
+    (tmp_path / "cuda.yaml").write_text("device: cuda\n")  # and PEARL's, set in its config
+    r = invoke("pearl", "--preset", "smoke", "--config", tmp_path / "cuda.yaml", "--run-dir",
+               tmp_path / "pearl")
+    assert_one_line(r, 2, "device cuda: CUDA is not available here; valid: cpu")
+    assert not (tmp_path / "pearl").exists()
 
 
 def test_fit_tensorboard_without_the_package_is_one_line_before_any_file(smoke_run, tmp_path,

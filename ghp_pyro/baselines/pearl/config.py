@@ -135,6 +135,7 @@ class PearlConfig:
             validation.within(self, "discount", 0.0, 1.0, "[0, 1]")
             validation.layer_sizes(self, "hidden", "encoder_hidden")
             validation.positive(self, "lr", "reward_scale")
+            validation.one_of(self, "device", ghp_config.DEVICES)
         except ValueError as e:
             raise ConfigError(str(e)) from None
         if self.prior_episodes + self.posterior_episodes == 0:
