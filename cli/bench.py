@@ -187,7 +187,8 @@ def storage(episodes: int, steps: int, obs_dim: int, act_dim: int, directory: st
               help="joint, structured, generalist or specialist.")
 @click.option("--preset", "preset_name", type=click.Choice(["smoke", "cpu", "paper"]),
               default="cpu", show_default=True, help="Sizes of the round.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Run seed.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Run seed.")
 @threads_option
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def fit_round(env: str, structure: str, preset_name: str, seed: int, as_json: bool) -> None:

@@ -38,6 +38,7 @@ def test_unknown_env_is_one_line_exit_2():
     (["bench", "svi", "--hidden", "0"], "expected sizes >= 1"),
     (["bench", "svi", "--hidden", "wide"], "expected sizes >= 1"),
     (["bench", "planner", "--ensemble", "0"], "0 is not in the range x>=1"),
+    (["bench", "fit", "--seed", "-1"], "-1 is not in the range x>=0"),
 ])
 def test_bad_bench_sizes_are_one_line_exit_2(args, message):
     result = CliRunner().invoke(main, args)

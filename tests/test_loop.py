@@ -194,6 +194,8 @@ def test_bad_inputs_are_one_line_exit_2_and_overwrite_nothing(tmp_path, smoke_ru
         (("fit", "--resume", "--run-dir", run, "--env", "direction-ant"), "holds a run of"),
         (("adapt", "--run-dir", run, "--task", "pole_length=3.0,action_scale=1.0,goal_x=0.0"),
          "valid: 0.5, 0.7, 0.9"),
+        (("adapt", "--run-dir", run, "--task", "hold"), "unknown split or task 'hold'; valid: "
+         "train, weak, holdout, wide, validation or one task as factor=value,... such as "),
         (("adapt", "--run-dir", tmp_path / "nowhere"), "not a run directory"),
         (("adapt", "--run-dir", run, "--threads", 0), "'--threads': 0 is not in the range x>=1"),
         (("adapt", "--run-dir", run, "--episodes", 0), "0 is not in the range x>=1"),

@@ -252,6 +252,10 @@ class TaskFamily:
                 raise TaskError(f"{self.name} has no {spec} tasks; valid: {', '.join(held)} "
                                 "or one task as factor=value,...")
             return tasks
+        if "=" not in spec:  # not a task either: most likely a split's name mistyped
+            held = [s for s in SPLITS if self.split(s, split_seed)]
+            raise TaskError(f"unknown split or task {spec!r}; valid: {', '.join(held)} or one "
+                            f"task as factor=value,... such as {self.example_task()}")
         return [self.parse_task(spec)]
 
     def canonical_spec(self, spec: str) -> str:
