@@ -103,7 +103,8 @@ def sweep(env_name, structures, seeds, preset_name, config_file, root, address, 
         click.echo("interrupted; finished runs and checkpoints are kept. Continue with the "
                    "same command.", err=True)
         sys.exit(130)
-    outcome = finish_sweep(plan, results, root)
+    with user_errors():  # an unwritable or full --root: one line (the runs are kept)
+        outcome = finish_sweep(plan, results, root)
     click.echo(markdown_table(outcome.report))
     for path in outcome.files:
         click.echo(f"wrote {path}", err=True)

@@ -29,6 +29,7 @@ from typing import Any
 from ghp_pyro import loop
 from ghp_pyro.adaptation import Run
 from ghp_pyro.config import Config, ConfigError, check_structure_name, resolve
+from ghp_pyro.learners import check_builds
 from ghp_pyro.runs import (
     RunDir,
     default_run_dir,
@@ -181,14 +182,19 @@ def plan_sweep(env: str | None, structures: list[str], seeds: list[int],
                preset: str | None = None,
                root: str | Path = "runs/sweep", config_file: str | Path | None = None
                ) -> list[PlannedRun]:
-    """Every (structure, seed) run, seed-major (a sweep stopped early has whole seeds)."""
-    plan = []
+    """Every (structure, seed) run, seed-major (a sweep stopped early has whole seeds). Each
+    structure that a run will fit from scratch is built once here, as ``fit`` builds it, so
+    that one that cannot be built is one line before Ray starts, not a failure per worker."""
+    plan, built = [], set()
     for seed in seeds:
         for structure in structures:
             cfg = resolve(env, preset, config_file, structure=structure, seed=seed)
             run_dir = default_run_dir(cfg, root)
             check_run_dir(cfg, run_dir)
             plan.append(PlannedRun(cfg, run_dir, run_state(cfg, run_dir)))
+            if plan[-1].action == FIT and structure not in built:
+                check_builds(cfg)
+                built.add(structure)
     return plan
 
 

@@ -205,7 +205,11 @@ def test_a_failed_run_stops_no_other_and_exits_1(swept, shared_ray, tmp_path):
 def test_bad_inputs_are_one_line_exit_2(swept, tmp_path):
     root, _ = swept
     fresh = tmp_path / "fresh"
+    args_of_builtin = tmp_path / "args.yaml"  # a structure that cannot be built: before Ray
+    args_of_builtin.write_text("structure_args:\n  spread: 0.5\n")
     for args, message in [
+        (("--structures", "joint", "--config", args_of_builtin, "--root", fresh),
+         "structure_args (spread) are settings of"),
         (("--structures", "joint,hierarchical", "--root", fresh),
          "unknown structure 'hierarchical'; valid: joint, structured, generalist, specialist"),
         (("--seeds", "4-0", "--root", fresh), "bad seeds '4-0'"),
