@@ -239,8 +239,8 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
                    "Default: the config's adapt.on_change (continue).")
 @click.option("--change-threshold", type=click.FloatRange(min=0, min_open=True), default=None,
               help="Standard errors by which a net's latest window must be explained worse "
-                   "than the data since the last change to count as one (default: the "
-                   "config's adapt.change_threshold, 5).")
+                   "than the data since the last change to count as one, with --switch or "
+                   "--on-change (default: the config's adapt.change_threshold, 5).")
 def adapt(run_dir, split, episodes, device, quiet, switches, on_change, change_threshold):
     """Test-time inference on unseen tasks, with the nets frozen (the paper's protocol).
 

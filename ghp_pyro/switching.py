@@ -362,9 +362,13 @@ def schedule_for(cfg: Any, family: TaskFamily, switches: tuple[str, ...] = (),
     adapt = getattr(cfg, "adapt", None)
     texts = tuple(switches) or tuple(getattr(adapt, "switches", ()) or ())
     steps = getattr(getattr(cfg, "loop", None), "episode_steps", 10**9)
-    return Schedule(
+    schedule = Schedule(
         switches=tuple(parse_switch(t, family, steps) for t in texts),
         on_change=on_change or getattr(adapt, "on_change", "continue"),
         threshold=threshold if threshold is not None else getattr(adapt, "change_threshold",
                                                                   DEFAULT_THRESHOLD),
     )
+    if threshold is not None and schedule.is_plain:  # a plain test detects nothing
+        raise ConfigError("--change-threshold sets when a change is detected; it needs a "
+                          "--switch or --on-change reset|factor")
+    return schedule

@@ -106,6 +106,11 @@ def test_without_a_switch_change_handling_leaves_the_adaptation_as_it_was(smoke_
     assert [{k: m[k] for k in keys} for m in plain] == [{k: m[k] for k in keys}
                                                         for m in handled]
     assert all(m["detections"] == [] for m in handled)
+    before = sorted(p.name for p in (smoke_run / "adapt").iterdir())
+    r = invoke("adapt", "--run-dir", smoke_run, "--change-threshold", 3, "--quiet")
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert "--change-threshold sets when a change is detected; it needs a --switch" in r.output
+    assert sorted(p.name for p in (smoke_run / "adapt").iterdir()) == before
 
 
 def test_factor_reset_puts_the_suspected_factors_latents_back_at_the_prior(smoke_run):
