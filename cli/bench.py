@@ -8,7 +8,7 @@ import json
 
 import click
 
-from ghp_pyro.cli.common import threads_option
+from ghp_pyro.cli.common import threads_option, user_errors
 
 COUNT = click.IntRange(min=1)
 
@@ -166,7 +166,8 @@ def storage(episodes: int, steps: int, obs_dim: int, act_dim: int, directory: st
     per episode (what a fit does) against the whole buffer in every checkpoint (before)."""
     from ghp_pyro.bench_storage import bench_storage
 
-    result = bench_storage(episodes, steps, obs_dim, act_dim, directory=directory)
+    with user_errors():  # a read-only or full --dir: one line
+        result = bench_storage(episodes, steps, obs_dim, act_dim, directory=directory)
     if as_json:
         click.echo(json.dumps(result))
         return

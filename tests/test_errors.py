@@ -475,3 +475,11 @@ def test_fit_tensorboard_without_the_package_is_one_line_before_any_file(smoke_r
     r = invoke("fit", "--resume", "--tensorboard", "--run-dir", smoke_run, "--quiet")
     assert_one_line(r, 2, "--tensorboard needs the tensorboard package")
     assert_untouched(smoke_run, before)
+
+
+def test_bench_storage_in_a_read_only_directory_is_one_line(tmp_path, monkeypatch):
+    mount = tmp_path / "ro"
+    mount.mkdir()
+    read_only(monkeypatch, mount)
+    r = invoke("bench", "storage", "--episodes", 2, "--steps", 10, "--dir", mount)
+    assert_one_line(r, 2, "cannot write", "Read-only file system")
