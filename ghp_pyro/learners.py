@@ -24,13 +24,14 @@ import torch
 from ghp_pyro.agents import Agent, check_true_reward, make_agent
 from ghp_pyro.buffer import Context, ReplayBuffer, task_context
 from ghp_pyro.checkpoint import CheckpointError, missing_keys
-from ghp_pyro.config import Config
+from ghp_pyro.config import Config, ConfigError
 from ghp_pyro.envs.families import Task, TaskFamily, get_family
 from ghp_pyro.episodes import TaskPolicy, env_dims, reseed
 from ghp_pyro.inference import Adapter, Trainer
 from ghp_pyro.models import Generalist, load_structure
 from ghp_pyro.runs import RunError
 from ghp_pyro.structure import Structure, StructureError, first_line
+from ghp_pyro.switching import schedule_for
 
 SPECIALIST = "specialist"
 
@@ -320,6 +321,10 @@ def _check_settings(cfg: Config) -> None:
         raise StructureError(f"structure_args ({', '.join(cfg.structure_args)}) are settings of "
                              f"a structure file; the built-in {cfg.structure} takes none")
     check_true_reward(cfg)
+    try:  # the test's switches, read only when it runs: checked now, not after the fit
+        schedule_for(cfg, get_family(cfg.env))
+    except ConfigError as e:
+        raise ConfigError(f"adapt.switches: {e}") from None
 
 
 def check_builds(cfg: Config) -> None:

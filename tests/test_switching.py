@@ -228,3 +228,13 @@ def test_the_readme_python_schedule_runs(smoke_run):
     exec(snippet, scope)
     assert scope["summary"]["schedule"]["switches"] == ["2@6:goal_x=-1.0"]
     assert (smoke_run / "adapt" / "holdout_switch-2@6-goal_x--1.0_factor" / "summary.json").exists()
+
+
+def test_a_bad_switch_in_a_fits_config_is_one_line_before_the_fit(tmp_path):
+    config = tmp_path / "c.yaml"
+    config.write_text("adapt:\n  switches: ['6:goal_x=7.5']\n")
+    r = invoke("fit", "--preset", "smoke", "--config", config, "--run-dir", tmp_path / "run",
+               "--quiet")
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert "adapt.switches: --switch '6:goal_x=7.5': goal_x has no value '7.5'" in r.output
+    assert not (tmp_path / "run").exists()
