@@ -131,7 +131,11 @@ class OneLineErrorGroup(click.Group):
 
     def invoke(self, ctx: click.Context):
         with _one_line_usage_errors():
-            return super().invoke(ctx)
+            try:
+                return super().invoke(ctx)
+            except KeyboardInterrupt:  # a command that keeps no state to continue from
+                click.echo("interrupted; run the command again", err=True)
+                sys.exit(130)
 
 
 @contextmanager

@@ -63,3 +63,15 @@ def test_click_usage_errors_are_one_line_naming_the_command(args, message, comma
 def test_no_subcommand_still_prints_the_help():
     result = CliRunner().invoke(main, ["bench"])
     assert "Commands:" in result.output and "planner" in result.output
+
+
+def test_ctrl_c_in_a_command_that_keeps_no_state_is_one_line_and_130(monkeypatch):
+    import ghp_pyro.bench_storage
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ghp_pyro.bench_storage, "bench_storage", interrupted)
+    result = CliRunner().invoke(main, ["bench", "storage"])
+    assert result.exit_code == 130, result.output
+    assert result.output.strip() == "interrupted; run the command again"
