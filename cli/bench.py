@@ -8,7 +8,7 @@ import json
 
 import click
 
-from ghp_pyro.cli.common import threads_option, user_errors
+from ghp_pyro.cli.common import ENV_HELP, PRESET_CHOICE, threads_option, user_errors
 
 COUNT = click.IntRange(min=1)
 
@@ -114,7 +114,7 @@ def planner(
 
 @bench.command()
 @click.option("--env", default="crippled-leg-direction-ant", show_default=True,
-              help="Task family whose structured model is timed.")
+              help=ENV_HELP + " Its structured model is timed.")
 @click.option("--hidden", default="256,256,256", show_default=True,
               help="Dynamics hidden sizes, comma separated (the paper's 3x256).")
 @click.option("--ensemble", type=COUNT, default=5, show_default=True, help="Ensemble members.")
@@ -183,11 +183,11 @@ def storage(episodes: int, steps: int, obs_dim: int, act_dim: int, directory: st
 
 @bench.command("fit")
 @click.option("--env", default="cartpole-swingup", show_default=True,
-              help="Task family of the round.")
+              help=ENV_HELP + " The round's.")
 @click.option("--structure", default="structured", show_default=True,
               help="joint, structured, generalist or specialist.")
-@click.option("--preset", "preset_name", type=click.Choice(["smoke", "cpu", "paper"]),
-              default="cpu", show_default=True, help="Sizes of the round.")
+@click.option("--preset", "preset_name", type=PRESET_CHOICE, default="cpu", show_default=True,
+              help="Sizes of the round.")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
               help="Run seed.")
 @threads_option
