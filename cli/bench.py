@@ -28,6 +28,11 @@ def _check_device(device: str) -> None:
         raise click.UsageError(f"invalid --device {device!r}; valid: cpu, cuda, cuda:N") from None
     if parsed.type == "cuda" and not torch.cuda.is_available():
         raise click.UsageError(f"--device {device}: CUDA is not available on this machine")
+    count = torch.cuda.device_count() if parsed.type == "cuda" else 0
+    if parsed.type == "cuda" and (parsed.index or 0) >= count:
+        valid = ", ".join(["cuda"] + [f"cuda:{i}" for i in range(count)])
+        raise click.UsageError(f"--device {device}: this machine has {count} CUDA device(s); "
+                               f"valid: {valid}")
 
 
 @bench.command()

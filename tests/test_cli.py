@@ -75,3 +75,14 @@ def test_ctrl_c_in_a_command_that_keeps_no_state_is_one_line_and_130(monkeypatch
     result = CliRunner().invoke(main, ["bench", "storage"])
     assert result.exit_code == 130, result.output
     assert result.output.strip() == "interrupted; run the command again"
+
+
+def test_bench_on_a_cuda_device_the_machine_lacks_is_one_line(monkeypatch):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    result = CliRunner().invoke(main, ["bench", "planner", "--device", "cuda:7"])
+    assert result.exit_code == 2 and len(result.output.strip().splitlines()) == 1, result.output
+    message = "--device cuda:7: this machine has 1 CUDA device(s); valid: cuda, cuda:0"
+    assert message in result.output, result.output
