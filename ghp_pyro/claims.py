@@ -270,7 +270,10 @@ def seed_test(diff: Values) -> dict:
                 "per_seed": per_seed}
     effect, lo, hi = t_interval(per_seed)
     sd = float(np.std(per_seed, ddof=1))
-    t = effect / (sd / np.sqrt(len(per_seed))) if sd > 0 else np.copysign(np.inf, effect)
+    if sd > 0:
+        t = effect / (sd / np.sqrt(len(per_seed)))
+    else:  # every seed the same difference: certain, unless it is no difference at all
+        t = np.copysign(np.inf, effect) if effect != 0 else 0.0
     return {"effect": effect, "lo": lo, "hi": hi, "p": t_two_sided_p(t, len(per_seed) - 1),
             "seeds": len(seeds), "per_seed": per_seed}
 

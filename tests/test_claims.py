@@ -3,6 +3,7 @@
 import json
 import re
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -228,6 +229,10 @@ def test_t_test_p_values_and_holms_adjustment_match_their_tables():
     assert claims.t_two_sided_p(3.250, 9) == pytest.approx(0.01, abs=1e-4)  # a t table's 99.5%
     assert claims.t_two_sided_p(0.0, 9) == 1.0
     assert claims.holm([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02])
+    # no spread: a certain difference, or (all zero) none at all
+    same = claims.seed_test({(s, "t"): 0.2 for s in range(3)})
+    none = claims.seed_test({(s, "t"): 0.0 for s in range(3)})
+    assert same["p"] == pytest.approx(0.0, abs=1e-12) and none["p"] == 1.0 and none["effect"] == 0
 
 
 def test_the_protocol_decides_each_comparison_over_seeds_with_holm(runs):
@@ -248,3 +253,30 @@ def test_the_protocol_decides_each_comparison_over_seeds_with_holm(runs):
     assert t["p"] == pytest.approx(claims.t_two_sided_p(10.0 / (2.0 / 3**0.5), 2))
     # joint - generalist on the weak tasks: 14 each seed, no spread: holds
     assert by["weak_first", "joint", "generalist"]["verdict"] == "holds"
+
+
+def test_the_protocol_report_refuses_runs_that_are_not_the_protocols(tmp_path):
+    """Another config, or one seed's runs on two CPUs, is named before any table is built."""
+    import importlib.util
+
+    here = Path(__file__).parents[1] / "docs" / "results" / "protocol"
+    spec = importlib.util.spec_from_file_location("protocol_report", here / "report.py")
+    report = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(report)
+    runs = []
+    for structure in ("joint", "structured"):
+        src = here / "runs" / f"cartpole-swingup_{structure}_seed0"
+        runs.append(tmp_path / src.name)
+        runs[-1].mkdir()
+        for name in ("config.yaml", "summary.json"):
+            shutil.copy(src / name, runs[-1] / name)
+    assert report.protocol_problems(runs) == []
+    config = runs[0] / "config.yaml"
+    config.write_text(config.read_text().replace("rounds: 16", "rounds: 12"))
+    summary = json.loads((runs[1] / "summary.json").read_text())
+    (runs[1] / "summary.json").write_text(json.dumps({**summary, "cpu": "Intel Xeon"}))
+    problems = report.protocol_problems(runs)
+    assert problems[0] == "cartpole-swingup_joint_seed0: loop differ from protocol.yaml"
+    assert problems[1].startswith("seed 0: its runs were made on [") and "Intel Xeon" in problems[1]
+    assert len(problems) == 2
+    assert report.decided(list(range(10))) and not report.decided(list(range(1, 11)))

@@ -36,10 +36,12 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ghp_pyro import claims  # noqa: E402
+from ghp_pyro.config import Config, resolve  # noqa: E402
 from ghp_pyro.runs import RunDir, structure_of  # noqa: E402
 
 HERE = Path(__file__).parent
-SEEDS = 10  # the protocol's seeds per structure
+SEEDS = 10  # the protocol's seeds per structure: 0 to 9
+CONFIG = HERE / "protocol.yaml"
 STRUCTURES = ("joint", "structured", "generalist", "specialist")
 COLOURS = {"joint": "tab:blue", "structured": "tab:red", "generalist": "tab:green",
            "specialist": "tab:purple", "pearl": "tab:orange", "pearl-wide": "tab:brown"}
@@ -71,13 +73,33 @@ def complete_seeds(runs: list[Path], structures=STRUCTURES) -> list[Path]:
             for d in by_seed[seed].values()]
 
 
+def protocol_problems(runs: list[Path], config: Path = CONFIG) -> list[str]:
+    """What makes runs not the protocol's: a config other than ``config`` with the run's
+    structure and seed, or a seed whose runs were made on different CPUs or code."""
+    problems, machines = [], defaultdict(set)
+    for d in runs:
+        cfg = Config.load(d / "config.yaml")
+        planned = resolve(None, None, config, structure=cfg.structure, seed=cfg.seed)
+        mine, theirs = cfg.to_dict(), planned.to_dict()
+        differ = sorted(k for k in set(mine) | set(theirs)
+                        if k != "threads" and mine.get(k) != theirs.get(k))
+        if differ:
+            problems.append(f"{d.name}: {', '.join(differ)} differ from {config.name}")
+        summary = json.loads(RunDir(d).summary.read_text())
+        machines[cfg.seed].add((summary.get("cpu", "?"), summary.get("commit", "?")))
+    problems += [f"seed {seed}: its runs were made on {sorted(m)} (one CPU and commit per seed)"
+                 for seed, m in sorted(machines.items()) if len(m) > 1]
+    return problems
+
+
 def per_seed_rounds(rd: RunDir) -> tuple[list[float], list[int]]:
     """The mean oracle fraction over the training tasks per round, and the total steps at
     each round's end."""
     planned = [m for m in rd.read_metrics() if m["phase"] == "train"]
     tasks = len({m["task"] for m in planned})
     rounds = [planned[i:i + tasks] for i in range(0, len(planned) - len(planned) % tasks, tasks)]
-    return ([float(np.mean([m["oracle_fraction"] or 0.0 for m in r])) for r in rounds],
+    return ([float(np.mean([m["oracle_fraction"] for m in r
+                            if m["oracle_fraction"] is not None])) for r in rounds],
             [max(m["total_steps"] for m in r) for r in rounds])
 
 
@@ -86,7 +108,8 @@ def per_seed_test(rd: RunDir, split: str) -> list[float]:
     lines = rd.read_metrics(rd.adaptations()[split] / "metrics.jsonl")
     by_episode = defaultdict(list)
     for m in lines:
-        by_episode[m["episode"]].append(m["oracle_fraction"] or 0.0)
+        if m["oracle_fraction"] is not None:  # as claims reads them
+            by_episode[m["episode"]].append(m["oracle_fraction"])
     return [float(np.mean(by_episode[e])) for e in sorted(by_episode)]
 
 
@@ -130,10 +153,16 @@ def metric_table(runs: list[Path]) -> list[dict]:
     return rows
 
 
+def decided(seeds: list[int]) -> bool:
+    """The verdicts are the protocol's once its seeds, 0 to 9, are all in; before, they
+    decide nothing."""
+    return seeds == list(range(SEEDS))
+
+
 def verdict_markdown(tests: list[dict], pairs: list[tuple[float, float]], metrics: list[dict],
                      last_rounds: dict[str, dict[int, float]], seeds: list[int], commits: set,
                      cpus: set) -> str:
-    status = ("all of the protocol's seeds" if len(seeds) >= SEEDS else
+    status = ("all of the protocol's seeds" if decided(seeds) else
               f"**provisional: {len(seeds)} of the protocol's {SEEDS} seeds** (the verdicts are "
               f"decided only when all {SEEDS} are in)")
     out = [f"Seeds {', '.join(map(str, seeds))}: {status}. CPU: {', '.join(sorted(cpus))}; "
@@ -141,7 +170,7 @@ def verdict_markdown(tests: list[dict], pairs: list[tuple[float, float]], metric
            "of the per-seed paired difference a - b; interval: 95% t over seeds; p: paired "
            "t-test over seeds, Holm-adjusted over the 8 comparisons.", "",
            "| claim | comparison (metric) | effect | 95% interval (seeds) | Holm p | "
-           f"{'verdict' if len(seeds) >= SEEDS else 'verdict so far'} | (seed, task) pairs 95% |",
+           f"{'verdict' if decided(seeds) else 'verdict so far'} | (seed, task) pairs 95% |",
            "|---|---|---:|---|---:|---|---|"]
     for t, (plo, phi) in zip(tests, pairs):
         seed_cells = (f"[{t['lo']:+.3f}, {t['hi']:+.3f}] | {t['p_holm']:.3f}" if t["seeds"] >= 2
@@ -195,9 +224,11 @@ def plot_curves(by_structure: dict[str, list[RunDir]], path: Path, title: str,
             _spread(axes[0], x, y, colour, style, f"{label} ({len(rds)})")
             if style == "--":
                 continue
+            # the Specialist meets a test task with an untrained model: in no comparison
+            test_label = "specialist (from scratch)" if structure == "specialist" else structure
             for ax, split in zip(axes[1:], SPLITS):
                 y = np.array([per_seed_test(rd, split) for rd in rds])
-                _spread(ax, np.arange(1, y.shape[1] + 1), y, colour, style, structure, "o")
+                _spread(ax, np.arange(1, y.shape[1] + 1), y, colour, style, test_label, "o")
     axes[0].set_xscale("log")
     axes[0].set_xlabel("environment steps (all training tasks)")
     axes[0].set_ylabel("oracle fraction, training tasks")
@@ -438,6 +469,8 @@ def main(runs_root: Path, true_root: Path, out: Path, pearl_root: Path | None = 
     runs = complete_seeds(finished(runs_root))
     if not runs:
         raise SystemExit("no seed of the protocol has finished all four structures yet")
+    if problems := protocol_problems(runs):
+        raise SystemExit("not the protocol's runs:\n" + "\n".join(problems))
     summaries = [json.loads(RunDir(d).summary.read_text()) for d in runs]
     seeds = sorted({claims.seed_of(RunDir(d)) for d in runs})
     tests = claims.protocol_verdicts(runs)
@@ -450,7 +483,8 @@ def main(runs_root: Path, true_root: Path, out: Path, pearl_root: Path | None = 
                           {s.get("cpu", "?") for s in summaries})
     (out / "verdicts.md").write_text(md)
     (out / "verdicts.json").write_text(json.dumps(
-        {"seeds": seeds, "comparisons": tests}, indent=1, default=float) + "\n")
+        {"seeds": seeds, "decided": decided(seeds), "seeds_required": list(range(SEEDS)),
+         "comparisons": tests}, indent=1, default=float) + "\n")
     plot_curves(groups, out / "learning_curves.png",
                 f"cartpole-swingup, protocol budget, seeds {', '.join(map(str, seeds))}")
     print(md)
