@@ -98,8 +98,8 @@ def per_seed_rounds(rd: RunDir) -> tuple[list[float], list[int]]:
     planned = [m for m in rd.read_metrics() if m["phase"] == "train"]
     tasks = len({m["task"] for m in planned})
     rounds = [planned[i:i + tasks] for i in range(0, len(planned) - len(planned) % tasks, tasks)]
-    return ([float(np.mean([m["oracle_fraction"] for m in r
-                            if m["oracle_fraction"] is not None])) for r in rounds],
+    known = [[m["oracle_fraction"] for m in r if m["oracle_fraction"] is not None] for r in rounds]
+    return ([float(np.mean(k)) if k else np.nan for k in known],
             [max(m["total_steps"] for m in r) for r in rounds])
 
 
@@ -107,10 +107,10 @@ def per_seed_test(rd: RunDir, split: str) -> list[float]:
     """The mean oracle fraction over a split's tasks per test episode."""
     lines = rd.read_metrics(rd.adaptations()[split] / "metrics.jsonl")
     by_episode = defaultdict(list)
-    for m in lines:
-        if m["oracle_fraction"] is not None:  # as claims reads them
-            by_episode[m["episode"]].append(m["oracle_fraction"])
-    return [float(np.mean(by_episode[e])) for e in sorted(by_episode)]
+    for m in lines:  # a missing fraction is left out, as claims reads them
+        fraction = m["oracle_fraction"]
+        by_episode[m["episode"]] += [] if fraction is None else [fraction]
+    return [float(np.mean(v)) if v else np.nan for _, v in sorted(by_episode.items())]
 
 
 def round_curves(rds: list[RunDir]) -> tuple[np.ndarray, np.ndarray]:
