@@ -126,9 +126,12 @@ def _resolve(env_name: str | None, preset_name: str | None, task_set: str | None
     path = Path(run_dir)
     if not resume:
         check_dir(path, "--run-dir")
-        if (path / "checkpoint.pt").exists():
-            fail(f"{run_dir} already holds a run; pass --resume to continue it, or --run-dir "
-                 "for a new one")
+        # (metrics without a checkpoint: interrupted before its first iteration, started over)
+        held = [n for n in ("checkpoint.pt", "summary.json", "evaluation.json")
+                if (path / n).exists()]
+        if held:
+            fail(f"{run_dir} already holds a run ({', '.join(held)}); pass --resume to "
+                 "continue it, or --run-dir for a new one")
         return fresh, run_dir
     if not (path / "config.yaml").exists():
         fail(f"--resume: {run_dir} holds no run to resume")

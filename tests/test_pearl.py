@@ -310,6 +310,12 @@ def test_cli_bad_inputs_are_one_line_exit_2(tmp_path):
         assert message in r.output, (args, r.output)
         assert len(r.output.strip().splitlines()) == 1 and "Traceback" not in r.output
     assert not (tmp_path / "neg").exists()  # nothing written for a bad input
+    evaluated = tmp_path / "evaluated"  # a committed run: its results, no checkpoint
+    evaluated.mkdir()
+    (evaluated / "summary.json").write_text("{}")
+    r = CliRunner().invoke(pearl, ["--preset", "smoke", "--run-dir", str(evaluated)])
+    assert r.exit_code == 2 and "already holds a run (summary.json)" in r.output, r.output
+    assert sorted(p.name for p in evaluated.iterdir()) == ["summary.json"]
     save_checkpoint(run / "checkpoint.pt", {"env": "cartpole-swingup"})
     r = CliRunner().invoke(pearl, ["--preset", "smoke", "--run-dir", str(run)])
     assert r.exit_code == 2 and "already holds a run" in r.output, r.output
