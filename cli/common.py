@@ -84,6 +84,18 @@ def os_failure(e: OSError) -> NoReturn:
     raise e
 
 
+def exit_interrupted(command: str, run_dir: str | Path, unit: str) -> NoReturn:
+    """Ctrl-C in a run that checkpoints each ``unit`` (``fit``, ``pearl``): how to go on, and
+    exit code 130."""
+    if (Path(run_dir) / "checkpoint.pt").exists():
+        click.echo(f"interrupted; the last completed {unit} is saved. Continue with: "
+                   f"ghp-pyro {command} --resume --run-dir {run_dir}", err=True)
+    else:
+        click.echo(f"interrupted before the first {unit} was saved; `ghp-pyro {command} "
+                   f"--run-dir {run_dir}` starts it over", err=True)
+    sys.exit(130)
+
+
 def check_cuda(device: str) -> None:
     """A run on ``cuda`` where there is none: one line, before anything is built on it."""
     import torch

@@ -20,6 +20,7 @@ from ghp_pyro.cli.common import (
     announced,
     check_cuda,
     check_dir,
+    exit_interrupted,
     fail,
     oracle_part,
     progress_bar,
@@ -203,13 +204,7 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
                                progress=announced(progress_bar(quiet), banner),
                                tensorboard=tensorboard)
         except KeyboardInterrupt:
-            if (Path(run_dir) / "checkpoint.pt").exists():
-                click.echo(f"interrupted; the last completed round is saved. Continue with: "
-                           f"ghp-pyro fit --resume --run-dir {run_dir}", err=True)
-            else:
-                click.echo(f"interrupted before the first round was saved; `ghp-pyro fit "
-                           f"--run-dir {run_dir}` starts it over", err=True)
-            sys.exit(130)
+            exit_interrupted("fit", run_dir, "round")
     train = summary["train"]
     click.echo(f"done in {summary['wall_s']:.0f} s, {summary['total_steps']} steps; "
                f"last round: return {train['return']}{oracle_part(train['oracle_fraction'])}")

@@ -5,7 +5,6 @@ The options' choices (families, presets, task sets) come from the library's own 
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import click
@@ -24,6 +23,7 @@ from ghp_pyro.cli.common import (
     announced,
     check_cuda,
     check_dir,
+    exit_interrupted,
     fail,
     oracle_part,
     progress_bar,
@@ -102,13 +102,7 @@ def pearl(env_name: str | None, preset_name: str | None, task_set: str | None,
             bar = announced(progress_bar(quiet, "iteration", _iteration_postfix), banner)
             summary = fit_pearl(cfg, run_dir, resume=resume, progress=bar)
     except KeyboardInterrupt:
-        if (Path(run_dir) / "checkpoint.pt").exists():
-            click.echo(f"interrupted; the last completed iteration is saved. Continue with: "
-                       f"ghp-pyro pearl --resume --run-dir {run_dir}", err=True)
-        else:
-            click.echo(f"interrupted before the first iteration was saved; `ghp-pyro pearl "
-                       f"--run-dir {run_dir}` starts it over", err=True)
-        sys.exit(130)
+        exit_interrupted("pearl", run_dir, "iteration")
     train = summary["train"]
     click.echo(f"done in {summary['wall_s']:.0f} s, {summary['total_steps']} steps; "
                f"training tasks: return {train['return']}"

@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
@@ -86,3 +87,25 @@ def test_bench_on_a_cuda_device_the_machine_lacks_is_one_line(monkeypatch):
     assert result.exit_code == 2 and len(result.output.strip().splitlines()) == 1, result.output
     message = "--device cuda:7: this machine has 1 CUDA device(s); valid: cuda, cuda:0"
     assert message in result.output, result.output
+
+
+@pytest.mark.parametrize("saved", [False, True])
+def test_ctrl_c_in_a_fit_says_how_to_go_on_with_or_without_a_checkpoint(tmp_path, monkeypatch,
+                                                                        saved):
+    from ghp_pyro import loop
+
+    def interrupted(cfg, run_dir, **kwargs):  # Ctrl-C before or after the first round
+        Path(run_dir).mkdir(parents=True)
+        if saved:
+            (Path(run_dir) / "checkpoint.pt").write_bytes(b"")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(loop, "fit", interrupted)
+    run = tmp_path / "run"
+    result = CliRunner().invoke(main, ["fit", "--preset", "smoke", "--run-dir", str(run)])
+    assert result.exit_code == 130
+    expected = (f"the last completed round is saved. Continue with: ghp-pyro fit --resume "
+                f"--run-dir {run}" if saved else
+                f"interrupted before the first round was saved; `ghp-pyro fit --run-dir {run}` "
+                "starts it over")
+    assert expected in result.output, result.output
