@@ -89,23 +89,26 @@ def test_bench_on_a_cuda_device_the_machine_lacks_is_one_line(monkeypatch):
     assert message in result.output, result.output
 
 
-@pytest.mark.parametrize("saved", [False, True])
-def test_ctrl_c_in_a_fit_says_how_to_go_on_with_or_without_a_checkpoint(tmp_path, monkeypatch,
-                                                                        saved):
-    from ghp_pyro import loop
 
-    def interrupted(cfg, run_dir, **kwargs):  # Ctrl-C before or after the first round
+@pytest.mark.parametrize("saved", [False, True])
+@pytest.mark.parametrize(("command", "module", "function", "unit"), [
+    ("fit", "ghp_pyro.loop", "fit", "round"),
+    ("pearl", "ghp_pyro.cli.pearl", "fit_pearl", "iteration"),
+])
+def test_ctrl_c_in_a_run_says_how_to_go_on_with_or_without_a_checkpoint(
+        tmp_path, monkeypatch, command, module, function, unit, saved):
+    def interrupted(cfg, run_dir, **kwargs):  # Ctrl-C before or after the first checkpoint
         Path(run_dir).mkdir(parents=True)
         if saved:
             (Path(run_dir) / "checkpoint.pt").write_bytes(b"")
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(loop, "fit", interrupted)
+    monkeypatch.setattr(f"{module}.{function}", interrupted)
     run = tmp_path / "run"
-    result = CliRunner().invoke(main, ["fit", "--preset", "smoke", "--run-dir", str(run)])
+    result = CliRunner().invoke(main, [command, "--preset", "smoke", "--run-dir", str(run)])
     assert result.exit_code == 130
-    expected = (f"the last completed round is saved. Continue with: ghp-pyro fit --resume "
-                f"--run-dir {run}" if saved else
-                f"interrupted before the first round was saved; `ghp-pyro fit --run-dir {run}` "
-                "starts it over")
+    expected = (f"the last completed {unit} is saved. Continue with: ghp-pyro {command} "
+                f"--resume --run-dir {run}" if saved else
+                f"interrupted before the first {unit} was saved; `ghp-pyro {command} --run-dir "
+                f"{run}` starts it over")
     assert expected in result.output, result.output

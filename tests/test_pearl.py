@@ -455,23 +455,3 @@ def test_bad_pearl_settings_name_the_field(override, message):
     with pytest.raises(ConfigError, match=re.escape(message)):
         tiny(**override)
 
-
-@pytest.mark.parametrize("saved", [False, True])
-def test_ctrl_c_says_how_to_go_on_with_or_without_a_checkpoint(tmp_path, monkeypatch, saved):
-    import ghp_pyro.cli.pearl as cli_pearl
-
-    def interrupted(cfg, run_dir, **kwargs):  # Ctrl-C before or after the first iteration
-        Path(run_dir).mkdir(parents=True)
-        if saved:
-            (Path(run_dir) / "checkpoint.pt").write_bytes(b"")
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(cli_pearl, "fit_pearl", interrupted)
-    run = tmp_path / "run"
-    r = CliRunner().invoke(pearl, ["--preset", "smoke", "--run-dir", str(run), "--quiet"])
-    assert r.exit_code == 130
-    expected = (f"the last completed iteration is saved. Continue with: ghp-pyro pearl --resume "
-                f"--run-dir {run}" if saved else
-                f"interrupted before the first iteration was saved; `ghp-pyro pearl --run-dir "
-                f"{run}` starts it over")
-    assert expected in r.output, r.output
