@@ -134,7 +134,6 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
     in lockstep (one planning step plans every task); a fit killed mid-round reruns that round
     on --resume.
     """
-
     from ghp_pyro import loop
     from ghp_pyro.config import Config, check_structure_name, resolve
     from ghp_pyro.runs import RunDir, default_run_dir, first_difference

@@ -245,17 +245,14 @@ class TaskFamily:
 
     def resolve_tasks(self, spec: str, split_seed: int = 0) -> list[Task]:
         """A split name, or one task in canonical form."""
-        if spec in SPLITS:
-            tasks = self.split(spec, split_seed)
-            if not tasks:
-                held = [s for s in SPLITS if self.split(s, split_seed)]
-                raise TaskError(f"{self.name} has no {spec} tasks; valid: {', '.join(held)} "
-                                "or one task as factor=value,...")
+        if spec in SPLITS and (tasks := self.split(spec, split_seed)):
             return tasks
-        if "=" not in spec:  # not a task either: most likely a split's name mistyped
+        if spec in SPLITS or "=" not in spec:  # an empty split, or no task: a mistyped split?
             held = [s for s in SPLITS if self.split(s, split_seed)]
-            raise TaskError(f"unknown split or task {spec!r}; valid: {', '.join(held)} or one "
-                            f"task as factor=value,... such as {self.example_task()}")
+            problem = (f"{self.name} has no {spec} tasks" if spec in SPLITS
+                       else f"unknown split or task {spec!r}")
+            raise TaskError(f"{problem}; valid: {', '.join(held)} or one task as "
+                            f"factor=value,... such as {self.example_task()}")
         return [self.parse_task(spec)]
 
     def canonical_spec(self, spec: str) -> str:
