@@ -280,3 +280,8 @@ def test_the_protocol_report_refuses_runs_that_are_not_the_protocols(tmp_path):
     assert problems[1].startswith("seed 0: its runs were made on [") and "Intel Xeon" in problems[1]
     assert len(problems) == 2
     assert report.decided(list(range(10))) and not report.decided(list(range(1, 11)))
+    # the header names each seed's CPU once seeds ran on more than one
+    assert report.machines({0: "AMD EPYC", 1: "AMD EPYC"}) == "AMD EPYC"
+    assert (report.machines({s: "AMD EPYC" if s in (0, 1, 2, 5) else "Xeon" for s in range(7)})
+            == "AMD EPYC (seeds 0-2, 5), Xeon (seeds 3-4, 6)")
+    assert report.machines({0: "Xeon", 1: "AMD EPYC"}) == "Xeon (seed 0), AMD EPYC (seed 1)"

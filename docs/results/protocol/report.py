@@ -159,13 +159,35 @@ def decided(seeds: list[int]) -> bool:
     return seeds == list(range(SEEDS))
 
 
+def machines(cpu_of_seed: dict[int, str]) -> str:
+    """Which seeds ran on which CPU, e.g. ``AMD EPYC (seeds 0-5), Intel Xeon (seed 6)``: a
+    seed's fits are compared only with each other, but seeds on other CPUs differ more."""
+    seeds_of = defaultdict(list)
+    for seed in sorted(cpu_of_seed):
+        seeds_of[cpu_of_seed[seed]].append(seed)
+    if len(seeds_of) == 1:
+        return next(iter(seeds_of))
+
+    def spans(seeds: list[int]) -> str:
+        runs = [[seeds[0], seeds[0]]]
+        for s in seeds[1:]:
+            if s == runs[-1][1] + 1:
+                runs[-1][1] = s
+            else:
+                runs.append([s, s])
+        text = ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in runs)
+        return f"seed{'s' if len(seeds) > 1 else ''} {text}"
+
+    return ", ".join(f"{cpu} ({spans(s)})" for cpu, s in seeds_of.items())
+
+
 def verdict_markdown(tests: list[dict], pairs: list[tuple[float, float]], metrics: list[dict],
                      last_rounds: dict[str, dict[int, float]], seeds: list[int], commits: set,
-                     cpus: set) -> str:
+                     cpu_of_seed: dict[int, str]) -> str:
     status = ("all of the protocol's seeds" if decided(seeds) else
               f"**provisional: {len(seeds)} of the protocol's {SEEDS} seeds** (the verdicts are "
               f"decided only when all {SEEDS} are in)")
-    out = [f"Seeds {', '.join(map(str, seeds))}: {status}. CPU: {', '.join(sorted(cpus))}; "
+    out = [f"Seeds {', '.join(map(str, seeds))}: {status}. CPU: {machines(cpu_of_seed)}; "
            f"commit: {', '.join(sorted(commits))}. Oracle fraction; effect = mean over seeds "
            "of the per-seed paired difference a - b; interval: 95% t over seeds; p: paired "
            "t-test over seeds, Holm-adjusted over the 8 comparisons.", "",
@@ -480,7 +502,8 @@ def main(runs_root: Path, true_root: Path, out: Path, pearl_root: Path | None = 
                    for structure, rds in groups.items()}
     md = verdict_markdown(tests, pairs, metric_table(runs), last_rounds, seeds,
                           {s.get("commit", "?") for s in summaries},
-                          {s.get("cpu", "?") for s in summaries})
+                          {claims.seed_of(RunDir(d)): s.get("cpu", "?")
+                           for d, s in zip(runs, summaries)})
     (out / "verdicts.md").write_text(md)
     (out / "verdicts.json").write_text(json.dumps(
         {"seeds": seeds, "decided": decided(seeds), "seeds_required": list(range(SEEDS)),
