@@ -43,7 +43,8 @@ STRUCTURES = ",".join(STRUCTURE_NAMES)
               help="CPUs of the local Ray instance, i.e. runs at once (default: all cores).")
 @click.option("--threads-per-run", "threads", type=int, default=1, show_default=True,
               help="Torch threads (and Ray CPUs) per run.")
-@click.option("--quiet", is_flag=True, help="No line per finished run, no worker output.")
+@click.option("--quiet", is_flag=True,
+              help="No progress bar, no line per finished run, no worker output.")
 def sweep(env_name, structures, seeds, preset_name, config_file, root, address, num_cpus,
           threads, quiet):
     """Fit and evaluate every structure with every seed, in parallel on Ray; then plot and
@@ -51,7 +52,8 @@ def sweep(env_name, structures, seeds, preset_name, config_file, root, address, 
 
     Each run is `ghp-pyro fit` then `ghp-pyro evaluate` in its own run directory under --root.
     Run the same command again to continue a stopped sweep: finished runs are kept, a run
-    with a checkpoint resumes from it, a fitted run is only evaluated. Ends with learning and
+    with a checkpoint resumes from it, a fitted run is only evaluated. A progress bar counts
+    the episodes (training and test) that the runs have played. Ends with learning and
     adaptation plots and a table (mean and 95% t-interval over seeds) printed and
     written to sweep.json and sweep.md. A failed run stops no other; the exit code is 1 when
     any failed.
@@ -83,6 +85,8 @@ def sweep(env_name, structures, seeds, preset_name, config_file, root, address, 
     click.echo(f"sweep of {len(plan)} runs ({first.env}, {first.preset} preset) -> {root}: "
                + ", ".join(f"{n} {label}" for n, label in counts if n) + where, err=True)
 
+    bar = None if quiet else _EpisodeBar()
+
     def report(result, done, total):
         if quiet:
             return
@@ -90,19 +94,23 @@ def sweep(env_name, structures, seeds, preset_name, config_file, root, address, 
         what = {"fit": "fit+evaluate", "resume": "resumed+evaluate",
                 "evaluate": "evaluate"}.get(result.action, result.action)
         if result.error is None:
-            click.echo(f"[{done}/{total}] {p.label} seed {p.seed}: {what} in "
-                       f"{result.wall_s:.0f} s", err=True)
+            bar.write(f"[{done}/{total}] {p.label} seed {p.seed}: {what} in "
+                      f"{result.wall_s:.0f} s")
         else:
-            click.echo(f"[{done}/{total}] FAILED {p.label} seed {p.seed}: {result.error}",
-                       err=True)
+            bar.write(f"[{done}/{total}] FAILED {p.label} seed {p.seed}: {result.error}")
 
     try:
         with user_errors():
-            results = sw.run_sweep(plan, address, num_cpus, threads, report, quiet)
+            results = sw.run_sweep(plan, address, num_cpus, threads, report, quiet,
+                                   on_progress=bar)
     except KeyboardInterrupt:
+        if bar is not None:
+            bar.close()
         click.echo("interrupted; finished runs and checkpoints are kept. Continue with the "
                    "same command.", err=True)
         sys.exit(130)
+    if bar is not None:
+        bar.close()
     with user_errors():  # an unwritable or full --root: one line (the runs are kept)
         outcome = finish_sweep(plan, results, root)
     click.echo(markdown_table(outcome.report))
@@ -119,3 +127,31 @@ def sweep(env_name, structures, seeds, preset_name, config_file, root, address, 
                                    "command again to retry them")
     if outcome.plot_error:
         raise click.ClickException(f"the plots failed: {outcome.plot_error}")
+
+
+class _EpisodeBar:
+    """The sweep's progress: a tqdm bar (with an ETA) of the episodes its runs have played,
+    training and test, out of all they will play; the lines of finished runs print above it."""
+
+    def __init__(self) -> None:
+        self._bar = None
+
+    def __call__(self, played: int, planned: int) -> None:
+        if self._bar is None:
+            from tqdm.auto import tqdm
+
+            self._bar = tqdm(total=planned, initial=played, desc="sweep", unit="episode",
+                             dynamic_ncols=True, file=sys.stderr)
+        self._bar.n = played  # set, not added: a resumed round rewrites its lines
+        self._bar.refresh()
+
+    def write(self, line: str) -> None:
+        if self._bar is None:
+            click.echo(line, err=True)
+        else:
+            self._bar.write(line, file=sys.stderr)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None

@@ -29,6 +29,7 @@ from typing import Any
 from ghp_pyro import loop
 from ghp_pyro.adaptation import Run
 from ghp_pyro.config import Config, ConfigError, check_structure_name, resolve
+from ghp_pyro.evaluation import EVALUATION_SPLITS
 from ghp_pyro.learners import check_builds
 from ghp_pyro.runs import (
     RunDir,
@@ -40,6 +41,9 @@ from ghp_pyro.runs import (
 RAY_MISSING = "sweep runs on Ray, which is not installed: pip install 'ghp-pyro[sweep]'"
 
 SKIP, EVALUATE, RESUME, FIT = "skip", "evaluate", "resume", "fit"
+
+#: How often (seconds) a sweep reads its runs' metrics files for its progress bar.
+PROGRESS_EVERY_S = 2.0
 
 
 class SweepError(ConfigError):
@@ -198,6 +202,31 @@ def plan_sweep(env: str | None, structures: list[str], seeds: list[int],
     return plan
 
 
+def episodes_planned(cfg: Config) -> int:
+    """Every episode a run plays: its fit's schedule, then its evaluation's test episodes."""
+    from ghp_pyro.envs.families import get_family
+
+    family = get_family(cfg.env)
+    tests = sum(len(family.split(split, cfg.split_seed)) for split in EVALUATION_SPLITS)
+    return (len(loop.schedule(cfg, family.split("train", cfg.split_seed)))
+            + tests * cfg.adapt.eval_episodes)
+
+
+def episodes_played(run_dir: str | Path) -> int:
+    """The episodes a run's metrics files hold so far (a resumed round or a restarted
+    evaluation rewrites its lines, so this can go down)."""
+    rd = RunDir(run_dir)
+    paths = [rd.metrics, *(rd.adapt_dir(f"eval_{split}") / "metrics.jsonl"
+                           for split in EVALUATION_SPLITS)]
+    played = 0
+    for path in paths:
+        try:
+            played += path.read_bytes().count(b"\n")
+        except OSError:  # not written yet
+            pass
+    return played
+
+
 # ---------------------------------------------------------------------------------------------
 # Running
 
@@ -277,13 +306,17 @@ def _check_reachable(address: str, timeout: float = 5.0) -> None:
 
 def run_sweep(plan: list[PlannedRun], address: str | None = None, num_cpus: int | None = None,
               threads: int = 1, on_result: Callable[[RunResult, int, int], None] | None = None,
-              quiet: bool = False) -> list[RunResult]:
+              quiet: bool = False, on_progress: Callable[[int, int], None] | None = None
+              ) -> list[RunResult]:
     """Run every planned run not finished yet as a Ray task; one failure stops no other.
 
     :param address: an existing Ray cluster; None starts a local instance of ``num_cpus``
         CPUs (None: all), shut down at the end.
     :param threads: torch threads (and Ray CPUs) per run.
     :param on_result: called with each result as it comes, and (done, total) so far.
+    :param on_progress: called every few seconds with the episodes played so far and the
+        episodes planned, over the runs still to do (read from their run directories, which
+        the caller must see: a cluster's --root is on a shared filesystem).
     """
     todo = [p for p in plan if p.action != SKIP]
     if not todo:
@@ -310,8 +343,18 @@ def run_sweep(plan: list[PlannedRun], address: str | None = None, num_cpus: int 
             refs[ref] = p
         results: list[RunResult] = []
         pending = list(refs)
+        planned = [episodes_planned(p.cfg) for p in todo]
+
+        def report_progress() -> None:
+            on_progress(sum(min(episodes_played(p.run_dir), n) for p, n in zip(todo, planned)),
+                        sum(planned))
+
+        polled = float("-inf")
         try:
             while pending:
+                if on_progress is not None and time.monotonic() - polled >= PROGRESS_EVERY_S:
+                    polled = time.monotonic()
+                    report_progress()
                 # A timeout, so that Python sees a Ctrl-C between waits.
                 ready, pending = ray.wait(pending, num_returns=1, timeout=0.5)
                 for ref in ready:
@@ -325,6 +368,8 @@ def run_sweep(plan: list[PlannedRun], address: str | None = None, num_cpus: int 
                     results.append(result)
                     if on_result is not None:
                         on_result(result, len(results), len(todo))
+            if on_progress is not None:
+                report_progress()
         except BaseException:
             for ref in pending:  # a killed fit keeps its checkpoint: the next sweep resumes it
                 ray.cancel(ref, force=True)

@@ -2,6 +2,7 @@
 
 import importlib.util
 import json
+import re
 import shutil
 import sys
 
@@ -16,7 +17,7 @@ from ghp_pyro.config import resolve
 from ghp_pyro.envs.families import get_family
 from ghp_pyro.episodes import Progress
 from ghp_pyro.runs import default_run_dir
-from ghp_pyro.sweep import SweepError, parse_seeds
+from ghp_pyro.sweep import SweepError, episodes_planned, episodes_played, parse_seeds
 
 needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None,
                                reason="needs ray: pip install 'ghp-pyro[sweep]'")
@@ -83,6 +84,14 @@ def test_smoke_sweep_writes_runs_table_and_plots(swept):
         assert (d / "summary.json").exists() and (d / "evaluation.json").exists()
         summary = json.loads((d / "summary.json").read_text())
         assert {"train", "weak", "holdout"} <= set(summary)
+    # what the progress bar counts: every episode of the fit and of both test splits
+    cfg = resolve(ENV, "smoke", structure="joint", seed=0)
+    family = get_family(ENV)
+    tests = len(family.split("weak")) + len(family.split("holdout"))
+    planned = len(loop.schedule(cfg, family.split("train"))) + tests * cfg.adapt.eval_episodes
+    assert episodes_planned(cfg) == planned
+    assert episodes_played(run_dir(root, "joint", 0)) == planned
+    assert episodes_played(root / "not_a_run") == 0
     for name in ("sweep.json", "sweep.md", "learning_curves.png", "adaptation.png",
                  "posteriors.png", "claims.png"):
         assert (root / name).exists(), name
@@ -199,6 +208,14 @@ def test_a_failed_run_stops_no_other_and_exits_1(swept, shared_ray, tmp_path):
     assert "not a readable ghp-pyro checkpoint" in failed["error"] and failed["traceback"]
     assert report["table"]["joint"]["n"] == 1 and report["table"]["generalist"]["n"] == 0
     assert (good / "evaluation.json").exists() and "Failed runs" in (root / "sweep.md").read_text()
+    # not --quiet: the progress bar, its last state what both runs' files hold (the broken
+    # checkpoint's run was copied whole), and a line per run above it
+    bar = [x for x in r.output.replace("\r", "\n").splitlines() if x.startswith("sweep:")]
+    total = 2 * episodes_planned(resolve(ENV, "smoke", structure="joint", seed=0))
+    assert bar and all(f"/{total} [" in x for x in bar), r.output
+    played = int(re.search(rf"(\d+)/{total} \[", bar[-1]).group(1))
+    assert played == episodes_played(good) + episodes_played(bad) > 0
+    assert "[1/2] FAILED generalist seed 0" in r.output
 
 
 @needs_ray
