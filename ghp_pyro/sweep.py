@@ -136,10 +136,7 @@ def run_state(cfg: Config, run_dir: str | Path) -> str:
     rd = RunDir(run_dir)
     summary = read_json_or_none(rd.summary)
     if summary is not None and "train" in summary:
-        from ghp_pyro.envs.families import get_family
-
-        tasks = get_family(cfg.env).split("train", cfg.split_seed)
-        if len(rd.read_metrics()) == len(loop.schedule(cfg, tasks)):
+        if len(rd.read_metrics()) == fit_episodes(cfg):
             evaluation = read_json_or_none(rd.evaluation)
             if (evaluation is not None
                     and evaluation.get("episodes_per_task") == cfg.adapt.eval_episodes
@@ -202,14 +199,20 @@ def plan_sweep(env: str | None, structures: list[str], seeds: list[int],
     return plan
 
 
+def fit_episodes(cfg: Config) -> int:
+    """The episodes of a run's fit: its schedule over the family's training tasks."""
+    from ghp_pyro.envs.families import get_family
+
+    return len(loop.schedule(cfg, get_family(cfg.env).split("train", cfg.split_seed)))
+
+
 def episodes_planned(cfg: Config) -> int:
     """Every episode a run plays: its fit's schedule, then its evaluation's test episodes."""
     from ghp_pyro.envs.families import get_family
 
     family = get_family(cfg.env)
     tests = sum(len(family.split(split, cfg.split_seed)) for split in EVALUATION_SPLITS)
-    return (len(loop.schedule(cfg, family.split("train", cfg.split_seed)))
-            + tests * cfg.adapt.eval_episodes)
+    return fit_episodes(cfg) + tests * cfg.adapt.eval_episodes
 
 
 def episodes_played(run_dir: str | Path) -> int:
