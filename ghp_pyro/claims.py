@@ -89,20 +89,20 @@ def seed_of(rd: RunDir) -> int:
 def run_curves(rd: RunDir, key: str = "return") -> dict[str, Series]:
     """Per phase (``train``, ``eval_weak``, ``eval_holdout``), each (seed, task)'s values in
     order: a training task's per round, a test task's per test episode; ``None`` where a line
-    has no value (no oracle)."""
+    has no value (no oracle, or one that failed: :meth:`RunDir.read_scored_metrics`)."""
     seed = seed_of(rd)
     out: dict[str, Series] = {p: defaultdict(list) for p in CURVES}
 
     def value(m: dict) -> float | None:
         return None if m.get(key) is None else float(m[key])
 
-    for m in rd.read_metrics():
+    for m in rd.read_scored_metrics():
         if m["phase"] == "train":
             out["train"][seed, m["task"]].append(value(m))
     done = rd.adaptations()  # an evaluation killed halfway is left out
     for split in ("eval_weak", "eval_holdout"):
         if split in done:
-            for m in sorted(rd.read_metrics(done[split] / "metrics.jsonl"),
+            for m in sorted(rd.read_scored_metrics(done[split] / "metrics.jsonl"),
                             key=lambda m: m["episode"]):
                 out[split][seed, m["task"]].append(value(m))
     return {p: dict(v) for p, v in out.items()}

@@ -43,6 +43,13 @@ def write_json(path: str | os.PathLike, data: Any) -> None:
     write_text(path, json.dumps(data, indent=2))
 
 
+#: An oracle return below this is an oracle that failed its task (CEM on the true model can
+#: miss a swing-up: protocol seed 6's ``pole_length=0.9, action_scale=1.2, goal_x=1.0`` scored
+#: 0.018 against 58 to 85 on its other tasks), and a return over it means nothing. In return
+#: units, about 1% of a swung-up cartpole episode's (the one family with a known model).
+MIN_ORACLE_RETURN = 1.0
+
+
 class RunDir:
     """The files of one run."""
 
@@ -124,6 +131,25 @@ class RunDir:
             except json.JSONDecodeError:
                 break  # a line cut by a crash: everything after it is gone too
         return lines
+
+    def failed_oracle_tasks(self) -> set[str]:
+        """The tasks of ``oracle.json`` with a return below :data:`MIN_ORACLE_RETURN`."""
+        if not self.oracle.exists():
+            return set()
+        failed = set()
+        for key, value in json.loads(self.oracle.read_text()).items():
+            ret = value["return"] if isinstance(value, dict) else value
+            if ret is not None and abs(ret) < MIN_ORACLE_RETURN:
+                failed.add(key.split("|", 1)[0])  # keys are "task|steps|penalty[|...]"
+        return failed
+
+    def read_scored_metrics(self, path: Path | None = None) -> list[dict]:
+        """:meth:`read_metrics` with no ``oracle_fraction`` on the tasks whose oracle failed
+        (:meth:`failed_oracle_tasks`): so lines written under an older, lower cut-off read as
+        :func:`fraction` scores new ones."""
+        failed = self.failed_oracle_tasks()
+        return [dict(m, oracle_fraction=None) if m.get("task") in failed else m
+                for m in self.read_metrics(path)]
 
     def write_metrics(self, lines: list[dict], path: Path | None = None) -> None:
         write_text(path or self.metrics, "".join(json.dumps(x) + "\n" for x in lines))
@@ -283,8 +309,7 @@ def mean_or_none(xs: list) -> float | None:
 
 def fraction(ret: float, oracle: float | None) -> float | None:
     """``ret`` as a fraction of the oracle's return, where there is a meaningful one."""
-    # An oracle that scores nothing (a too-short episode) makes the ratio meaningless.
-    if oracle is None or not math.isfinite(ret) or abs(oracle) < 1e-2:
+    if oracle is None or not math.isfinite(ret) or abs(oracle) < MIN_ORACLE_RETURN:
         return None
     return ret / oracle
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from ghp_pyro import claims
+from ghp_pyro import runs as runs_module
 
 TRAIN = ["a=0", "a=1", "a=2"]
 WEAK = ["a=0,b=1", "a=1,b=0"]
@@ -68,6 +69,17 @@ def test_values_are_per_seed_and_task_first_episode_and_mean_over_rounds(runs):
     assert fractions["train_final"]["structured"][2, "a=0"] == pytest.approx(0.34)
     assert fractions["weak_first"] == {"structured": {}, "joint": {}, "generalist": {},
                                        "specialist": {}}  # no oracle on those lines
+
+
+def test_a_task_whose_oracle_failed_has_no_fraction_even_in_lines_written_before(runs):
+    run = runs[0]  # structured, seed 0; its lines were scored against every oracle
+    (run / "oracle.json").write_text(json.dumps({"a=1|100|0.0|abc": 0.0178,  # failed
+                                                 "a=2|100|0.0|def": 80.0}))
+    fractions = claims.collect(runs, "oracle_fraction")["train_final"]["structured"]
+    assert (0, "a=1") not in fractions and (1, "a=1") in fractions
+    assert fractions[0, "a=2"] == pytest.approx(0.32)
+    assert runs_module.fraction(40.8, 0.0178) is None  # new lines: the same cut-off
+    assert runs_module.fraction(40.8, 80.0) == pytest.approx(0.51)
 
 
 def test_verdicts_follow_the_paired_intervals(runs):

@@ -95,7 +95,7 @@ def protocol_problems(runs: list[Path], config: Path = CONFIG) -> list[str]:
 def per_seed_rounds(rd: RunDir) -> tuple[list[float], list[int]]:
     """The mean oracle fraction over the training tasks per round, and the total steps at
     each round's end."""
-    planned = [m for m in rd.read_metrics() if m["phase"] == "train"]
+    planned = [m for m in rd.read_scored_metrics() if m["phase"] == "train"]
     tasks = len({m["task"] for m in planned})
     rounds = [planned[i:i + tasks] for i in range(0, len(planned) - len(planned) % tasks, tasks)]
     known = [[m["oracle_fraction"] for m in r if m["oracle_fraction"] is not None] for r in rounds]
@@ -105,7 +105,7 @@ def per_seed_rounds(rd: RunDir) -> tuple[list[float], list[int]]:
 
 def per_seed_test(rd: RunDir, split: str) -> list[float]:
     """The mean oracle fraction over a split's tasks per test episode."""
-    lines = rd.read_metrics(rd.adaptations()[split] / "metrics.jsonl")
+    lines = rd.read_scored_metrics(rd.adaptations()[split] / "metrics.jsonl")
     by_episode = defaultdict(list)
     for m in lines:  # a missing fraction is left out, as claims reads them
         fraction = m["oracle_fraction"]
@@ -328,7 +328,7 @@ def pearl_curve(rd: RunDir, window: int) -> tuple[np.ndarray, np.ndarray]:
     round has, one per training task; all of them in a run that has fewer). Episodes on a task
     whose oracle scores nothing (no fraction: one of the ``wide`` tasks at the ``cpu``
     preset's planner) are left out."""
-    lines = [m for m in rd.read_metrics()
+    lines = [m for m in rd.read_scored_metrics()
              if m["phase"] in PEARL_LEARNED and m["oracle_fraction"] is not None]
     fraction = np.array([m["oracle_fraction"] for m in lines])
     steps = np.array([m["total_steps"] for m in lines])
