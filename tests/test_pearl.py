@@ -30,6 +30,7 @@ from ghp_pyro.cli.pearl import ENV_NAMES, PRESETS, TASK_SETS, pearl
 from ghp_pyro.config import ConfigError
 from ghp_pyro.envs.families import get_family
 from ghp_pyro.episodes import Progress, reseed
+from ghp_pyro.runs import fraction
 
 
 @pytest.fixture(autouse=True)
@@ -234,8 +235,15 @@ def test_cli_smoke_run_then_evaluate_then_the_protocol_report(tmp_path):
     assert [m["episode"] for m in metrics] == list(range(len(metrics)))
     assert {m["phase"] for m in metrics} == {"initial", "prior", "posterior_rl"}
     assert metrics[-1]["total_steps"] == sum(m["steps"] for m in metrics)
-    assert all("oracle_fraction" in m for m in metrics)
-    assert any(m["oracle_fraction"] is not None for m in metrics)
+    oracle = {key.split("|")[0]: ret
+              for key, ret in json.loads((run / "oracle.json").read_text()).items()}
+    assert set(oracle) == {str(t) for t in tasks}  # each training task's, kept in the run
+    for m in metrics:  # each line scored against its task's oracle, where that did the task
+        expected = fraction(m["return"], oracle[m["task"]])
+        if expected is None:
+            assert m["oracle_fraction"] is None, m
+        else:
+            assert m["oracle_fraction"] == pytest.approx(expected, abs=1e-3), m
     assert "q_loss" in metrics[-1] and "q_loss" not in metrics[0]
     summary = json.loads((run / "summary.json").read_text())
     assert summary["structure"] == "pearl" and summary["env"] == "cartpole-swingup"
@@ -269,10 +277,23 @@ def test_cli_smoke_run_then_evaluate_then_the_protocol_report(tmp_path):
     out = tmp_path / "report"
     out.mkdir()
     script = Path(__file__).parents[1] / "docs" / "results" / "protocol" / "report.py"
-    done = subprocess.run([sys.executable, str(script), "--pearl-runs", str(run.parent),
-                           "--true-reward-runs", str(tmp_path / "none"), "--out", str(out)],
-                          capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr
+
+    def report():
+        done = subprocess.run([sys.executable, str(script), "--pearl-runs", str(run.parent),
+                               "--true-reward-runs", str(tmp_path / "none"), "--out", str(out)],
+                              capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr
+
+    report()  # 12-step episodes: the oracle never swings up, so the run has no fraction
+    assert json.loads((out / "pearl.json").read_text()) == {"runs": {}, "unscored": [run.name]}
+    assert f"no oracle fraction (its oracle did none of its tasks): {run.name}" in (
+        out / "pearl.md").read_text()
+    # Scored as against an oracle that did every task, the run has a curve and ratios.
+    cache = run / "oracle.json"
+    cache.write_text(json.dumps({k: 100.0 for k in json.loads(cache.read_text())}))
+    (run / "metrics.jsonl").write_text("".join(
+        json.dumps(dict(m, oracle_fraction=m["return"] / 100.0)) + "\n" for m in metrics))
+    report()
     # Each comparison's seed-by-seed differences are the ones its verdict rests on.
     verdicts = json.loads((out / "verdicts.json").read_text())
     table = (out / "verdicts.md").read_text()

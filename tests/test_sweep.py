@@ -106,10 +106,12 @@ def test_smoke_sweep_writes_runs_table_and_plots(swept):
         for key in ("train.return", "train.oracle_fraction", "weak.first_episode_return",
                     "weak.return", "holdout.first_episode_return", "holdout.return"):
             split, value = key.split(".")
-            stat = row[key]  # the mean over seeds of what each run's summary says
-            assert stat["n"] == 2 and stat["mean"] == pytest.approx(
-                sum(sm[split][value] for sm in summaries) / 2), key
-            assert stat["lo"] <= stat["mean"] <= stat["hi"], key
+            stat = row[key]  # the mean over seeds of what each run's summary says, where known
+            known = [sm[split][value] for sm in summaries if sm[split][value] is not None]
+            assert stat["n"] == len(known), key
+            if key != "train.oracle_fraction":  # (12-step oracles never score: no fraction)
+                assert stat["n"] == 2 and stat["mean"] == pytest.approx(sum(known) / 2), key
+                assert stat["lo"] <= stat["mean"] <= stat["hi"], key
     assert "| joint | 2 |" in output and "| joint | 2 |" in (root / "sweep.md").read_text()
     claims = report["claims"]["return"]  # smoke episodes are too short for oracle fractions
     train_tasks = len(get_family(ENV).split("train"))

@@ -393,9 +393,27 @@ def geometric_interval(ratios: list[float]) -> tuple[float, float, float]:
     return tuple(float(np.exp(v)) for v in interval_cells(list(np.log(ratios))))
 
 
+def has_fractions(rd: RunDir) -> bool:
+    """Whether any of a PEARL run's posterior-z training episodes has an oracle fraction."""
+    return any(m["phase"] in PEARL_LEARNED and m["oracle_fraction"] is not None
+               for m in rd.read_scored_metrics())
+
+
 def pearl_report(protocol: list[Path], pearl_runs: list[Path], out: Path) -> str:
-    """``pearl.md``/``.json``/``.png``: PEARL's seeds, the ratio, the curves beside the models'."""
+    """``pearl.md``/``.json``/``.png``: PEARL's seeds, the ratio, the curves beside the models'
+    (a run whose oracle did none of its tasks has no curve: it is named and left out)."""
+    unscored = [d for d in pearl_runs if not has_fractions(RunDir(d))]
+    pearl_runs = [d for d in pearl_runs if d not in unscored]
+    note = [f"Left out, no oracle fraction (its oracle did none of its tasks): {d.name}"
+            for d in unscored]
+    if not pearl_runs:
+        (out / "pearl.json").write_text(json.dumps({"runs": {}, "unscored": [
+            d.name for d in unscored]}, indent=1) + "\n")
+        md = "\n".join(note) + "\n"
+        (out / "pearl.md").write_text(md)
+        return md
     eff = sample_efficiency(protocol, pearl_runs)
+    eff["unscored"] = [d.name for d in unscored]
     (out / "pearl.json").write_text(json.dumps(eff, indent=1) + "\n")
     lines = [f"Target: the structured model's last training round, oracle fraction "
              f"{eff['target_oracle_fraction']:.3f} (mean over protocol seeds "
@@ -449,7 +467,7 @@ def pearl_report(protocol: list[Path], pearl_runs: list[Path], out: Path) -> str
             cells.append(f"{y[:, 0].mean():.3f} / {y[:, 1:].mean():.3f}")
         lines.append(f"| {kind} | {len(rds)} | " + " | ".join(cells) + " |")
     plot_pearl(grouped(protocol), pearl_groups, eff, out / "pearl.png")
-    md = "\n".join(lines) + "\n"
+    md = "\n".join(lines + (["", *note] if note else [])) + "\n"
     (out / "pearl.md").write_text(md)
     return md
 
