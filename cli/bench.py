@@ -247,7 +247,7 @@ def mbrl(repeats: int, propagation: str, mbrl_ensemble_size: int | None, as_json
 
     try:
         r = bench_mbrl(repeats, propagation=propagation, mbrl_ensemble_size=mbrl_ensemble_size)
-    except ImportError as e:
+    except (ImportError, ValueError) as e:
         raise click.UsageError(str(e).splitlines()[0]) from None
     if as_json:
         click.echo(json.dumps(r))

@@ -66,6 +66,24 @@ INSTALL = (
     "pip install omegaconf hydra-core termcolor && pip install -e ."
 )
 REWARD_HIDDEN = (32,)  # our reward net: 1 hidden layer of 32 units
+#: mbrl's PETS cartpole values (``pets.yaml``, ``pets_cartpole.yaml``): its trajectory sampling
+#: splits the particles evenly over the members that plan (at most the elites)
+MBRL_PARTICLES, MBRL_ELITES = 20, 5
+
+
+def check_mbrl_ensemble_size(size: int | None) -> None:
+    """Raise ``ValueError`` (one line) for an ensemble whose planning members do not divide
+    mbrl's particles, which mbrl would only find at its first planning step."""
+    if size is None:
+        return
+    planning = min(size, MBRL_ELITES)
+    if MBRL_PARTICLES % planning:
+        valid = [n for n in range(1, MBRL_ELITES) if MBRL_PARTICLES % n == 0]
+        raise ValueError(
+            f"invalid --mbrl-ensemble-size {size}: mbrl-lib splits its {MBRL_PARTICLES} "
+            f"particles evenly over the {planning} members that plan; valid: "
+            f"{', '.join(map(str, valid))} or any size from {MBRL_ELITES} up (its "
+            f"{MBRL_ELITES} elites plan)")
 #: mbrl-lib's ``examples/conf/action_optimizer/cem.yaml`` (missing from the 0.2.0 wheel).
 CEM_CFG: dict[str, Any] = {
     "_target_": "mbrl.planning.CEMOptimizer",
@@ -235,8 +253,10 @@ def bench_mbrl(
         (population x particles x horizon x iterations per second), the check
         ``dynamics_max_abs_diff``, and the machine (torch and mbrl versions, threads, CPU,
         load average before and after).
+    :raises ValueError: ``mbrl_ensemble_size`` cannot share out mbrl's particles.
     :raises ImportError: mbrl-lib is not installed (the message gives the install command).
     """
+    check_mbrl_ensemble_size(mbrl_ensemble_size)
     try:
         import mbrl
         import mbrl.planning  # noqa: F401  (fails here, not midway, without its dependencies)

@@ -40,6 +40,10 @@ def test_unknown_env_is_one_line_exit_2():
     (["bench", "svi", "--hidden", "wide"], "expected sizes >= 1"),
     (["bench", "planner", "--ensemble", "0"], "0 is not in the range x>=1"),
     (["bench", "fit", "--seed", "-1"], "-1 is not in the range x>=0"),
+    # checked before mbrl-lib is imported (it is not installed here): its 20 particles
+    (["bench", "mbrl", "--mbrl-ensemble-size", "3"],
+     "invalid --mbrl-ensemble-size 3: mbrl-lib splits its 20 particles evenly over the 3 "
+     "members that plan; valid: 1, 2, 4 or any size from 5 up (its 5 elites plan)"),
 ])
 def test_bad_bench_sizes_are_one_line_exit_2(args, message):
     result = CliRunner().invoke(main, args)
