@@ -27,9 +27,8 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
-import yaml
 
-from ghp_pyro.runs import RunDir, RunError, structure_of
+from ghp_pyro.runs import RunDir, RunError, load_yaml, structure_of
 
 #: (metric, what it is): every metric in return and, where an oracle exists, oracle fraction.
 METRICS = {
@@ -83,7 +82,7 @@ def bootstrap_interval(values, n_boot: int = 1000, level: float = 0.95, seed: in
 
 def seed_of(rd: RunDir) -> int:
     """The run's seed, from its ``config.yaml``."""
-    return int(yaml.safe_load(rd.config.read_text())["seed"])
+    return int(load_yaml(rd.config.read_text())["seed"])
 
 
 def run_curves(rd: RunDir, key: str = "return") -> dict[str, Series]:

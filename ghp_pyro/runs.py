@@ -43,6 +43,16 @@ def write_json(path: str | os.PathLike, data: Any) -> None:
     write_text(path, json.dumps(data, indent=2))
 
 
+#: libyaml's safe loader where PyYAML has it: reports parse every run's config.yaml, and the
+#: pure-Python parser made that most of a report's time
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
+def load_yaml(text: str) -> Any:
+    """``yaml.safe_load``, by libyaml where it is installed."""
+    return yaml.load(text, Loader=_YAML_LOADER)
+
+
 #: An oracle return below this is an oracle that failed its task (CEM on the true model can
 #: miss a swing-up: protocol seed 6's ``pole_length=0.9, action_scale=1.2, goal_x=1.0`` scored
 #: 0.018 against 58 to 85 on its other tasks), and a return over it means nothing. In return
@@ -80,7 +90,7 @@ class RunDir:
     def read_config(self) -> dict[str, Any]:
         """``config.yaml`` as a dict (empty where it is missing or not a mapping)."""
         try:
-            data = yaml.safe_load(self.config.read_text(encoding="utf-8"))
+            data = load_yaml(self.config.read_text(encoding="utf-8"))
         except (OSError, UnicodeDecodeError, yaml.YAMLError):
             return {}
         return data if isinstance(data, dict) else {}
@@ -192,7 +202,7 @@ def structure_label(structure: str) -> str:
 
 def structure_of(rd: RunDir) -> str:
     """The structure a run directory holds (a user's file: its name without ``.py``)."""
-    return structure_label(yaml.safe_load(rd.config.read_text())["structure"])
+    return structure_label(load_yaml(rd.config.read_text())["structure"])
 
 
 def _sha256(path: Path) -> str:

@@ -1,5 +1,6 @@
 """The PEARL baseline: encoder, SAC, task inference, resume, the command line (tiny budgets)."""
 
+import importlib.util
 import json
 import re
 import subprocess
@@ -278,13 +279,11 @@ def test_cli_smoke_run_then_evaluate_then_the_protocol_report(tmp_path):
     out.mkdir()
     script = Path(__file__).parents[1] / "docs" / "results" / "protocol" / "report.py"
 
-    def report():
-        done = subprocess.run([sys.executable, str(script), "--pearl-runs", str(run.parent),
-                               "--true-reward-runs", str(tmp_path / "none"), "--out", str(out)],
-                              capture_output=True, text=True, timeout=300)
-        assert done.returncode == 0, done.stderr
-
-    report()  # 12-step episodes: the oracle never swings up, so the run has no fraction
+    spec = importlib.util.spec_from_file_location("protocol_report", script)
+    protocol_report = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(protocol_report)
+    # 12-step episodes: the oracle never swings up, so the run has no fraction to compare
+    protocol_report.pearl_report([], [run], out)
     assert json.loads((out / "pearl.json").read_text()) == {"runs": {}, "unscored": [run.name]}
     assert f"no oracle fraction (its oracle did none of its tasks): {run.name}" in (
         out / "pearl.md").read_text()
@@ -293,7 +292,10 @@ def test_cli_smoke_run_then_evaluate_then_the_protocol_report(tmp_path):
     cache.write_text(json.dumps({k: 100.0 for k in json.loads(cache.read_text())}))
     (run / "metrics.jsonl").write_text("".join(
         json.dumps(dict(m, oracle_fraction=m["return"] / 100.0)) + "\n" for m in metrics))
-    report()
+    done = subprocess.run([sys.executable, str(script), "--pearl-runs", str(run.parent),
+                           "--true-reward-runs", str(tmp_path / "none"), "--out", str(out)],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
     # Each comparison's seed-by-seed differences are the ones its verdict rests on.
     verdicts = json.loads((out / "verdicts.json").read_text())
     table = (out / "verdicts.md").read_text()

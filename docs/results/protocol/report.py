@@ -126,9 +126,9 @@ def interval_cells(values: list[float]) -> tuple[float, float, float]:
     return claims.t_interval(values) if values else (np.nan, np.nan, np.nan)
 
 
-def pair_interval(runs: list[Path], metric: str, a: str, b: str) -> tuple[float, float]:
-    """The bootstrap interval over (seed, task) pairs of ``a - b`` (shown, deciding nothing)."""
-    values = claims.collect(runs, "oracle_fraction")[metric]
+def pair_interval(values: dict, a: str, b: str) -> tuple[float, float]:
+    """The bootstrap interval over (seed, task) pairs of ``a - b`` (shown, deciding nothing),
+    from one metric's values per structure (:func:`ghp_pyro.claims.collect`)."""
     va, vb = values.get(a, {}), values.get(b, {})
     diff = [va[k] - vb[k] for k in sorted(set(va) & set(vb))]
     if not diff:
@@ -514,7 +514,8 @@ def main(runs_root: Path, true_root: Path, out: Path, pearl_root: Path | None = 
     summaries = [json.loads(RunDir(d).summary.read_text()) for d in runs]
     seeds = sorted({claims.seed_of(RunDir(d)) for d in runs})
     tests = claims.protocol_verdicts(runs)
-    pairs = [pair_interval(runs, t["metric"], t["a"], t["b"]) for t in tests]
+    values = claims.collect(runs, "oracle_fraction")  # (read once: it parses every run)
+    pairs = [pair_interval(values[t["metric"]], t["a"], t["b"]) for t in tests]
     groups = grouped(runs)
     last_rounds = {structure: {claims.seed_of(rd): mean_and_last_round(rd)[1] for rd in rds}
                    for structure, rds in groups.items()}
