@@ -9,8 +9,10 @@
    before the move.
 
 Reduced: 3 episodes with the goal moving in episode 3 (the default: 5, moving in 4), 45 steps
-per planned episode, a smaller CEM population, 2 particles and 300 SVI steps (default 400);
-the random episode keeps the paper's 200 steps. Thresholds are the issue's.
+per planned episode, a smaller CEM population, 2 particles and 150 SVI steps (default 400;
+at 150 the posterior values are at most 0.4 of their bounds on an AMD EPYC, the planned
+distance 0.78 of its bound, as at 300); the random episode keeps the paper's 200 steps.
+Thresholds are the issue's.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ def single_thread(fresh_pyro):
 
 
 REDUCED = dict(episodes=3, move_episode=3, steps=45, population=50, particles=2,
-               svi_steps=300, mc_samples=2000)
+               svi_steps=150, mc_samples=2000)
 
 
 @pytest.fixture(scope="module")
