@@ -322,14 +322,19 @@ def true_reward_report(protocol: list[Path], true_runs: list[Path]) -> str:
     return "\n".join(out) + "\n"
 
 
+def scored_pearl_episodes(rd: RunDir) -> list[dict]:
+    """A PEARL run's posterior-``z`` training episodes that have an oracle fraction."""
+    return [m for m in rd.read_scored_metrics()
+            if m["phase"] in PEARL_LEARNED and m["oracle_fraction"] is not None]
+
+
 def pearl_curve(rd: RunDir, window: int) -> tuple[np.ndarray, np.ndarray]:
     """PEARL's training curve: at each posterior-``z`` episode, the total steps so far and the
     mean oracle fraction of the last ``window`` such episodes (as many as a latent model's
     round has, one per training task; all of them in a run that has fewer). Episodes on a task
     whose oracle scores nothing (no fraction: one of the ``wide`` tasks at the ``cpu``
     preset's planner) are left out."""
-    lines = [m for m in rd.read_scored_metrics()
-             if m["phase"] in PEARL_LEARNED and m["oracle_fraction"] is not None]
+    lines = scored_pearl_episodes(rd)
     fraction = np.array([m["oracle_fraction"] for m in lines])
     steps = np.array([m["total_steps"] for m in lines])
     window = max(1, min(window, len(lines)))
@@ -393,16 +398,10 @@ def geometric_interval(ratios: list[float]) -> tuple[float, float, float]:
     return tuple(float(np.exp(v)) for v in interval_cells(list(np.log(ratios))))
 
 
-def has_fractions(rd: RunDir) -> bool:
-    """Whether any of a PEARL run's posterior-z training episodes has an oracle fraction."""
-    return any(m["phase"] in PEARL_LEARNED and m["oracle_fraction"] is not None
-               for m in rd.read_scored_metrics())
-
-
 def pearl_report(protocol: list[Path], pearl_runs: list[Path], out: Path) -> str:
     """``pearl.md``/``.json``/``.png``: PEARL's seeds, the ratio, the curves beside the models'
     (a run whose oracle did none of its tasks has no curve: it is named and left out)."""
-    unscored = [d for d in pearl_runs if not has_fractions(RunDir(d))]
+    unscored = [d for d in pearl_runs if not scored_pearl_episodes(RunDir(d))]
     pearl_runs = [d for d in pearl_runs if d not in unscored]
     note = [f"Left out, no oracle fraction (its oracle did none of its tasks): {d.name}"
             for d in unscored]
