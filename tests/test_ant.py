@@ -370,3 +370,28 @@ def test_walking_report_on_the_committed_pilot_and_a_walking_copy(tmp_path) -> N
     walks = [line.split(" | ")[1:7:5] for line in done.stdout.splitlines()
              if line.startswith(("| structured", "| generalist"))]
     assert walks == [["3", "yes"], ["3", "yes"]]
+
+    # Two seeds, one at the pilot's speed and one 0.6 m/s faster: fast enough on average, but
+    # the interval over seeds reaches below the random episodes, so no verdict of walking.
+    uneven = tmp_path / "uneven"
+    for seed in (0, 1):
+        shutil.copytree(walking / f"direction-ant_structured_seed{seed}",
+                        uneven / f"direction-ant_structured_seed{seed}")
+    slow = uneven / "direction-ant_structured_seed0" / "metrics.jsonl"
+    lines = [json.loads(line) for line in slow.open()]
+    for m in lines:
+        if m["phase"] == "train":
+            m["reward_parts"]["forward"] -= 0.4 * m["steps"]
+    slow.write_text("".join(json.dumps(m) + "\n" for m in lines))
+    fast = uneven / "direction-ant_structured_seed1" / "metrics.jsonl"
+    lines = [json.loads(line) for line in fast.open()]
+    for m in lines:
+        if m["phase"] == "train":
+            m["reward_parts"]["forward"] += 0.15 * m["steps"]
+    fast.write_text("".join(json.dumps(m) + "\n" for m in lines))
+    done = _reward_parts_script([str(uneven)])
+    assert done.returncode == 0, done.stderr
+    row = next(line.split(" | ") for line in done.stdout.splitlines()
+               if line.startswith("| structured"))
+    assert float(row[3].split()[0]) >= 0.25 and row[6] == "no", row
+    assert row[7].startswith("at the line on average"), row
