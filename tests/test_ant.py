@@ -334,9 +334,19 @@ def _reward_parts_script(args: list[str]) -> subprocess.CompletedProcess:
                           timeout=120)
 
 
+def _speed_up(metrics: Path, by: float) -> None:
+    """Add ``by`` m/s along the direction to every training step of a run's metrics."""
+    lines = [json.loads(line) for line in metrics.open()]
+    for m in lines:
+        if m["phase"] == "train":
+            m["reward_parts"]["forward"] += by * m["steps"]
+    metrics.write_text("".join(json.dumps(m) + "\n" for m in lines))
+
+
 def test_walking_report_on_the_committed_pilot_and_a_walking_copy(tmp_path) -> None:
     """The Ant's walking verdict on real run files: the committed DirectionAnt pilot does not
-    walk; the same runs with every forward part scaled up past the threshold do."""
+    walk; the same runs with every forward part raised past the threshold do; two uneven seeds,
+    fast enough on average, get no verdict of walking."""
     pilot = Path(__file__).parents[1] / "docs" / "results" / "direction_ant_pilot"
     done = _reward_parts_script([str(pilot), "--plot", "--out", str(tmp_path / "pilot.png")])
     assert done.returncode == 0, done.stderr
@@ -360,11 +370,7 @@ def test_walking_report_on_the_committed_pilot_and_a_walking_copy(tmp_path) -> N
             shutil.copytree(run, copy)
             config = (copy / "config.yaml").read_text()
             (copy / "config.yaml").write_text(config.replace("\nseed: 0\n", f"\nseed: {seed}\n"))
-            lines = [json.loads(line) for line in (run / "metrics.jsonl").open()]
-            for m in lines:
-                if m["phase"] == "train":
-                    m["reward_parts"]["forward"] += faster * m["steps"]
-            (copy / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in lines))
+            _speed_up(copy / "metrics.jsonl", faster)
     done = _reward_parts_script([str(walking)])
     assert done.returncode == 0, done.stderr
     walks = [line.split(" | ")[1:7:5] for line in done.stdout.splitlines()
@@ -377,18 +383,8 @@ def test_walking_report_on_the_committed_pilot_and_a_walking_copy(tmp_path) -> N
     for seed in (0, 1):
         shutil.copytree(walking / f"direction-ant_structured_seed{seed}",
                         uneven / f"direction-ant_structured_seed{seed}")
-    slow = uneven / "direction-ant_structured_seed0" / "metrics.jsonl"
-    lines = [json.loads(line) for line in slow.open()]
-    for m in lines:
-        if m["phase"] == "train":
-            m["reward_parts"]["forward"] -= 0.4 * m["steps"]
-    slow.write_text("".join(json.dumps(m) + "\n" for m in lines))
-    fast = uneven / "direction-ant_structured_seed1" / "metrics.jsonl"
-    lines = [json.loads(line) for line in fast.open()]
-    for m in lines:
-        if m["phase"] == "train":
-            m["reward_parts"]["forward"] += 0.15 * m["steps"]
-    fast.write_text("".join(json.dumps(m) + "\n" for m in lines))
+    for seed, faster in ((0, -0.4), (1, 0.15)):
+        _speed_up(uneven / f"direction-ant_structured_seed{seed}" / "metrics.jsonl", faster)
     done = _reward_parts_script([str(uneven)])
     assert done.returncode == 0, done.stderr
     row = next(line.split(" | ") for line in done.stdout.splitlines()
