@@ -148,8 +148,9 @@ def walking_table(runs) -> list[str]:
         slope, slope_lo, _ = _seed_interval(slopes)
         if walks:
             needed = "walks"
-        elif level >= WALKING_SPEED:  # fast enough on average, too few or too unlike seeds
-            needed = "at the line on average; not every seed (the interval reaches below)"
+        elif level >= WALKING_SPEED:  # fast enough on average; too few or too unlike seeds
+            needed = ("at the line on average; the interval over seeds reaches below the "
+                      "random speed")
         elif slope_lo > 0:
             needed = f"{(WALKING_SPEED - level) / slope:.0f} more (extrapolated)"
         else:
