@@ -243,11 +243,15 @@ def fit_round(env: str, structure: str, preset_name: str, seed: int, as_json: bo
 def mbrl(repeats: int, propagation: str, mbrl_ensemble_size: int | None, as_json: bool) -> None:
     """Our planner against mbrl-lib 0.2.0's own PETS planner (CEM, TS-infinity) at its
     cartpole sizes, in one process; needs mbrl-lib installed beside ghp-pyro."""
-    from ghp_pyro.bench_mbrl import bench_mbrl
+    from ghp_pyro.bench_mbrl import bench_mbrl, check_mbrl_ensemble_size
 
+    try:  # the size alone: a ValueError from the run itself is a bug, not a usage error
+        check_mbrl_ensemble_size(mbrl_ensemble_size)
+    except ValueError as e:
+        raise click.UsageError(str(e)) from None
     try:
         r = bench_mbrl(repeats, propagation=propagation, mbrl_ensemble_size=mbrl_ensemble_size)
-    except (ImportError, ValueError) as e:
+    except ImportError as e:
         raise click.UsageError(str(e).splitlines()[0]) from None
     if as_json:
         click.echo(json.dumps(r))
