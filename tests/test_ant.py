@@ -391,3 +391,26 @@ def test_walking_report_on_the_committed_pilot_and_a_walking_copy(tmp_path) -> N
                if line.startswith("| structured"))
     assert float(row[3].split()[0]) >= 0.25 and row[6] == "no", row
     assert row[7].startswith("at the line on average"), row
+
+
+def test_walking_report_has_a_weak_column_where_the_family_has_a_weak_split() -> None:
+    """On the committed crippled-leg smoke test (weak and holdout splits), each structure's
+    weak cell is the mean over seeds of its first weak episodes' speed; DirectionAnt's table
+    (no weak split) has no such column, as the test above reads it."""
+    sweep = Path(__file__).parents[1] / "docs" / "results" / "ant_sweep"
+    done = _reward_parts_script([str(sweep)])
+    assert done.returncode == 0, done.stderr
+    table = [line.split(" | ") for line in done.stdout.splitlines()
+             if line.startswith("| structure |") or line.startswith("| structured |")]
+    header, row = table[-2], table[-1]
+    assert header[5:7] == ["weak speed, first episode", "holdout speed, first episode"]
+    per_seed = []
+    for run in sorted(sweep.glob("crippled-leg-direction-ant_structured_seed*")):
+        first: dict[str, dict] = {}
+        for line in (run / "adapt" / "eval_weak" / "metrics.jsonl").open():
+            m = json.loads(line)
+            first.setdefault(m["task"], m)
+        per_seed.append(sum(m["reward_parts"]["forward"] for m in first.values())
+                        / sum(m["steps"] for m in first.values()))
+    assert len(per_seed) == 5
+    assert float(row[5].split()[0]) == pytest.approx(np.mean(per_seed), abs=1e-3)

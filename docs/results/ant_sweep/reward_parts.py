@@ -134,15 +134,21 @@ def random_speed(runs) -> float:
 
 def walking_table(runs) -> list[str]:
     flailing = random_speed(runs)
+    # A family with a weak split (crippled-leg-direction-ant) gets a column for it too.
+    splits = [split for split in ("weak", "holdout")
+              if any(first_test_episodes(rd, split) for _, _, rd in runs)]
     lines = [f"| structure | seeds | rounds | speed, last {LAST_ROUNDS} rounds (m/s) | "
-             "slope, 2nd half (m/s per round) | holdout speed, first episode | walks? | "
-             f"rounds to {WALKING_SPEED} m/s at the slope |",
-             "|---|---:|---:|---|---|---|---|---|"]
+             "slope, 2nd half (m/s per round) | "
+             + "".join(f"{split} speed, first episode | " for split in splits)
+             + f"walks? | rounds to {WALKING_SPEED} m/s at the slope |",
+             "|---|---:|---:|---|---|" + "---|" * len(splits) + "---|---|"]
     for structure, by_seed in sorted(seed_speeds(runs).items()):
         levels = [float(np.mean(y[-LAST_ROUNDS:])) for y in by_seed.values()]
         slopes = [_slope(y) for y in by_seed.values()]
-        holdout = [speed(first_test_episodes(rd, "holdout")) for s, _, rd in runs
-                   if s == structure]
+        tests = []
+        for split in splits:
+            firsts = [first_test_episodes(rd, split) for s, _, rd in runs if s == structure]
+            tests.append(_interval([speed(f) for f in firsts]) if all(firsts) else "-")
         level, level_lo, _ = _seed_interval(levels)
         walks = level >= WALKING_SPEED and level_lo > flailing
         slope, slope_lo, _ = _seed_interval(slopes)
@@ -157,8 +163,9 @@ def walking_table(runs) -> list[str]:
             needed = "no rising trend to extrapolate"
         rounds = sorted({len(y) for y in by_seed.values()})
         lines.append(f"| {structure} | {len(by_seed)} | {'/'.join(map(str, rounds))} | "
-                     f"{_interval(levels)} | {_interval(slopes)} | {_interval(holdout)} | "
-                     f"{'yes' if walks else 'no'} | {needed} |")
+                     f"{_interval(levels)} | {_interval(slopes)} | "
+                     + "".join(f"{cell} | " for cell in tests)
+                     + f"{'yes' if walks else 'no'} | {needed} |")
     lines.append(f"\nSpeed = forward parts / steps (mean torso velocity along the direction); "
                  f"intervals are 95% t over seeds. The random episodes' speed is "
                  f"{flailing:+.3f} m/s. Walks = last-rounds speed >= {WALKING_SPEED} m/s "
