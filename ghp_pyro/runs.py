@@ -143,11 +143,15 @@ class RunDir:
         return lines
 
     def failed_oracle_tasks(self) -> set[str]:
-        """The tasks of ``oracle.json`` with a return below :data:`MIN_ORACLE_RETURN`."""
+        """The tasks of ``oracle.json`` with a return below :data:`MIN_ORACLE_RETURN`; a
+        switched schedule's oracle (the one with ``return_after_switch``) scores only its own
+        switched episodes, so it fails no task here."""
         if not self.oracle.exists():
             return set()
         failed = set()
         for key, value in json.loads(self.oracle.read_text()).items():
+            if isinstance(value, dict) and "return_after_switch" in value:
+                continue
             ret = value["return"] if isinstance(value, dict) else value
             if ret is not None and abs(ret) < MIN_ORACLE_RETURN:
                 failed.add(key.split("|", 1)[0])  # keys are "task|steps|penalty[|...]"

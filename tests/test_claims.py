@@ -73,10 +73,15 @@ def test_values_are_per_seed_and_task_first_episode_and_mean_over_rounds(runs):
 
 def test_a_task_whose_oracle_failed_has_no_fraction_even_in_lines_written_before(runs):
     run = runs[0]  # structured, seed 0; its lines were scored against every oracle
-    (run / "oracle.json").write_text(json.dumps({"a=1|100|0.0|abc": 0.0178,  # failed
-                                                 "a=2|100|0.0|def": 80.0}))
+    (run / "oracle.json").write_text(json.dumps({
+        "a=1|100|0.0|abc": 0.0178,  # failed
+        "a=2|100|0.0|def": 80.0,
+        # a switched schedule's oracle on a=0 scores only its switched episodes
+        "a=0|100|0.0|a=2|ghi": {"return": 0.0, "return_before_switch": 0.0,
+                                "return_after_switch": 0.0}}))
     fractions = claims.collect(runs, "oracle_fraction")["train_final"]["structured"]
     assert (0, "a=1") not in fractions and (1, "a=1") in fractions
+    assert (0, "a=0") in fractions
     assert fractions[0, "a=2"] == pytest.approx(0.32)
     assert runs_module.fraction(40.8, 0.0178) is None  # new lines: the same cut-off
     assert runs_module.fraction(40.8, 80.0) == pytest.approx(0.51)
