@@ -173,6 +173,10 @@ def walking_table(runs) -> list[str]:
     return lines
 
 
+# One colour per built-in structure in every plot, whichever of them a directory holds.
+COLOUR_ORDER = ("generalist", "structured", "joint", "specialist")
+
+
 def plot(runs, path: Path) -> Path:
     import matplotlib
 
@@ -186,7 +190,8 @@ def plot(runs, path: Path) -> Path:
     speeds = seed_speeds(runs)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for k, structure in enumerate(sorted(speeds)):
-        colour = plt.get_cmap("tab10")(k)
+        colour = plt.get_cmap("tab10")(COLOUR_ORDER.index(structure) if structure in COLOUR_ORDER
+                                       else len(COLOUR_ORDER) + k)
         for ax, series in ((axes[0], returns[structure]), (axes[1], speeds[structure])):
             for y in series.values():
                 ax.plot(np.arange(1, len(y) + 1), y, color=colour, alpha=0.3, lw=0.8)
