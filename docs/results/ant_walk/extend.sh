@@ -13,6 +13,7 @@
 # 30-round runs (last-3-round speed >= 0.25 m/s, the lower end of its 95% t-interval over the
 # 3 seeds above the random episodes' speed). The Generalists are not extended: no trend to test.
 set -euo pipefail
+[[ $# -eq 3 && $3 =~ ^[0-9]+$ ]] || { echo "usage: extend.sh RUN_DIR NEW_RUN_DIR ROUNDS" >&2; exit 2; }
 src=$1 dest=$2 rounds=$3
 ghp=${GHP_PYRO:-ghp-pyro}
 [ -f "$src/checkpoint.pt" ] || { echo "extend.sh: $src holds no checkpoint" >&2; exit 2; }
