@@ -182,30 +182,30 @@ def test_sigkill_at_any_episode_then_resume_continues_exactly(tmp_path, at_line)
 EXTEND = Path(__file__).resolve().parents[1] / "docs" / "results" / "ant_walk" / "extend.sh"
 
 
-def test_extend_sh_continues_a_finished_fit_as_the_longer_fit_would(tmp_path):
+def test_extend_sh_continues_a_finished_fit_as_the_longer_fit_would(tmp_path, smoke_run):
     # #29's extended crippled-leg runs rest on this: rounds added to a finished fit are the
     # rounds a longer fit of the same seed plays.
     longer = tmp_path / "longer.yaml"
     longer.write_text("loop:\n  rounds: 2\n")
-    common = ["fit", "--preset", "smoke", "--structure", "joint", "--threads", 1, "--quiet"]
-    assert invoke(*common, "--config", longer, "--run-dir", tmp_path / "two").exit_code == 0
-    assert invoke(*common, "--run-dir", tmp_path / "one").exit_code == 0
-    one_before = (tmp_path / "one" / "metrics.jsonl").read_text()
+    r = invoke("fit", "--preset", "smoke", "--config", longer, "--run-dir", tmp_path / "two",
+               "--quiet")
+    assert r.exit_code == 0, r.output
+    one_before = (smoke_run / "metrics.jsonl").read_text()
 
-    ghp = Path(sys.executable).with_name("ghp-pyro")
-    subprocess.run(["bash", str(EXTEND), str(tmp_path / "one"), str(tmp_path / "extended"), "2"],
-                   env={**os.environ, "GHP_PYRO": str(ghp)}, check=True,
-                   stdout=subprocess.DEVNULL)
+    env = {**os.environ, "GHP_PYRO": str(Path(sys.executable).with_name("ghp-pyro"))}
     extended = tmp_path / "extended"
+    subprocess.run(["bash", str(EXTEND), str(smoke_run), str(extended), "2"], env=env,
+                   check=True, stdout=subprocess.DEVNULL)
     assert strip_timing(read_jsonl(extended / "metrics.jsonl")) == strip_timing(
         read_jsonl(tmp_path / "two" / "metrics.jsonl"))
     assert json.loads((extended / "evaluation.json").read_text())
-    assert (tmp_path / "one" / "metrics.jsonl").read_text() == one_before  # untouched
+    assert (smoke_run / "metrics.jsonl").read_text() == one_before  # untouched
     # a second extension into the same directory is refused, nothing overwritten
-    again = subprocess.run(["bash", str(EXTEND), str(tmp_path / "one"), str(extended), "3"],
-                           env={**os.environ, "GHP_PYRO": str(ghp)}, capture_output=True,
-                           text=True)
+    extended_before = (extended / "metrics.jsonl").read_text()
+    again = subprocess.run(["bash", str(EXTEND), str(smoke_run), str(extended), "3"], env=env,
+                           capture_output=True, text=True)
     assert again.returncode == 2 and "exists" in again.stderr
+    assert (extended / "metrics.jsonl").read_text() == extended_before
 
 
 def test_bad_inputs_are_one_line_exit_2_and_overwrite_nothing(tmp_path, smoke_run):

@@ -1,6 +1,6 @@
 #!/bin/bash
-# Issue #29's test of its own extrapolation: continue a finished crippled-leg run from its
-# checkpoint to more rounds, then evaluate it, in a new directory (the original is untouched):
+# Issue #29's test of its own extrapolation: continue a finished run from its checkpoint
+# to more rounds, then evaluate it, in a new directory (the original is untouched):
 #   extend.sh RUN_DIR NEW_RUN_DIR ROUNDS
 # A fit of R rounds plays the first rounds of a fit of more rounds exactly (the schedule only
 # appends rounds), and a resumed fit draws what an uninterrupted one draws, so NEW_RUN_DIR ends
