@@ -1,6 +1,7 @@
 """``ghp-pyro bench``: benchmarks of the hot paths, each measured in one process
-(:mod:`ghp_pyro.bench_fit`, :mod:`ghp_pyro.bench_planner`, :mod:`ghp_pyro.bench_mbrl`,
-:mod:`ghp_pyro.bench_svi`, :mod:`ghp_pyro.bench_storage`; numbers in docs/BENCHMARKS.md)."""
+(:mod:`ghp_pyro.benchmarks.fit`, :mod:`~ghp_pyro.benchmarks.planner`,
+:mod:`~ghp_pyro.benchmarks.mbrl`, :mod:`~ghp_pyro.benchmarks.svi`,
+:mod:`~ghp_pyro.benchmarks.storage`; numbers in docs/BENCHMARKS.md)."""
 
 from __future__ import annotations
 
@@ -73,7 +74,7 @@ def planner(
     if particles % ensemble:
         raise click.UsageError(f"--particles ({particles}) must be a multiple of --ensemble")
     _check_device(device)
-    from ghp_pyro.bench_planner import bench_planner
+    from ghp_pyro.benchmarks.planner import bench_planner
 
     result = bench_planner(
         obs_dim=obs_dim,
@@ -138,7 +139,7 @@ def svi(env: str, hidden: str, ensemble: int, batch_size: int, repeats: int,
         sizes = ()
     if not sizes or min(sizes) < 1:
         raise click.UsageError(f"--hidden {hidden!r}: expected sizes >= 1 like 256,256,256")
-    from ghp_pyro.bench_svi import bench_svi
+    from ghp_pyro.benchmarks.svi import bench_svi
     from ghp_pyro.envs.families import FAMILIES
 
     if env not in FAMILIES:
@@ -169,7 +170,7 @@ def storage(episodes: int, steps: int, obs_dim: int, act_dim: int, directory: st
             as_json: bool) -> None:
     """Bytes written and seconds spent saving a fit's replay buffer over a whole run: one file
     per episode (what a fit does) against the whole buffer in every checkpoint (before)."""
-    from ghp_pyro.bench_storage import bench_storage
+    from ghp_pyro.benchmarks.storage import bench_storage
 
     with user_errors():  # a read-only or full --dir: one line
         result = bench_storage(episodes, steps, obs_dim, act_dim, directory=directory)
@@ -208,7 +209,7 @@ def fit_round(env: str, structure: str, preset_name: str, seed: int, as_json: bo
     if structure not in STRUCTURE_NAMES:
         raise click.UsageError(f"unknown structure {structure!r}; valid: "
                                f"{', '.join(STRUCTURE_NAMES)}")
-    from ghp_pyro.bench_fit import bench_fit
+    from ghp_pyro.benchmarks.fit import bench_fit
 
     click.echo(f"one {preset_name}-preset round of {structure} on {env} ...", err=True)
     r = bench_fit(env, structure, preset_name, seed)
@@ -243,7 +244,7 @@ def fit_round(env: str, structure: str, preset_name: str, seed: int, as_json: bo
 def mbrl(repeats: int, propagation: str, mbrl_ensemble_size: int | None, as_json: bool) -> None:
     """Our planner against mbrl-lib 0.2.0's own PETS planner (CEM, TS-infinity) at its
     cartpole sizes, in one process; needs mbrl-lib installed beside ghp-pyro."""
-    from ghp_pyro.bench_mbrl import bench_mbrl, check_mbrl_ensemble_size
+    from ghp_pyro.benchmarks.mbrl import bench_mbrl, check_mbrl_ensemble_size
 
     try:  # the size alone: a ValueError from the run itself is a bug, not a usage error
         check_mbrl_ensemble_size(mbrl_ensemble_size)

@@ -16,8 +16,8 @@ from ghp_pyro.config import PRESETS, STRUCTURE_NAMES, ConfigError
 from ghp_pyro.envs.families import FAMILIES, TaskError
 from ghp_pyro.episodes import Progress
 from ghp_pyro.inference import NonFiniteLossError
-from ghp_pyro.runs import RunError
-from ghp_pyro.structure import StructureError
+from ghp_pyro.run_dir import RunError
+from ghp_pyro.structure_checks import StructureError
 
 #: The library's errors for bad input, one type per concern: a family, task or split; a
 #: setting; a checkpoint; a run directory; a user's structure.

@@ -72,15 +72,6 @@ def tasks(env_name: str | None, split_seed: int, as_json: bool) -> None:
         click.echo()
 
 
-def _interrupted_before_first_episode(run_dir: str) -> bool:
-    """A fit's directory with nothing to keep: a config and metrics, no checkpoint, summary or
-    evaluation (a fit killed before its first checkpoint)."""
-    path = Path(run_dir)
-    return ((path / "config.yaml").exists() and (path / "metrics.jsonl").exists()
-            and not any((path / n).exists() for n in ("checkpoint.pt", "summary.json",
-                                                      "evaluation.json")))
-
-
 @contextmanager
 def _unfinished_on_interrupt(command: str):
     """Ctrl-C: one line and exit code 130 (the adaptation is left without its summary, so that
@@ -135,8 +126,8 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
     on --resume.
     """
     from ghp_pyro import loop
-    from ghp_pyro.config import Config, check_structure_name, resolve
-    from ghp_pyro.runs import RunDir, default_run_dir, first_difference
+    from ghp_pyro.config import check_structure_name, resolve
+    from ghp_pyro.run_dir import default_run_dir
 
     with user_errors():
         if structure:
@@ -145,29 +136,12 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
             if not run_dir:  # the default directory of the given env, structure and seed
                 run_dir = str(default_run_dir(resolve(
                     env_name, preset_name, None, structure=structure, seed=seed)))
-            if not (Path(run_dir) / "config.yaml").exists():
-                fail(f"--resume: {run_dir} holds no run to resume")
-            if RunDir(run_dir).kind == "pearl":
-                fail(f"--resume: {run_dir} holds a PEARL run, not a GHP-MDP run; continue it "
-                     f"with: ghp-pyro pearl --resume --run-dir {run_dir}")
-            cfg = Config.load(Path(run_dir) / "config.yaml")
-            check_cuda(cfg.device)
-            if env_name and get_family(env_name).name != cfg.env:
-                fail(f"{run_dir} holds a run of {cfg.env}, not {env_name}")
             given = {"structure": structure, "seed": seed, "device": device,
                      "preset": preset_name}
-            if structure and structure.endswith(".py"):  # a path: as typed, or absolute
-                same = (Path(structure).expanduser().resolve()
-                        == Path(cfg.structure).expanduser().resolve())
-                given["structure"] = cfg.structure if same else structure
-            given = {k: v for k, v in given.items() if v is not None}
-            if diff := first_difference({k: getattr(cfg, k) for k in given}, given):
-                key, saved, value = diff
-                fail(f"{run_dir} holds a run with {key} {saved}, not {value}; --resume "
-                     "continues it as it was configured")
-            if config_file is not None:
-                fail("--resume continues a run with its own config.yaml; drop --config")
-            if _interrupted_before_first_episode(run_dir):
+            cfg = loop.resume_config(run_dir, given, get_family(env_name) if env_name else None,
+                                     config_file)
+            check_cuda(cfg.device)
+            if loop.interrupted_before_first_round(run_dir):
                 click.echo(f"{run_dir} holds no checkpoint (interrupted before its first "
                            "round was saved): starting it over", err=True)
                 resume = False
@@ -180,18 +154,14 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
             check_cuda(cfg.device)  # before the structure is built on it
             from ghp_pyro.learners import check_builds
 
-            check_builds(cfg)  # a structure that cannot be built: one line, nothing written
+            # a structure that cannot be built: one line, nothing written
+            check_builds(cfg, get_family(cfg.env))
             run_dir = run_dir or str(default_run_dir(cfg))
             check_dir(run_dir, "--run-dir")
-            if _interrupted_before_first_episode(run_dir):
+            if loop.interrupted_before_first_round(run_dir):
                 click.echo(f"{run_dir} holds no checkpoint (interrupted before its first "
                            "round was saved): starting it over", err=True)
-            else:
-                held = [n for n in ("checkpoint.pt", "metrics.jsonl", "summary.json",
-                                    "evaluation.json") if (Path(run_dir) / n).exists()]
-                if held:
-                    fail(f"{run_dir} already holds a run ({', '.join(held)}); pass --resume "
-                         "to continue it, or --run-dir for a new one")
+            loop.check_new_run_dir(run_dir)
         if threads is not None or cfg.threads is None:  # given, else the run's own count
             from ghp_pyro.machine import default_threads
 
@@ -199,7 +169,7 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
         banner = (f"fit {cfg.structure} on {cfg.env} ({cfg.preset} preset, seed {cfg.seed}, "
                   f"{cfg.threads} thread{'s' if cfg.threads > 1 else ''}) -> {run_dir}")
         try:
-            summary = loop.fit(cfg, run_dir, resume=resume,
+            summary = loop.fit(cfg, get_family(cfg.env), run_dir, resume=resume,
                                progress=announced(progress_bar(quiet), banner),
                                tensorboard=tensorboard)
         except KeyboardInterrupt:
@@ -245,13 +215,18 @@ def adapt(run_dir, split, episodes, device, quiet, switches, on_change, change_t
     summary.json in the run directory; with --switch or --on-change,
     adapt/<split>_<schedule>/, with posterior_trace.png (the switch marked).
     """
-    from ghp_pyro.run_kinds import load_run
+    from ghp_pyro.plots import plot_switch_traces
+    from ghp_pyro.saved_runs import load_run
     from ghp_pyro.switching import schedule_for
 
     with user_errors(), _unfinished_on_interrupt("adapt"):
         run = load_run(_latest_run(run_dir), device)
         schedule = schedule_for(run.cfg, run.family, switches, on_change, change_threshold)
         summary = run.adapt(split, episodes, progress_bar(quiet), schedule=schedule)
+        if "schedule" in summary:  # the posterior's way through each switched episode
+            out = run.adaptation_dir(split, schedule)
+            plot_switch_traces(run.rd.read_metrics(out / "metrics.jsonl"), run.cfg.adapt.every,
+                               out / "posterior_trace.png")
     click.echo(f"{split}: return {summary['return']}, first episode "
                f"{summary['first_episode_return']}{oracle_part(summary['oracle_fraction'])}")
     if "schedule" in summary:
@@ -280,7 +255,7 @@ def evaluate(run_dir, episodes, device, quiet):
 
     Prints a table and writes evaluation.json in the run directory.
     """
-    from ghp_pyro.run_kinds import load_run
+    from ghp_pyro.saved_runs import load_run
 
     with user_errors(), _unfinished_on_interrupt("evaluate"):
         result = load_run(_latest_run(run_dir), device).evaluate(episodes, progress_bar(quiet))
@@ -323,14 +298,17 @@ def plot(run_dirs, out, sites):
     With PEARL runs beside structured or joint ones, also sample_efficiency.json: the steps
     PEARL needs to reach the model's final training return, over the model's steps.
     """
-    from ghp_pyro.plots import plot_runs
+    from ghp_pyro.plots import check_plot_inputs, plot_runs
+    from ghp_pyro.saved_runs import load_posterior_run
 
     with user_errors():
         if out:
             check_dir(out, "--out")
         chosen = [x.strip() for x in sites.split(",") if x.strip()] if sites else None
-        written = plot_runs([Path(d) for d in run_dirs], Path(out) if out else None,
-                            notify=lambda message: click.echo(message, err=True), sites=chosen)
+        inputs = check_plot_inputs([Path(d) for d in run_dirs], Path(out) if out else None,
+                                   notify=lambda message: click.echo(message, err=True))
+        posterior_run = load_posterior_run([rd.path for rd in inputs.runs])
+        written = plot_runs(inputs, posterior_run, sites=chosen)
     for path in written:
         click.echo(str(path))
         if path.name == "claims.json":

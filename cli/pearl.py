@@ -32,7 +32,7 @@ from ghp_pyro.cli.common import (
 )
 from ghp_pyro.config import read_yaml
 from ghp_pyro.envs.families import DEFAULT_ENV, FAMILIES, get_family
-from ghp_pyro.runs import RunDir, first_difference
+from ghp_pyro.run_dir import RunDir, first_difference
 
 ENV_NAMES = tuple(FAMILIES)
 PRESETS = PEARL_PRESETS
@@ -100,7 +100,7 @@ def pearl(env_name: str | None, preset_name: str | None, task_set: str | None,
     try:
         with user_errors():
             bar = announced(progress_bar(quiet, "iteration", _iteration_postfix), banner)
-            summary = fit_pearl(cfg, run_dir, resume=resume, progress=bar)
+            summary = fit_pearl(cfg, get_family(cfg.env), run_dir, resume=resume, progress=bar)
     except KeyboardInterrupt:
         exit_interrupted("pearl", run_dir, "iteration")
     train = summary["train"]

@@ -24,16 +24,24 @@ from ghp_pyro.buffer import Context, ReplayBuffer
 from ghp_pyro.checkpoint import CheckpointError, load_checkpoint
 from ghp_pyro.config import Config
 from ghp_pyro.envs.families import Task, TaskFamily, get_family
-from ghp_pyro.episodes import Episode, env_dims, reseed, run_tasks, seed_for
+from ghp_pyro.episodes import (
+    FRESH_WEIGHTS_INDEX,
+    Episode,
+    adapt_episode_index,
+    env_dims,
+    reseed,
+    run_tasks,
+    seed_for,
+)
 from ghp_pyro.evaluation import TestableRun, TestClock
 from ghp_pyro.learners import Learner, check_fit_checkpoint, make_learner
 from ghp_pyro.oracle import episode_line, oracle_episodes, oracle_returns
-from ghp_pyro.runs import RunDir, RunError, on_device, own_structure
+from ghp_pyro.run_dir import RunDir, RunError, on_device, own_structure
 from ghp_pyro.switching import ChangeHandling, Schedule, Switch
 
 
 @dataclass
-class Run(TestableRun):
+class FittedRun(TestableRun):
     """A fitted run, loaded: its config, directory, family, env and learner."""
 
     cfg: Config
@@ -45,7 +53,7 @@ class Run(TestableRun):
 
     @classmethod
     def load(cls, run_dir: str | os.PathLike, device: str | None = None, *,
-             rewrites_summary: bool = True) -> Run:
+             rewrites_summary: bool = True) -> FittedRun:
         """The run in ``run_dir`` at its last checkpoint, on ``device`` (default: its own).
 
         Everything an adaptation or evaluation reads or rewrites is checked here, before any
@@ -101,7 +109,8 @@ class Run(TestableRun):
             device = structure.dynamics.input_loc.device
             fixed = {s: torch.as_tensor(v, dtype=torch.float32, device=device)
                      for s, v in latents.items()}
-        return make_agent(structure, self.env, self.cfg, phase, context, fixed, tasks=[task])
+        return make_agent(structure, self.env, self.cfg, self.family, phase, context, fixed,
+                          tasks=[task])
 
     def posterior(self, factor: str, value: float) -> tuple[torch.Tensor, torch.Tensor]:
         """The trained posterior ``(loc, scale)`` of ``factor``'s latent at one of its values,
@@ -143,15 +152,15 @@ class Run(TestableRun):
         """
         cfg = self.cfg
         family = self.family
-        reseed(seed_for(cfg, "adapt", 999))  # a Specialist's fresh weights
+        reseed(seed_for(cfg, "adapt", FRESH_WEIGHTS_INDEX))  # a Specialist's fresh weights
         learner = TestTimeLearner(self, tasks)
         changes = None if schedule is None or schedule.is_plain else ChangeHandling(
             learner.model, learner.contexts, schedule, cfg.adapt.every)
         data = [ReplayBuffer(family, [task]) for task in tasks]
         envs = [family.make_env(task) for task in tasks]
-        oracles = oracle_returns(cfg, self.env, tasks, "test", self.rd.oracle)
+        oracles = oracle_returns(cfg, family, self.env, tasks, "test", self.rd.oracle)
         switched_oracles = {  # the oracle on each switched schedule (told at the switch)
-            s: oracle_episodes(cfg, self.env, tasks, "test", self.rd.oracle, switch=s)
+            s: oracle_episodes(cfg, family, self.env, tasks, "test", self.rd.oracle, switch=s)
             for s in (schedule.switches if changes is not None else ())}
         for ep in range(episodes):
             reseed(seed_for(cfg, "adapt", ep))
@@ -175,7 +184,8 @@ class Run(TestableRun):
                         so_far = changes.before_round(so_far, ep, steps)
                     learner.update_tasks(so_far)
 
-            seeds = [seed_for(cfg, "adapt", ti * 1000 + ep) for ti in range(len(tasks))]
+            seeds = [seed_for(cfg, "adapt", adapt_episode_index(ti, ep))
+                     for ti in range(len(tasks))]
             played = run_tasks(envs, family, tasks, learner.agent.act_tasks,
                                cfg.loop.episode_steps, seeds, on_step)
             total = clock.total_steps
@@ -202,13 +212,13 @@ class TestTimeLearner:
     :param tasks: the unseen tasks (or one task).
     """
 
-    def __init__(self, run: Run, tasks: Task | list[Task]) -> None:
+    def __init__(self, run: FittedRun, tasks: Task | list[Task]) -> None:
         self.run = run
         self.tasks = list(tasks) if isinstance(tasks, list) else [tasks]
         self.model = run.learner.for_test_tasks(self.tasks)
         self.contexts = self.model.contexts
-        self.agent = make_agent(self.model.structures, run.env, run.cfg, "test", self.contexts,
-                                tasks=self.tasks)
+        self.agent = make_agent(self.model.structures, run.env, run.cfg, run.family, "test",
+                                self.contexts, tasks=self.tasks)
         self.rounds = [0] * len(self.tasks)
         # each task's test latent means after each of its rounds
         self.trace: list[list[dict[str, list]]] = [[] for _ in self.tasks]
@@ -232,3 +242,7 @@ class TestTimeLearner:
         """``{site: [mean, std]}`` of task ``index``'s test latents (nothing for a model
         without)."""
         return self.model.posterior(index)
+
+
+#: :class:`FittedRun` by its shorter name, which the README's examples and saved scripts use.
+Run = FittedRun

@@ -18,7 +18,7 @@ import torch
 
 from ghp_pyro.buffer import Context
 from ghp_pyro.config import Config, ConfigError
-from ghp_pyro.envs.families import Task, get_family
+from ghp_pyro.envs.families import Task, TaskFamily
 from ghp_pyro.planning import CEMConfig, CEMPlanner, LearnedModel
 from ghp_pyro.structure import Structure
 
@@ -77,22 +77,22 @@ class Agent:
         return self.act_tasks(np.asarray(obs)[None], [0])[0]
 
 
-def check_true_reward(cfg: Config) -> None:
+def check_true_reward(cfg: Config, family: TaskFamily) -> None:
     """``cfg.true_reward`` needs a family that knows its reward: else a one-line error."""
-    if cfg.true_reward and not get_family(cfg.env).has_known_model:
+    if cfg.true_reward and not family.has_known_model:
         raise ConfigError(f"true_reward: {cfg.env} has no known reward; valid: families with "
                           "a known model (cartpole-swingup)")
 
 
 def make_planner(structures: Structure | Sequence[Structure], env: gym.Env, cfg: Config,
-                 phase: str, tasks: Sequence[Task] | None = None) -> CEMPlanner:
-    """A CEM planner on the nets of a structure (or of one structure per task) with the
-    settings of ``phase``; with ``cfg.true_reward``, on the true reward of each of ``tasks``
-    (the tasks the planner's slots stand for) instead of the reward net's."""
-    family = get_family(cfg.env)
+                 family: TaskFamily, phase: str, tasks: Sequence[Task] | None = None
+                 ) -> CEMPlanner:
+    """A CEM planner on the nets of a structure (or of one structure per task) of ``family``
+    with the settings of ``phase``; with ``cfg.true_reward``, on the true reward of each of
+    ``tasks`` (the tasks the planner's slots stand for) instead of the reward net's."""
     true_reward = None
     if cfg.true_reward:
-        check_true_reward(cfg)
+        check_true_reward(cfg, family)
         if tasks is None:
             raise ValueError("planning with the true reward needs the tasks planned")
         true_reward = family.known_models(list(tasks), env)[1]
@@ -112,11 +112,11 @@ def make_planner(structures: Structure | Sequence[Structure], env: gym.Env, cfg:
 
 
 def make_agent(structures: Structure | Sequence[Structure], env: gym.Env, cfg: Config,
-               phase: str, contexts: Context | Sequence[Context],
+               family: TaskFamily, phase: str, contexts: Context | Sequence[Context],
                latents: dict[str, torch.Tensor] | None = None,
                tasks: Sequence[Task] | None = None) -> Agent:
     """An :class:`Agent` planning with the settings of ``phase`` on the tasks of
     ``contexts`` (with ``latents``: those sites fixed, see :class:`Agent`; ``tasks``: the
     tasks themselves, for ``cfg.true_reward``)."""
-    planner = make_planner(structures, env, cfg, phase, tasks)
+    planner = make_planner(structures, env, cfg, family, phase, tasks)
     return Agent(structures, planner, contexts, latents)

@@ -28,7 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ghp_pyro.runs import RunDir, RunError, load_yaml, structure_of
+from ghp_pyro.files import load_yaml
+from ghp_pyro.run_dir import RunDir, RunError, structure_of
 
 #: (metric, what it is): every metric in return and, where an oracle exists, oracle fraction.
 METRICS = {

@@ -136,7 +136,7 @@ def check_structure_name(name: str) -> None:
 @dataclass
 class Config:
     """Everything a fit, adaptation and evaluation need (``kind``: what its run directory
-    holds, see :mod:`ghp_pyro.runs`; ``threads``: the torch CPU threads the fit runs with,
+    holds, see :mod:`ghp_pyro.run_dir`; ``threads``: the torch CPU threads the fit runs with,
     ``None`` for the command's default, :func:`ghp_pyro.machine.default_threads`: the fit
     records the count it chose, so that ``--resume`` reuses it; ``structure_args``: keyword
     arguments of a structure file's class, e.g. ``{spread: 0.5}``; ``true_reward``: plan with

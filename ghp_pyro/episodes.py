@@ -24,6 +24,16 @@ if TYPE_CHECKING:
 # One table for every kind of run, so that runs of different kinds share the seeds of the
 # purposes they share (PEARL's oracle episodes are the fit's).
 _PURPOSES = {"episode": 0, "train": 1, "adapt": 2, "oracle": 3, "init": 4, "tasks": 5}
+#: The ``adapt`` index of a Specialist's fresh weights at test time.
+FRESH_WEIGHTS_INDEX = 999
+#: ``adapt`` indices per test task: task ``i``'s episodes start at ``i * TEST_TASK_STRIDE``.
+TEST_TASK_STRIDE = 1000
+
+
+def adapt_episode_index(task_index: int, episode: int) -> int:
+    """The ``adapt`` index of the seed a test task's env is reset with in ``episode`` (the
+    global stream of a test episode is ``adapt`` at the episode's own number)."""
+    return task_index * TEST_TASK_STRIDE + episode
 
 
 def seed_for(cfg: Any, purpose: str, index: int) -> int:

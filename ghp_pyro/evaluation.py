@@ -1,7 +1,7 @@
 """Test-time protocol shared by every kind of run: adapt on a split's tasks, evaluate on the
 ``weak`` and ``holdout`` splits.
 
-A run kind (a GHP-MDP fit, :class:`ghp_pyro.adaptation.Run`; PEARL,
+A run kind (a GHP-MDP fit, :class:`ghp_pyro.adaptation.FittedRun`; PEARL,
 :class:`ghp_pyro.baselines.pearl.PearlRun`) subclasses :class:`TestableRun` and says how it
 meets one unseen task (:meth:`TestableRun.adapt_task`); the files written, their names and
 their summaries are the same for all of them: ``adapt/<split or task>/metrics.jsonl`` and
@@ -13,14 +13,15 @@ from __future__ import annotations
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from pathlib import Path
+from typing import Any
 
 from ghp_pyro.envs.families import Task, TaskFamily
 from ghp_pyro.episodes import Progress
-from ghp_pyro.runs import RunDir, RunError, record_evaluation, summarize_adapt, write_json
-
-if TYPE_CHECKING:
-    from ghp_pyro.switching import Schedule
+from ghp_pyro.files import write_json
+from ghp_pyro.run_dir import RunDir, RunError
+from ghp_pyro.summaries import record_evaluation, summarize_adapt
+from ghp_pyro.switching import Schedule, summarize_schedule
 
 #: The splits of an evaluation: weak and strong generalization.
 EVALUATION_SPLITS = ("weak", "holdout")
@@ -39,7 +40,7 @@ class TestClock:
 
 class TestableRun:
     """A loaded run that can meet unseen tasks. Subclasses have ``cfg`` (with ``env``,
-    ``structure``, ``seed``, ``split_seed``), ``rd`` (:class:`~ghp_pyro.runs.RunDir`) and
+    ``structure``, ``seed``, ``split_seed``), ``rd`` (:class:`~ghp_pyro.run_dir.RunDir`) and
     ``family``, and define :meth:`adapt_task` (or :meth:`adapt_tasks`) and
     :meth:`test_episodes`."""
 
@@ -71,6 +72,14 @@ class TestableRun:
         for ti, task in enumerate(tasks):
             yield from self.adapt_task(ti, task, episodes, clock)
 
+    def adaptation_dir(self, split: str, schedule: Schedule | None = None,
+                       out_name: str | None = None) -> Path:
+        """Where :meth:`adapt` writes an adaptation to ``split``: ``adapt/<out_name or
+        split>/``, with a ``schedule`` of changes ``adapt/<split>_<schedule>/``."""
+        name = out_name or self.family.canonical_spec(split)
+        return self.rd.adapt_dir(name if schedule is None or schedule.is_plain
+                                 else f"{name}_{schedule.name()}")
+
     def adapt(self, split: str = "holdout", episodes: int | None = None,
               progress: Progress | None = None, out_name: str | None = None,
               schedule: Schedule | None = None) -> dict:
@@ -91,8 +100,7 @@ class TestableRun:
             if last is not None and last >= episodes:
                 raise RunError(f"--switch in episode {last + 1}, but the test has {episodes} "
                                f"episode{'s' if episodes > 1 else ''} (--episodes)")
-        name = out_name or self.family.canonical_spec(split)
-        out = self.rd.adapt_dir(name if plain else f"{name}_{schedule.name()}")
+        out = self.adaptation_dir(split, None if plain else schedule, out_name)
         out.mkdir(parents=True, exist_ok=True)
         self.rd.remove_stale_temp_files()
         # summary.json marks a complete adaptation: gone first, written last, so that a killed
@@ -115,11 +123,7 @@ class TestableRun:
             progress.close()
         summary = summarize_adapt(self.cfg, split, lines)
         if not plain:
-            from ghp_pyro.plots import plot_switch_traces
-            from ghp_pyro.switching import summarize_schedule
-
             summary["schedule"] = summarize_schedule(schedule, lines)
-            plot_switch_traces(lines, self.cfg.adapt.every, out / "posterior_trace.png")
         write_json(out / "summary.json", summary)
         return summary
 

@@ -25,12 +25,13 @@ from ghp_pyro.agents import Agent, check_true_reward, make_agent
 from ghp_pyro.buffer import Context, ReplayBuffer, task_context
 from ghp_pyro.checkpoint import CheckpointError, missing_keys
 from ghp_pyro.config import Config, ConfigError
-from ghp_pyro.envs.families import Task, TaskFamily, get_family
+from ghp_pyro.envs.families import Task, TaskFamily
 from ghp_pyro.episodes import TaskPolicy, env_dims, reseed
 from ghp_pyro.inference import Adapter, Trainer
 from ghp_pyro.models import Generalist, load_structure
-from ghp_pyro.runs import RunError
-from ghp_pyro.structure import Structure, StructureError, first_line
+from ghp_pyro.run_dir import RunError
+from ghp_pyro.structure import Structure
+from ghp_pyro.structure_checks import StructureError, first_line
 from ghp_pyro.switching import schedule_for
 
 SPECIALIST = "specialist"
@@ -256,7 +257,8 @@ class SharedLearner(Learner):
 
     def agent(self, env: gym.Env, phase: str) -> Agent:
         contexts = [task_context(self.family, self.tasks, t) for t in self.tasks]
-        return make_agent(self.structures[0], env, self.cfg, phase, contexts, tasks=self.tasks)
+        return make_agent(self.structures[0], env, self.cfg, self.family, phase, contexts,
+                          tasks=self.tasks)
 
     def for_test_tasks(self, tasks: list[Task]) -> TestTimeModel:
         return LatentInference(self.structures[0], self.family, self.test_lr(),
@@ -289,7 +291,8 @@ class SpecialistLearner(Learner):
 
     def agent(self, env: gym.Env, phase: str) -> Agent:
         contexts = [task_context(self.family, [t], t) for t in self.tasks]
-        return make_agent(self.structures, env, self.cfg, phase, contexts, tasks=self.tasks)
+        return make_agent(self.structures, env, self.cfg, self.family, phase, contexts,
+                          tasks=self.tasks)
 
     def for_test_tasks(self, tasks: list[Task]) -> TestTimeModel:
         return FreshModels(self.cfg, self.family, tasks, self.obs_dim, self.act_dim,
@@ -301,7 +304,7 @@ def build_structure(cls: type[Structure], cfg: Config, family: TaskFamily, tasks
     """``cls`` built on the training tasks with ``cfg``'s model sizes and ``structure_args``;
     what fails while a user's structure is built is one :class:`StructureError` line."""
     args = dict(cfg.structure_args)
-    _check_settings(cfg)
+    _check_settings(cfg, family)
     try:
         return cls(family, tasks, obs_dim, act_dim, cfg.model, **args)
     except StructureError:
@@ -316,25 +319,24 @@ def build_structure(cls: type[Structure], cfg: Config, family: TaskFamily, tasks
                              f"{first_line(e)}") from e
 
 
-def _check_settings(cfg: Config) -> None:
+def _check_settings(cfg: Config, family: TaskFamily) -> None:
     if cfg.structure_args and not str(cfg.structure).endswith(".py"):
         raise StructureError(f"structure_args ({', '.join(cfg.structure_args)}) are settings of "
                              f"a structure file; the built-in {cfg.structure} takes none")
-    check_true_reward(cfg)
+    check_true_reward(cfg, family)
     try:  # the test's switches, read only when it runs: checked now, not after the fit
-        schedule_for(cfg, get_family(cfg.env))
+        schedule_for(cfg, family)
     except ConfigError as e:
         raise ConfigError(f"adapt.switches: {e}") from None
 
 
-def check_builds(cfg: Config) -> None:
+def check_builds(cfg: Config, family: TaskFamily) -> None:
     """Build ``cfg``'s learner once, its structure's model, guides and nets run on a minibatch,
     so that a structure that cannot be built fails in one line before anything is written.
 
     :raises StructureError: saying what is wrong.
     """
-    _check_settings(cfg)
-    family = get_family(cfg.env)
+    _check_settings(cfg, family)
     tasks = family.split("train", cfg.split_seed)
     env = family.make_env(tasks[0])
     try:

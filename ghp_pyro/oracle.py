@@ -21,10 +21,11 @@ import torch
 
 from ghp_pyro.agents import done_penalty, planner_config
 from ghp_pyro.config import Config
-from ghp_pyro.envs.families import Task, get_family
+from ghp_pyro.envs.families import Task, TaskFamily
 from ghp_pyro.episodes import Episode, reseed, run_tasks, seed_for
+from ghp_pyro.files import write_text
 from ghp_pyro.planning import CEMPlanner, FunctionModel
-from ghp_pyro.runs import fraction, rounded, write_text
+from ghp_pyro.scores import fraction, rounded
 
 if TYPE_CHECKING:
     from ghp_pyro.switching import Switch
@@ -58,8 +59,8 @@ def _task_seed(base: int, task: Task) -> int:
     return (base * 1_000_003 + int.from_bytes(digest[:6], "big")) % (2**63)
 
 
-def oracle_returns(cfg: Config, env: gym.Env, tasks: list[Task], phase: str,
-                   cache_path: Path | None) -> list[float | None]:
+def oracle_returns(cfg: Config, family: TaskFamily, env: gym.Env, tasks: list[Task],
+                   phase: str, cache_path: Path | None) -> list[float | None]:
     """Returns of the planner, with the settings of ``phase``, on each task's true dynamics and
     reward; ``None`` where the family's model is not known.
 
@@ -71,17 +72,16 @@ def oracle_returns(cfg: Config, env: gym.Env, tasks: list[Task], phase: str,
     cache existed, keyed ``task|steps|penalty``, are read first: old runs keep their oracle).
     The tasks found in neither are planned together, in lockstep."""
     return [None if o is None else o["return"]
-            for o in oracle_episodes(cfg, env, tasks, phase, cache_path)]
+            for o in oracle_episodes(cfg, family, env, tasks, phase, cache_path)]
 
 
-def oracle_episodes(cfg: Config, env: gym.Env, tasks: list[Task], phase: str,
-                    cache_path: Path | None, switch: Switch | None = None
+def oracle_episodes(cfg: Config, family: TaskFamily, env: gym.Env, tasks: list[Task],
+                    phase: str, cache_path: Path | None, switch: Switch | None = None
                     ) -> list[dict | None]:
     """As :func:`oracle_returns`, each task's oracle episode as ``{"return": ...}``; with a
     ``switch`` (on every task), the oracle's on the switched schedule, with its
     ``return_before_switch`` and ``return_after_switch`` too, cached with the switch in its
     key. A switch that changes nothing of a task gives the task's plain oracle."""
-    family = get_family(cfg.env)
     if not family.has_known_model:
         return [None] * len(tasks)
     penalty = done_penalty(cfg, phase)
@@ -113,7 +113,7 @@ def oracle_episodes(cfg: Config, env: gym.Env, tasks: list[Task], phase: str,
         if not planned:
             continue
         the_switch = changes(planned[0])
-        played = _plan_oracle(cfg, env, planned, phase, the_switch)
+        played = _plan_oracle(cfg, family, env, planned, phase, the_switch)
         for t, episode in zip(planned, played, strict=True):
             found[t] = {"return": episode.ret}
             if the_switch is not None:
@@ -130,12 +130,11 @@ def oracle_episodes(cfg: Config, env: gym.Env, tasks: list[Task], phase: str,
     return [found[t] for t in tasks]
 
 
-def _plan_oracle(cfg: Config, env: gym.Env, tasks: list[Task], phase: str,
-                 switch: Switch | None = None) -> list[Episode]:
+def _plan_oracle(cfg: Config, family: TaskFamily, env: gym.Env, tasks: list[Task],
+                 phase: str, switch: Switch | None = None) -> list[Episode]:
     """One oracle episode of each task, all in lockstep, each with its own noise stream; with
     a ``switch``, each task changes at its step, and the oracle plans on the switched task's
     model from then on (its warm start kept)."""
-    family = get_family(cfg.env)
     pcfg = planner_config(cfg, phase, particles=1)
     n = len(tasks)
     after = [switch.task_after(family, t) for t in tasks] if switch is not None else []
@@ -177,10 +176,10 @@ def _plan_oracle(cfg: Config, env: gym.Env, tasks: list[Task], phase: str,
     return run_tasks(envs, family, tasks, act, cfg.loop.episode_steps, [seed] * n, on_step)
 
 
-def oracle_return(cfg: Config, env: gym.Env, task: Task, phase: str,
+def oracle_return(cfg: Config, family: TaskFamily, env: gym.Env, task: Task, phase: str,
                   cache_path: Path | None) -> float | None:
     """:func:`oracle_returns` of one task."""
-    return oracle_returns(cfg, env, [task], phase, cache_path)[0]
+    return oracle_returns(cfg, family, env, [task], phase, cache_path)[0]
 
 
 def episode_line(index: int, phase: str, task: Task, episode: Episode, total_before: int,

@@ -9,7 +9,9 @@ from __future__ import annotations
 import json
 from collections import defaultdict
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -21,7 +23,7 @@ from ghp_pyro import claims  # noqa: E402
 from ghp_pyro.claims import bootstrap_interval  # noqa: E402
 from ghp_pyro.config import read_yaml  # noqa: E402
 from ghp_pyro.envs.families import DEFAULT_ENV  # noqa: E402
-from ghp_pyro.runs import RunDir, RunError, structure_of  # noqa: E402
+from ghp_pyro.run_dir import RunDir, RunError, structure_of  # noqa: E402
 
 
 def learning_curves(runs: list[RunDir]) -> dict[str, list[tuple[float, float, float, float]]]:
@@ -44,16 +46,26 @@ def learning_curves(runs: list[RunDir]) -> dict[str, list[tuple[float, float, fl
     return curves
 
 
-def plot_runs(run_dirs: list[Path], out: Path | None = None, tested: dict | None = None,
-              notify: Callable[[str], None] = lambda message: None,
-              sites: list[str] | None = None) -> list[Path]:
-    """Write ``learning_curves.png``, ``adaptation.png`` and ``posteriors.png``; with runs of
-    more than one structure also the claims' tests (``claims.png``, ``.json``, ``.md``, see
-    :mod:`ghp_pyro.claims`), from ``tested`` when the caller has already computed them.
+@dataclass
+class PlotInputs:
+    """Runs checked for :func:`plot_runs`: their directories, where the plots go, and the
+    claims' tests where there are runs of several structures."""
+
+    runs: list[RunDir]
+    out: Path
+    tested: dict | None  # None: runs of one structure, no claims to test
+
+
+def check_plot_inputs(run_dirs: list[Path], out: Path | None = None, tested: dict | None = None,
+                      notify: Callable[[str], None] = lambda message: None) -> PlotInputs:
+    """Every run readable and of one family, ``out`` a directory (default: the first run),
+    and, with runs of more than one structure, the claims' tests (:mod:`ghp_pyro.claims`,
+    from ``tested`` when the caller has already computed them): all before anything is drawn.
 
     :param notify: told, in one line each, what is left out (an adaptation that did not
         finish).
-    :param sites: the latent sites drawn in ``posteriors.png`` (default: all)."""
+    :raises RunError: naming the first run that cannot be plotted.
+    """
     runs = [RunDir(d) for d in run_dirs]
     envs = {}
     for i, rd in enumerate(runs):
@@ -77,11 +89,27 @@ def plot_runs(run_dirs: list[Path], out: Path | None = None, tested: dict | None
     out = out or runs[0].path
     if out.exists() and not out.is_dir():
         raise RunError(f"--out {out} is a file, not a directory")
-    several = len({structure_of(rd) for rd in runs}) > 1
-    if several:  # first: it refuses two runs of one structure and seed before anything is written
-        tested = tested or claims.report([rd.path for rd in runs])
-    posterior = _posterior_run(runs)  # and a checkpoint that does not load
-    chosen = posterior_sites(posterior, sites)  # and an unknown site, before anything is written
+    if len({structure_of(rd) for rd in runs}) == 1:
+        return PlotInputs(runs, out, None)
+    # first: it refuses two runs of one structure and seed before anything is written
+    return PlotInputs(runs, out, tested or claims.report([rd.path for rd in runs]))
+
+
+def plot_runs(inputs: PlotInputs, posterior_run: Any = None, sites: list[str] | None = None
+              ) -> list[Path]:
+    """Write ``learning_curves.png``, ``adaptation.png`` and ``posteriors.png`` of the runs of
+    :func:`check_plot_inputs`; with runs of more than one structure also the claims' tests
+    (``claims.png``, ``.json``, ``.md``).
+
+    :param posterior_run: the run whose posteriors are drawn, loaded (a
+        :class:`~ghp_pyro.adaptation.FittedRun`:
+        :func:`ghp_pyro.saved_runs.load_posterior_run`); ``None``: no ``posteriors.png``.
+    :param sites: the latent sites drawn in ``posteriors.png`` (default: all).
+    """
+    runs, out, tested = inputs.runs, inputs.out, inputs.tested
+    several = tested is not None
+    posterior = posterior_run
+    chosen = posterior_sites(posterior, sites)  # an unknown site, before anything is written
     out.mkdir(parents=True, exist_ok=True)
     written = [_plot_learning(runs, out / "learning_curves.png")]
     adapt_png = _plot_adaptation(runs, out / "adaptation.png")
@@ -106,7 +134,7 @@ def plot_runs(run_dirs: list[Path], out: Path | None = None, tested: dict | None
 def _read_run_config(rd: RunDir) -> dict:
     """A run's ``config.yaml``, checked before anything is drawn: a YAML mapping that names
     the run's structure and seed (else a one-line :class:`~ghp_pyro.config.ConfigError` or
-    :class:`~ghp_pyro.runs.RunError`)."""
+    :class:`~ghp_pyro.run_dir.RunError`)."""
     config = read_yaml(rd.config)
     missing = [k for k in ("structure", "seed") if k not in config]
     if missing:
@@ -122,7 +150,7 @@ ADAPT_METRIC_KEYS = ("episode", "task", "return")
 
 def _checked_metrics(path: Path, lines: list, keys: tuple[str, ...]) -> list[dict]:
     """``lines`` (of ``path``), each an episode's line with ``keys``, else a one-line
-    :class:`~ghp_pyro.runs.RunError` before anything is drawn."""
+    :class:`~ghp_pyro.run_dir.RunError` before anything is drawn."""
     for number, line in enumerate(lines, 1):
         missing = ([k for k in keys if k not in line] if isinstance(line, dict)
                    else list(keys))
@@ -242,18 +270,6 @@ def _plot_adaptation(runs: list[RunDir], path: Path) -> Path | None:
     return _save(fig, path)
 
 
-def _posterior_run(runs: list[RunDir]):
-    """The first fitted run with a checkpoint, loaded (an :class:`~ghp_pyro.adaptation.Run`),
-    whose posteriors are drawn; ``None`` where there is none."""
-    from ghp_pyro.adaptation import Run
-
-    fitted = [r for r in runs if r.checkpoint.exists() and r.kind == "fit"]
-    if not fitted:
-        return None
-    # reads the guide only: a cuda run plots anywhere, and its summary.json is not read
-    return Run.load(fitted[0].path, device="cpu", rewrites_summary=False)
-
-
 def posterior_sites(run, sites: list[str] | None = None) -> dict:
     """The trained posterior of the first latent model's sites to plot (``sites``: those,
     by name; default: all), ``{site: (loc, scale)}``; an unknown name is a :class:`RunError`
@@ -306,7 +322,7 @@ def site_colour(k: int) -> tuple:
 
 def _plot_posteriors(run, posterior: dict, path: Path) -> Path | None:
     """The first latent model's trained latents (``posterior``, from :func:`posterior_sites`),
-    one panel per site, and its test latents over adaptation (``run``: :func:`_posterior_run`'s).
+    one panel per site, and its test latents over adaptation (``run``: the loaded run).
 
     A plated site shows one point per value (mean +- std, dims 0 and 1, or dim 0 against the
     row for a 1-dim latent); a global site (outside every plate) one point.

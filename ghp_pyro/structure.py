@@ -15,35 +15,44 @@ To write one, subclass :class:`Structure` and implement
   latents to :meth:`Structure.likelihood`.
 
 Everything else is derived: the guides (a diagonal Gaussian per latent site, shared by all
-ensemble members, via :class:`LatentGuide`, an :class:`~pyro.infer.autoguide.AutoNormal`),
-the test-task latents for adaptation (the same model on the single context of a test task,
-with a fresh guide at the prior), and :meth:`Structure.latents`, the per-particle samples the
-planner consumes.
+ensemble members, via :class:`~ghp_pyro.guides.LatentGuide`, an
+:class:`~pyro.infer.autoguide.AutoNormal`), the test-task latents for adaptation (the same
+model on the single context of a test task, with a fresh guide at the prior: both built by
+:mod:`ghp_pyro.guides`), and :meth:`Structure.latents`, the per-particle samples the planner
+consumes. A structure's model is checked against this contract when it is built
+(:mod:`ghp_pyro.structure_checks`).
 """
 
 from __future__ import annotations
 
 import gc
-import math
 import weakref
 from abc import abstractmethod
-from contextlib import ExitStack, nullcontext
+from contextlib import nullcontext
 from dataclasses import dataclass
-from operator import attrgetter
 
 import pyro
 import pyro.distributions as dist
 import torch
 from pyro import poutine
-from pyro.infer.autoguide import AutoNormal
-from pyro.infer.autoguide.initialization import init_to_mean
-from pyro.infer.autoguide.utils import deep_setattr
-from pyro.nn import PyroModule, PyroParam, pyro_method
+from pyro.nn import PyroModule, pyro_method
 
 from ghp_pyro import validation
 from ghp_pyro.buffer import Context, TransitionBatch, context_sizes
 from ghp_pyro.envs.families import Task, TaskFamily
+
+# The guides live in ghp_pyro.guides, the checks of a user's structure and their error in
+# ghp_pyro.structure_checks; the names imported "as" themselves are only re-exported (users'
+# structure files, saved runs and other modules import them from here).
+from ghp_pyro.guides import LatentGuide, reset_test_latents, setup_guides
+from ghp_pyro.guides import TestTimeGuide as TestTimeGuide
 from ghp_pyro.nets import GaussianEnsemble
+from ghp_pyro.structure_checks import REQUIRED as REQUIRED
+from ghp_pyro.structure_checks import RESERVED_PLATES as RESERVED_PLATES
+from ghp_pyro.structure_checks import RESERVED_SITES as RESERVED_SITES
+from ghp_pyro.structure_checks import StructureError, check_latent_sizes, check_on_a_minibatch
+from ghp_pyro.structure_checks import check_structure_class as _check_structure_class
+from ghp_pyro.structure_checks import first_line as first_line
 
 
 @dataclass
@@ -83,158 +92,6 @@ class ModelConfig:
         validation.flag(self, "heteroscedastic_reward")
 
 
-class LatentGuide(AutoNormal):
-    """:class:`~pyro.infer.autoguide.AutoNormal` that samples a latent of real support at its
-    own site.
-
-    ``AutoNormal`` samples every latent twice, an auxiliary ``Normal`` site in unconstrained
-    space and a ``Delta`` at the model's site carrying the transform's log-density: for the
-    real-valued latents of the structures the transform is the identity, so the pair is one
-    ``Normal`` at the model's site, with the same draws, the same ELBO and half the sites per
-    SVI step. Latents of other supports (a user's positive scale, say) keep ``AutoNormal``'s
-    pair (all of a guide's latents do, when one has another support). Parameters, their
-    names and initialization are ``AutoNormal``'s.
-    """
-
-    def _setup_prototype(self, *args, **kwargs) -> None:
-        super()._setup_prototype(*args, **kwargs)
-        # AutoNormal keeps each site's initial value as its loc; a value that is another
-        # site's (a prior mean that is a global latent, through init_to_mean) would tie the
-        # two locs to one storage, moving together in every step.
-        for name, _ in self.prototype_trace.iter_stochastic_nodes():
-            loc = attrgetter(name)(self.locs)
-            deep_setattr(self.locs, name, PyroParam(loc.detach().clone(), dist.constraints.real,
-                                                    self._event_dims[name]))
-        # (once here, not per SVI step)
-        self._latent_sites = list(self.prototype_trace.iter_stochastic_nodes())
-        self._all_real = all(_is_real(site["fn"].support) for _, site in self._latent_sites)
-
-    def forward(self, *args, **kwargs) -> dict[str, torch.Tensor]:
-        if self.prototype_trace is None:
-            self._setup_prototype(*args, **kwargs)
-        if not self._all_real:
-            return super().forward(*args, **kwargs)
-        plates = self._create_plates(*args, **kwargs)
-        result = {}
-        for name, site in self._latent_sites:
-            with ExitStack() as stack:
-                for frame in site["cond_indep_stack"]:
-                    if frame.vectorized:
-                        stack.enter_context(plates[frame.name])
-                loc, scale = self._get_loc_and_scale(name)
-                result[name] = pyro.sample(
-                    name, dist.Normal(loc, scale).to_event(self._event_dims[name]))
-        return result
-
-
-class TestTimeGuide(LatentGuide):
-    """The guide of the test tasks' latents: fresh for every site under a plate, the trained
-    posterior for the global ones.
-
-    A latent site under a plate (``task``, ``<factor>_values``: one value per context) gets a
-    fresh diagonal Gaussian per test context, started at its prior, or where that prior
-    depends on global sites, at the moments of its prior predictive under their trained
-    posterior; a global site (outside every plate, e.g. a population mean ``mu_f`` over a
-    factor's values) is sampled from the trained guide and not refitted.
-
-    :param model: the model with its parameters blocked (the nets stay frozen).
-    :param trained: the training guide, whose posterior the global sites keep.
-    :param global_sites: names of the global latent sites.
-    """
-
-    def __init__(self, model, trained: LatentGuide, global_sites: tuple[str, ...]) -> None:
-        # (the locs and scales are set at the prior by start_at_prior)
-        super().__init__(poutine.block(model, hide=list(global_sites)), init_loc_fn=init_to_mean,
-                         init_scale=1.0)
-        self.global_sites = tuple(global_sites)
-        object.__setattr__(self, "_trained", trained)  # read, never a submodule of this one
-
-    def sample_globals(self) -> dict[str, torch.Tensor]:
-        """The global sites, drawn from the trained guide (its parameters untouched)."""
-        out = {}
-        with poutine.block(hide_types=["param"]):
-            for name in self.global_sites:
-                loc, scale = self._trained._get_loc_and_scale(name)
-                event_dim = self._trained._event_dims[name]
-                out[name] = pyro.sample(
-                    name, dist.Normal(loc.detach(), scale.detach()).to_event(event_dim))
-        return out
-
-    def forward(self, *args, **kwargs) -> dict[str, torch.Tensor]:
-        return {**self.sample_globals(), **super().forward(*args, **kwargs)}
-
-    def median(self, *args, **kwargs) -> dict[str, torch.Tensor]:
-        """Posterior medians of every latent site: the fresh ones', and the global ones' of
-        the trained guide."""
-        globals_ = {name: self._trained._get_loc_and_scale(name)[0].detach()
-                    for name in self.global_sites}
-        return {**globals_, **super().median(*args, **kwargs)}
-
-    @torch.no_grad()
-    def reset_rows(self, sites: list[str], index: int) -> list[torch.Tensor]:
-        """Put test task ``index``'s loc and scale of ``sites`` back where they started (at
-        their prior); returns the parameters touched (unconstrained), whose optimizer moments
-        the caller resets."""
-        touched = []
-        for part in ("locs", "scales"):
-            for name in sites:
-                param = getattr(getattr(self, part), name + "_unconstrained")
-                param[index] = self._initial[part, name][index]
-                touched.append(param)
-        return touched
-
-    @torch.no_grad()
-    def start_at_prior(self, model, probe: TransitionBatch, max_plate_nesting: int,
-                       exact: bool, samples: int = 4096) -> None:
-        """Set every fresh site's loc and scale to its prior's mean and std: ``exact``ly,
-        from each prior's own moments, when no prior depends on another latent (no global
-        sites), else by ``samples`` draws of ``model``'s prior given the kept global sites'
-        trained posterior."""
-        if self.prototype_trace is None:
-            self._setup_prototype(probe)
-        if exact:
-            trace = poutine.trace(model).get_trace(probe)
-            moments = {name: (trace.nodes[name]["fn"].mean, trace.nodes[name]["fn"].stddev)
-                       for name, _ in self.prototype_trace.iter_stochastic_nodes()}
-        else:
-            rng = torch.get_rng_state()  # the test episodes' draws stay as without globals
-            try:
-                with pyro.plate("prior_predictive", samples, dim=-(max_plate_nesting + 1)):
-                    globals_trace = poutine.trace(self.sample_globals).get_trace()
-                    trace = poutine.trace(poutine.replay(model, trace=globals_trace)
-                                          ).get_trace(probe)
-            finally:
-                torch.set_rng_state(rng)
-            moments = {}
-            for name, site in self.prototype_trace.iter_stochastic_nodes():
-                value = trace.nodes[name]["value"].reshape(-1, *site["value"].shape)
-                moments[name] = (value.mean(0), value.std(0))
-        self._initial: dict[tuple[str, str], torch.Tensor] = {}
-        for name, site in self.prototype_trace.iter_stochastic_nodes():
-            loc, scale = moments[name]
-            shape = site["value"].shape
-            deep_setattr(self.locs, name, PyroParam(
-                loc.expand(shape).clone(), dist.constraints.real, self._event_dims[name]))
-            deep_setattr(self.scales, name, PyroParam(
-                scale.expand(shape).clone(), self.scale_constraint, self._event_dims[name]))
-            for part in ("locs", "scales"):  # (reset_rows puts them back)
-                param = getattr(getattr(self, part), name + "_unconstrained")
-                self._initial[part, name] = param.detach().clone()
-
-
-def first_line(error: BaseException) -> str:
-    """The first line of an error's message (a user's code: one line to show)."""
-    text = str(error).strip()
-    return text.splitlines()[0] if text else "(no message)"
-
-
-def _is_real(support: dist.constraints.Constraint) -> bool:
-    """Whether a support is the reals (of any event shape)."""
-    while isinstance(support, dist.constraints.independent):
-        support = support.base_constraint
-    return support is dist.constraints.real
-
-
 _LIVE: weakref.WeakValueDictionary[str, Structure] = weakref.WeakValueDictionary()
 
 
@@ -249,10 +106,6 @@ def _free_name(base: str) -> str:
     return name
 
 
-class StructureError(TypeError):
-    """A structure (or a user's structure file) that does not follow the interface."""
-
-
 class _FinishedAfterInit(type(PyroModule)):
     """Builds a structure's nets and guides once its whole ``__init__`` has run, so that a
     subclass's own settings and parameters (set after ``super().__init__()``) exist when the
@@ -262,11 +115,6 @@ class _FinishedAfterInit(type(PyroModule)):
         structure = super().__call__(*args, **kwargs)
         structure._finish_setup()
         return structure
-
-
-#: names the base model uses: a structure's own sites and plates must not take them
-RESERVED_SITES = ("delta", "reward", "logvar_bounds")
-RESERVED_PLATES = ("members", "transitions", "particles", "prior_predictive")
 
 
 class Structure(PyroModule, metaclass=_FinishedAfterInit):
@@ -343,7 +191,7 @@ class Structure(PyroModule, metaclass=_FinishedAfterInit):
         )
         self.guide = LatentGuide(self.model, init_scale=c.guide_init_scale)
         self._setup_guides()
-        self._check_on_a_minibatch()
+        check_on_a_minibatch(self)
 
     # What a subclass writes ------------------------------------------------------------
     @abstractmethod
@@ -372,7 +220,7 @@ class Structure(PyroModule, metaclass=_FinishedAfterInit):
         :param z_reward: ``[..., E, B, d_rew]`` latents of the reward net, or ``None``.
         """
         if batch.probe:  # latents() or the first run: read the latents, observe nothing
-            self._check_latent_sizes(z_dynamics, z_reward)  # (not per SVI step: shapes are fixed)
+            check_latent_sizes(self, z_dynamics, z_reward)  # (not per SVI step: shapes are fixed)
             self._captured = {"dynamics": z_dynamics, "reward": z_reward}
             return
         pyro.factor(
@@ -402,17 +250,6 @@ class Structure(PyroModule, metaclass=_FinishedAfterInit):
                 dist.Normal(r_mean.squeeze(-1), torch.exp(0.5 * r_logvar.squeeze(-1))),
                 obs=batch.reward,
             )
-
-    def _check_latent_sizes(self, z_dynamics: torch.Tensor | None,
-                            z_reward: torch.Tensor | None) -> None:
-        # A latent the net has no inputs for would be dropped without a word.
-        for part, z, net in (("dynamics", z_dynamics, self.dynamics),
-                             ("reward", z_reward, self.reward)):
-            given = 0 if z is None else z.shape[-1]
-            if given != net.latent_dim:
-                raise StructureError(
-                    f"{type(self).__name__}.model passes the {part} net a latent of size "
-                    f"{given}, but latent_dims() gives it {net.latent_dim} latent inputs")
 
     def factor_latent_dim(self, factor: str) -> int:
         """The latent size of ``factor`` from ``config.latent_dim``: the one size of all
@@ -444,15 +281,6 @@ class Structure(PyroModule, metaclass=_FinishedAfterInit):
     def context_sizes(self) -> dict[str, int]:
         return context_sizes(self.family, self.tasks)
 
-    def _build_test_guide(self) -> None:
-        """Fresh test-task latents at their prior; the global sites keep the trained
-        posterior (:class:`TestTimeGuide`)."""
-        frozen_model = poutine.block(self.model, hide_types=["param"])
-        self.test_guide = TestTimeGuide(frozen_model, self.guide, self.global_sites)
-        probe = self._probe(Context.test(self.family, count=self.test_tasks))
-        self.test_guide.start_at_prior(frozen_model, probe, self.max_plate_nesting,
-                                       exact=not self._unplated_sites)
-
     def _probe(self, context: Context | list[Context]) -> TransitionBatch:
         return TransitionBatch.probe_for(context, self.obs_dim, self.act_dim).to(
             self.dynamics.input_loc.device
@@ -460,108 +288,19 @@ class Structure(PyroModule, metaclass=_FinishedAfterInit):
 
     @torch.no_grad()
     def _setup_guides(self) -> None:
-        """Create the guides' parameters now, so a state_dict can be loaded into them.
+        """Create the guides' parameters now, so a state_dict can be loaded into them
+        (:func:`ghp_pyro.guides.setup_guides`).
 
         This is the model's first run: a model that does not follow the interface fails here,
         with a :class:`StructureError` that says how.
         """
-        train_ctx = Context({k: 0 for k in self.context_sizes()}, self.context_sizes())
-        name = type(self).__name__
-        self._captured = None
-        try:
-            self.guide(self._probe(train_ctx))
-        except KeyError as e:
-            if e.args and e.args[0] not in train_ctx.sizes:
-                raise StructureError(
-                    f"{name}.model: no plate {e.args[0]!r} in the batch; valid: "
-                    f"{', '.join(train_ctx.sizes)}") from e
-            raise StructureError(f"{name}.model: KeyError: {e}") from e
-        except StructureError:
-            raise
-        except ValueError as e:  # e.g. batch.select's check of a latent's shape
-            raise StructureError(f"{name}.model: {str(e).splitlines()[0]}") from e
-        except Exception as e:  # a user's model: its first error, in one line
-            raise StructureError(f"{name}.model raises {type(e).__name__}: "
-                                 f"{first_line(e)}") from e
-        if self._captured is None:
-            raise StructureError(f"{name}.model never calls self.likelihood(batch, "
-                                 "z_dynamics, z_reward), so nothing is observed")
-        self._captured = None
-        with poutine.block():  # the model's own param statements (the guide's trace hides them)
-            params = poutine.trace(self.model, param_only=True).get_trace(self._probe(train_ctx))
-        self._captured = None
-        self._check_sites(self.guide.prototype_trace, params)
-        unplated = tuple(site_name for site_name, site
-                         in self.guide.prototype_trace.iter_stochastic_nodes()
-                         if not any(f.vectorized for f in site["cond_indep_stack"]))
-        unknown = [s for s in self.refit_at_test if s not in unplated]
-        if unknown:
-            raise StructureError(
-                f"{name}.refit_at_test names {', '.join(map(repr, unknown))}, not a global "
-                f"latent site of the model; global sites: {', '.join(unplated) or '(none)'}")
-        self._unplated_sites = unplated
-        self.global_sites = tuple(s for s in unplated if s not in self.refit_at_test)
-        self._build_test_guide()
-
-    def _check_sites(self, prototype: poutine.Trace, params: poutine.Trace) -> None:
-        name = type(self).__name__
-        own = self._pyro_name + "."
-        for site_name, site in params.nodes.items():
-            if site["type"] == "param" and not site_name.startswith(own):
-                raise StructureError(
-                    f"{name}.model calls pyro.param({site_name!r}): a parameter outside the "
-                    f"structure is neither checkpointed nor restored; declare it in __init__ as "
-                    f"self.<name> = PyroParam(...) and read it as self.<name>")
-        for site_name, site in prototype.iter_stochastic_nodes():
-            if site_name in RESERVED_SITES:
-                raise StructureError(f"{name}.model: site name {site_name!r} is reserved "
-                                     f"(reserved: {', '.join(RESERVED_SITES)})")
-            for frame in site["cond_indep_stack"]:
-                if frame.name in RESERVED_PLATES:
-                    raise StructureError(
-                        f"{name}.model: plate name {frame.name!r} is reserved (reserved: "
-                        f"{', '.join(RESERVED_PLATES)})")
-
-    def _check_on_a_minibatch(self) -> None:
-        """Run the whole ELBO (model, guide and both nets) once on a minibatch of zeros, so
-        that a shape error or a model that raises is one line at construction, not a traceback
-        minutes into a fit."""
-        from pyro.infer import Trace_ELBO  # (inference imports this module)
-
-        e = self.config.ensemble_size
-        zeros = self.dynamics.input_loc.new_zeros
-        sizes = self.context_sizes()
-        batch = TransitionBatch(
-            obs=zeros(e, 2, self.obs_dim), act=zeros(e, 2, self.act_dim),
-            next_obs=zeros(e, 2, self.obs_dim), reward=zeros(e, 2),
-            contexts={k: torch.zeros(e, 2, dtype=torch.long, device=zeros(0).device)
-                      for k in sizes},
-            num_contexts=dict(sizes), num_data=2,
-            positions=torch.arange(2, device=zeros(0).device))
-        elbo = Trace_ELBO(num_particles=2, vectorize_particles=True,
-                          max_plate_nesting=self.max_plate_nesting)
-        try:
-            with torch.no_grad(), pyro.validation_enabled(False):
-                loss = elbo.loss(self.model, self.guide, batch)
-        except StructureError:
-            raise
-        except Exception as err:
-            raise StructureError(f"{type(self).__name__}.model fails on a minibatch: "
-                                 f"{type(err).__name__}: {first_line(err)}") from err
-        if not math.isfinite(loss):
-            raise StructureError(f"{type(self).__name__}.model gives a loss of {loss} on a "
-                                 "minibatch of zeros")
+        setup_guides(self)
 
     def reset_test_latents(self, num_tasks: int = 1) -> None:
         """Put the test tasks' latents back at the prior (the start of test-time inference),
         for ``num_tasks`` test tasks adapted together (``Context.test(family, i, num_tasks)``
         is the ``i``-th one's context); the global sites keep the trained posterior."""
-        store = pyro.get_param_store()
-        prefix = self.test_guide._pyro_name + "."
-        for name in [n for n in store.keys() if n.startswith(prefix)]:
-            del store[name]
-        self.test_tasks = int(num_tasks)
-        self._build_test_guide()
+        reset_test_latents(self, num_tasks)
 
     @torch.no_grad()
     def latents(self, context: Context, num_particles: int) -> dict[str, torch.Tensor]:
@@ -629,21 +368,7 @@ def cat_or_none(parts: list[torch.Tensor]) -> torch.Tensor | None:
     return torch.cat(parts, dim=-1) if parts else None
 
 
-REQUIRED = ("latent_dims", "model")
-
-
 def check_structure_class(obj: object, origin: str) -> type[Structure]:
-    """Check that ``obj`` is a usable :class:`Structure` subclass; raise a clear error if not."""
-    if not (isinstance(obj, type) and issubclass(obj, Structure)):
-        raise StructureError(
-            f"{origin}: STRUCTURE must be a subclass of ghp_pyro.structure.Structure, "
-            f"got {obj!r}"
-        )
-    def written(name: str) -> bool:  # present and no longer the abstract placeholder
-        attr = getattr(obj, name, None)
-        return attr is not None and not getattr(attr, "__isabstractmethod__", False)
-
-    missing = [m for m in REQUIRED if not written(m)]
-    if missing:
-        raise StructureError(f"{origin}: structure {obj.__name__} lacks {', '.join(missing)}")
-    return obj
+    """Check that ``obj`` is a usable :class:`Structure` subclass; raise a clear error if not
+    (:func:`ghp_pyro.structure_checks.check_structure_class`)."""
+    return _check_structure_class(obj, origin, Structure)

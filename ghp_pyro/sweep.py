@@ -1,7 +1,7 @@
 """Sweeps: every (structure, seed) fit and its evaluation as a Ray task, then plots and a table.
 
 A sweep is a plan of runs, each with its own run directory ``<root>/<env>_<structure>_seed<seed>``
-(:func:`ghp_pyro.runs.default_run_dir`). Planning reads the directories, so a sweep stopped
+(:func:`ghp_pyro.run_dir.default_run_dir`). Planning reads the directories, so a sweep stopped
 halfway continues where it stopped when started again: a finished run (complete summary.json
 and evaluation.json) is kept, a run whose fit finished is only evaluated, a run with a
 checkpoint is resumed from it, anything else is fitted from scratch. A worker re-reads its
@@ -27,16 +27,12 @@ from pathlib import Path
 from typing import Any
 
 from ghp_pyro import loop
-from ghp_pyro.adaptation import Run
+from ghp_pyro.adaptation import FittedRun
 from ghp_pyro.config import Config, ConfigError, check_structure_name, resolve
+from ghp_pyro.envs.families import TaskFamily, get_family
 from ghp_pyro.evaluation import EVALUATION_SPLITS
 from ghp_pyro.learners import check_builds
-from ghp_pyro.runs import (
-    RunDir,
-    default_run_dir,
-    first_difference,
-    structure_label,
-)
+from ghp_pyro.run_dir import RunDir, default_run_dir, first_difference, structure_label
 
 RAY_MISSING = "sweep runs on Ray, which is not installed: pip install 'ghp-pyro[sweep]'"
 
@@ -108,6 +104,7 @@ class PlannedRun:
     """One run of a sweep: its config, directory and what is left to do (``action``)."""
 
     cfg: Config
+    family: TaskFamily
     run_dir: Path
     action: str
 
@@ -124,7 +121,7 @@ def read_json_or_none(path: Path) -> dict | None:
     return data if isinstance(data, dict) else None
 
 
-def run_state(cfg: Config, run_dir: str | Path) -> str:
+def run_state(cfg: Config, family: TaskFamily, run_dir: str | Path) -> str:
     """What is left to do in ``run_dir``: ``skip``, ``evaluate``, ``resume`` or ``fit``.
 
     The fit is complete when summary.json is readable and metrics.jsonl holds every episode of
@@ -136,7 +133,7 @@ def run_state(cfg: Config, run_dir: str | Path) -> str:
     rd = RunDir(run_dir)
     summary = read_json_or_none(rd.summary)
     if summary is not None and "train" in summary:
-        if len(rd.read_metrics()) == fit_episodes(cfg):
+        if len(rd.read_metrics()) == fit_episodes(cfg, family):
             evaluation = read_json_or_none(rd.evaluation)
             if (evaluation is not None
                     and evaluation.get("episodes_per_task") == cfg.adapt.eval_episodes
@@ -190,29 +187,25 @@ def plan_sweep(env: str | None, structures: list[str], seeds: list[int],
     for seed in seeds:
         for structure in structures:
             cfg = resolve(env, preset, config_file, structure=structure, seed=seed)
+            family = get_family(cfg.env)
             run_dir = default_run_dir(cfg, root)
             check_run_dir(cfg, run_dir)
-            plan.append(PlannedRun(cfg, run_dir, run_state(cfg, run_dir)))
+            plan.append(PlannedRun(cfg, family, run_dir, run_state(cfg, family, run_dir)))
             if plan[-1].action == FIT and structure not in built:
-                check_builds(cfg)
+                check_builds(cfg, family)
                 built.add(structure)
     return plan
 
 
-def fit_episodes(cfg: Config) -> int:
+def fit_episodes(cfg: Config, family: TaskFamily) -> int:
     """The episodes of a run's fit: its schedule over the family's training tasks."""
-    from ghp_pyro.envs.families import get_family
-
-    return len(loop.schedule(cfg, get_family(cfg.env).split("train", cfg.split_seed)))
+    return len(loop.schedule(cfg, family.split("train", cfg.split_seed)))
 
 
-def episodes_planned(cfg: Config) -> int:
+def episodes_planned(cfg: Config, family: TaskFamily) -> int:
     """Every episode a run plays: its fit's schedule, then its evaluation's test episodes."""
-    from ghp_pyro.envs.families import get_family
-
-    family = get_family(cfg.env)
     tests = sum(len(family.split(split, cfg.split_seed)) for split in EVALUATION_SPLITS)
-    return fit_episodes(cfg) + tests * cfg.adapt.eval_episodes
+    return fit_episodes(cfg, family) + tests * cfg.adapt.eval_episodes
 
 
 def episodes_played(run_dir: str | Path) -> int:
@@ -240,15 +233,16 @@ def execute_run(cfg: Config, run_dir: str, threads: int = 1) -> dict:
 
     torch.set_num_threads(threads)
     t0 = time.perf_counter()
-    action = run_state(cfg, run_dir)
+    family = get_family(cfg.env)  # (a Ray worker is sent the config, not the family)
+    action = run_state(cfg, family, run_dir)
     rd = RunDir(run_dir)
     if action in (FIT, RESUME):
         # A fit makes any older evaluation stale (and summarize_fit would carry it over).
         rd.evaluation.unlink(missing_ok=True)
         rd.summary.unlink(missing_ok=True)  # (fit removes what a killed worker left)
-        loop.fit(cfg, run_dir, resume=action == RESUME)
+        loop.fit(cfg, family, run_dir, resume=action == RESUME)
     if action != SKIP:
-        Run.load(run_dir).evaluate()
+        FittedRun.load(run_dir).evaluate()
     return {"action": action, "wall_s": round(time.perf_counter() - t0, 2)}
 
 
@@ -311,7 +305,7 @@ def run_sweep(plan: list[PlannedRun], address: str | None = None, num_cpus: int 
               threads: int = 1, on_result: Callable[[RunResult, int, int], None] | None = None,
               quiet: bool = False, on_progress: Callable[[int, int], None] | None = None
               ) -> list[RunResult]:
-    """Run every planned run not finished yet as a Ray task; one failure stops no other.
+    """FittedRun every planned run not finished yet as a Ray task; one failure stops no other.
 
     :param address: an existing Ray cluster; None starts a local instance of ``num_cpus``
         CPUs (None: all), shut down at the end.
@@ -346,7 +340,7 @@ def run_sweep(plan: list[PlannedRun], address: str | None = None, num_cpus: int 
             refs[ref] = p
         results: list[RunResult] = []
         pending = list(refs)
-        planned = [episodes_planned(p.cfg) for p in todo]
+        planned = [episodes_planned(p.cfg, p.family) for p in todo]
 
         def report_progress() -> None:
             on_progress(sum(min(episodes_played(p.run_dir), n) for p, n in zip(todo, planned)),

@@ -14,8 +14,9 @@ from typing import Any
 from ghp_pyro import claims
 from ghp_pyro.config import Config, preset
 from ghp_pyro.learners import SPECIALIST
-from ghp_pyro.plots import plot_runs
-from ghp_pyro.runs import RunDir, structure_of
+from ghp_pyro.plots import check_plot_inputs, plot_runs
+from ghp_pyro.run_dir import RunDir, structure_of
+from ghp_pyro.saved_runs import load_posterior_run
 from ghp_pyro.sweep import (
     SKIP,
     PlannedRun,
@@ -49,7 +50,7 @@ def summarize_sweep(plan: list[PlannedRun], results: list[RunResult],
     runs = []
     for p in plan:
         r = by_dir.get(p.run_dir)
-        finished = run_state(p.cfg, p.run_dir) == SKIP
+        finished = run_state(p.cfg, p.family, p.run_dir) == SKIP
         error = r.error if r is not None else None
         if not finished and error is None:
             error = "the run did not finish"
@@ -148,7 +149,9 @@ def plot_sweep(report: dict, out: str | Path) -> list[Path]:
         label = structure_of(RunDir(run_dir))
         return label in ("generalist", SPECIALIST), label != "structured"
 
-    return plot_runs(sorted(finished, key=posterior_first), Path(out), report.get("claims"))
+    inputs = check_plot_inputs(sorted(finished, key=posterior_first), Path(out),
+                               report.get("claims"))
+    return plot_runs(inputs, load_posterior_run([rd.path for rd in inputs.runs]))
 
 
 def finished_runs(report: dict) -> list[Path]:

@@ -34,7 +34,7 @@ from ghp_pyro.buffer import Context, ReplayBuffer
 from ghp_pyro.config import ON_CHANGE, AdaptConfig, ConfigError
 from ghp_pyro.envs.families import Task, TaskFamily
 from ghp_pyro.inference import transition_nll
-from ghp_pyro.runs import fraction, rounded
+from ghp_pyro.scores import fraction, rounded
 from ghp_pyro.structure import Structure
 
 NETS = {"dynamics": "delta", "reward": "reward"}  # each net's observed site

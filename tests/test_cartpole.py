@@ -124,18 +124,18 @@ def test_an_oracle_return_is_its_tasks_alone_and_is_shared_between_runs(tmp_path
     family = get_family(cfg.env)
     a, b, c = family.split("train")[:3]
     env = family.make_env(a)
-    together = oracle_returns(cfg, env, [a, b], "train", tmp_path / "one.json")
+    together = oracle_returns(cfg, family, env, [a, b], "train", tmp_path / "one.json")
     assert len(list(shared_cache_dir().glob("*.json"))) == 2
     for f in shared_cache_dir().glob("*.json"):
         f.unlink()  # plan again, beside another task
-    again = oracle_returns(cfg, env, [c, a], "train", tmp_path / "two.json")
+    again = oracle_returns(cfg, family, env, [c, a], "train", tmp_path / "two.json")
     assert again[1] == together[0]
     # a third run finds both in the shared cache (and records them as its own), planning none
     with monkeypatch.context() as m:
         m.setattr(oracle, "_plan_oracle", lambda *a, **k: pytest.fail("planned a cached task"))
-        third = oracle_returns(cfg, env, [a, c], "train", tmp_path / "three.json")
+        third = oracle_returns(cfg, family, env, [a, c], "train", tmp_path / "three.json")
     assert third == [together[0], again[0]]
     assert len(json.loads((tmp_path / "three.json").read_text())) == 2
     # another seed is another oracle
-    other = oracle_returns(dataclasses.replace(cfg, seed=1), env, [a], "train", None)
+    other = oracle_returns(dataclasses.replace(cfg, seed=1), family, env, [a], "train", None)
     assert len(list(shared_cache_dir().glob("*.json"))) == 3 and other[0] is not None

@@ -8,8 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ghp_pyro import claims
-from ghp_pyro import runs as runs_module
+from ghp_pyro import claims, scores
 
 TRAIN = ["a=0", "a=1", "a=2"]
 WEAK = ["a=0,b=1", "a=1,b=0"]
@@ -83,8 +82,8 @@ def test_a_task_whose_oracle_failed_has_no_fraction_even_in_lines_written_before
     assert (0, "a=1") not in fractions and (1, "a=1") in fractions
     assert (0, "a=0") in fractions
     assert fractions[0, "a=2"] == pytest.approx(0.32)
-    assert runs_module.fraction(40.8, 0.0178) is None  # new lines: the same cut-off
-    assert runs_module.fraction(40.8, 80.0) == pytest.approx(0.51)
+    assert scores.fraction(40.8, 0.0178) is None  # new lines: the same cut-off
+    assert scores.fraction(40.8, 80.0) == pytest.approx(0.51)
 
 
 def test_verdicts_follow_the_paired_intervals(runs):
@@ -183,7 +182,7 @@ def test_two_runs_of_one_structure_and_seed_are_refused(runs, tmp_path):
     from click.testing import CliRunner
 
     from ghp_pyro.cli.main import main
-    from ghp_pyro.runs import RunError
+    from ghp_pyro.run_dir import RunError
 
     # their (seed, task) pairs would replace one another in the comparisons
     with pytest.raises(RunError, match=r"two \w+ runs with seed \d+: .*; pass one run per"):

@@ -71,12 +71,12 @@ def test_no_subcommand_still_prints_the_help():
 
 
 def test_ctrl_c_in_a_command_that_keeps_no_state_is_one_line_and_130(monkeypatch):
-    import ghp_pyro.bench_storage
+    import ghp_pyro.benchmarks.storage
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(ghp_pyro.bench_storage, "bench_storage", interrupted)
+    monkeypatch.setattr(ghp_pyro.benchmarks.storage, "bench_storage", interrupted)
     result = CliRunner().invoke(main, ["bench", "storage"])
     assert result.exit_code == 130, result.output
     assert result.output.strip() == "interrupted; run the command again"
@@ -101,7 +101,7 @@ def test_bench_on_a_cuda_device_the_machine_lacks_is_one_line(monkeypatch):
 ])
 def test_ctrl_c_in_a_run_says_how_to_go_on_with_or_without_a_checkpoint(
         tmp_path, monkeypatch, command, module, function, unit, saved):
-    def interrupted(cfg, run_dir, **kwargs):  # Ctrl-C before or after the first checkpoint
+    def interrupted(cfg, family, run_dir, **kwargs):  # Ctrl-C before or after the first checkpoint
         Path(run_dir).mkdir(parents=True)
         if saved:
             (Path(run_dir) / "checkpoint.pt").write_bytes(b"")

@@ -341,7 +341,7 @@ def test_plot_of_malformed_metrics_is_one_line_before_any_png(smoke_run, tmp_pat
 
 
 def test_toy_out_under_a_file_fails_before_the_computation(tmp_path, monkeypatch):
-    import ghp_pyro.toy.run as toy_run
+    import ghp_pyro.toy.control as toy_run
 
     def never(*args, **kwargs):
         raise AssertionError("the toy computed before checking --out")

@@ -18,7 +18,8 @@ def test_regular_install_imports_from_outside_repo(tmp_path):
     # Every subpackage, each checked: an editable install of the same project (as in a dev
     # venv) would otherwise supply one the regular install lacks from the repository.
     modules = ["ghp_pyro", "ghp_pyro.models", "ghp_pyro.cli.main", "ghp_pyro.envs.families",
-               "ghp_pyro.baselines.pearl", "ghp_pyro.planning", "ghp_pyro.toy"]
+               "ghp_pyro.baselines.pearl", "ghp_pyro.planning", "ghp_pyro.toy",
+               "ghp_pyro.benchmarks.fit"]
     code = f"import importlib\nfor m in {modules!r}: print(importlib.import_module(m).__file__)"
     out = subprocess.run(
         [sys.executable, "-c", code], check=True, capture_output=True, text=True,

@@ -360,10 +360,10 @@ def test_readmes_python_example_runs_verbatim(tmp_path, monkeypatch, capsys):
 
 
 def test_python_api_loads_acts_adapts_and_reads_the_posterior(smoke_run):
-    from ghp_pyro.adaptation import Run, TestTimeLearner
+    from ghp_pyro.adaptation import FittedRun, TestTimeLearner
     from ghp_pyro.buffer import ReplayBuffer
 
-    run = Run.load(smoke_run)
+    run = FittedRun.load(smoke_run)
     task = run.family.split("holdout")[0]
     learner = TestTimeLearner(run, task)
     prior = learner.posterior()
@@ -410,13 +410,13 @@ def test_specialist_steps_set_each_per_task_models_training():
 
 
 def test_two_runs_loaded_side_by_side_keep_their_own_weights(tmp_path, smoke_run):
-    from ghp_pyro.adaptation import Run
+    from ghp_pyro.adaptation import FittedRun
 
     r = invoke("fit", "--preset", "smoke", "--seed", 1, "--run-dir", tmp_path / "1", "--quiet")
     assert r.exit_code == 0, r.output
-    first = Run.load(smoke_run)  # seed 0
+    first = FittedRun.load(smoke_run)  # seed 0
     before = first.learner.structures[0].posterior()
-    second = Run.load(tmp_path / "1")  # clears the global store, builds a same-named structure
+    second = FittedRun.load(tmp_path / "1")  # clears the store; a same-named structure
     a, b = first.learner.structures[0], second.learner.structures[0]
     assert a._pyro_name != b._pyro_name
     after = a.posterior()
@@ -476,10 +476,10 @@ def test_resume_takes_the_structure_file_by_any_path_to_it(tmp_path, monkeypatch
 def test_saving_a_run_after_another_cleared_the_store_is_a_clear_error(smoke_run):
     import pyro
 
-    from ghp_pyro.adaptation import Run
-    from ghp_pyro.runs import RunError
+    from ghp_pyro.adaptation import FittedRun
+    from ghp_pyro.run_dir import RunError
 
-    run = Run.load(smoke_run)
+    run = FittedRun.load(smoke_run)
     buffer = fit_buffer(smoke_run)
     run.learner.train(buffer, seed=0)
     assert None not in run.learner.state_dict()["optimizers"][0]
@@ -489,7 +489,7 @@ def test_saving_a_run_after_another_cleared_the_store_is_a_clear_error(smoke_run
 
 
 def test_latest_points_at_the_last_run_and_leaves_a_users_file_alone(tmp_path):
-    from ghp_pyro.runs import point_latest
+    from ghp_pyro.run_dir import point_latest
 
     for name in ("a", "b"):
         (tmp_path / name).mkdir()
@@ -538,9 +538,9 @@ def test_a_fit_plays_each_round_in_lockstep_batches_from_where_it_resumes():
     cfg = resolve("cartpole-swingup", "smoke")
     tasks = get_family("cartpole-swingup").split("train")
     plan = schedule(cfg, tasks)
-    assert [(b.start, b.stop) for b in batches(plan, 0)] == [(0, 10), (10, 20)]
+    assert [(b.episodes.start, b.episodes.stop) for b in batches(plan, 0)] == [(0, 10), (10, 20)]
     # a checkpoint an older version wrote mid-round: the round's remaining episodes first
-    assert [(b.start, b.stop) for b in batches(plan, 14)] == [(14, 20)]
+    assert [(b.episodes.start, b.episodes.stop) for b in batches(plan, 14)] == [(14, 20)]
     assert batches(plan, 20) == []
 
 
@@ -598,7 +598,7 @@ def test_a_fit_plans_with_the_true_reward_where_the_family_knows_it(tmp_path, mo
 
     def recording(*args, **kwargs):
         planner = make_planner(*args, **kwargs)
-        planners.append((args[3], planner.model.true_reward is not None))
+        planners.append((args[4], planner.model.true_reward is not None))
         return planner
 
     make_planner = agents.make_planner

@@ -31,7 +31,7 @@ from ghp_pyro.cli.pearl import ENV_NAMES, PRESETS, TASK_SETS, pearl
 from ghp_pyro.config import ConfigError
 from ghp_pyro.envs.families import get_family
 from ghp_pyro.episodes import Progress, reseed
-from ghp_pyro.runs import fraction
+from ghp_pyro.scores import fraction
 
 
 @pytest.fixture(autouse=True)
@@ -168,7 +168,7 @@ def test_resume_continues_exactly_and_a_bad_checkpoint_is_named(tmp_path):
     cfg = pearl_preset("cartpole-swingup", "smoke", iterations=3, oracle_preset=None,
                        posterior_episodes=1)
     reference = tmp_path / "reference"
-    summary = fit_pearl(cfg, reference)
+    summary = fit_pearl(cfg, get_family(cfg.env), reference)
     expected = read_jsonl(reference / "metrics.jsonl")
     assert summary["total_steps"] == expected[-1]["total_steps"]
     assert {m["iteration"] for m in expected} == {0, 1, 2}
@@ -177,7 +177,7 @@ def test_resume_continues_exactly_and_a_bad_checkpoint_is_named(tmp_path):
 
     run = tmp_path / "run"
     with pytest.raises(Stop):
-        fit_pearl(cfg, run, progress=stop_after(1))
+        fit_pearl(cfg, get_family(cfg.env), run, progress=stop_after(1))
     state = torch.load(run / "checkpoint.pt", weights_only=True)
     assert state["iteration"] == 1 and 0 < state["episode"] < len(expected)
     # A kill inside the next iteration: lines past the checkpoint, the last one cut short.
@@ -186,7 +186,7 @@ def test_resume_continues_exactly_and_a_bad_checkpoint_is_named(tmp_path):
     finished = metrics.read_text().splitlines()[: state["episode"]]
     metrics.write_text(metrics.read_text() + partial + '{"episode": 9')
     seen: dict = {"iterations": []}
-    fit_pearl(cfg, run, resume=True, progress=Progress(
+    fit_pearl(cfg, get_family(cfg.env), run, resume=True, progress=Progress(
         start=lambda total, done, desc: seen.update(done=done),
         advance=lambda line: seen["iterations"].append(line["iteration"])))
     assert seen == {"done": 1, "iterations": [1, 2]}  # it went on, it did not start over
@@ -203,14 +203,14 @@ def test_resume_continues_exactly_and_a_bad_checkpoint_is_named(tmp_path):
     data = (run / "checkpoint.pt").read_bytes()
     (run / "checkpoint.pt").write_bytes(data[: len(data) // 2])
     with pytest.raises(CheckpointError, match="not a readable ghp-pyro checkpoint"):
-        fit_pearl(cfg, run, resume=True)
+        fit_pearl(cfg, get_family(cfg.env), run, resume=True)
     with pytest.raises(CheckpointError, match="not a readable ghp-pyro checkpoint"):
         PearlRun.load(run).evaluate()
     r = CliRunner().invoke(pearl, ["--resume", "--run-dir", str(run), "--quiet"])
     assert r.exit_code == 2 and "not a readable ghp-pyro checkpoint" in r.output, r.output
     save_checkpoint(run / "checkpoint.pt", {"env": "cartpole-swingup", "episode": 3})
     with pytest.raises(CheckpointError, match="not a PEARL checkpoint"):
-        fit_pearl(cfg, run, resume=True)
+        fit_pearl(cfg, get_family(cfg.env), run, resume=True)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -386,7 +386,7 @@ def test_cli_config_file_sets_values_over_the_preset_and_flags_win(tmp_path):
 def test_wide_task_set_never_trains_on_test_tasks():
     family = get_family("cartpole-swingup")
     cfg = pearl_preset("cartpole-swingup", "cpu", tasks="wide", seed=3)
-    wide = training_tasks(cfg)
+    wide = training_tasks(cfg, family)
     assert wide == family.split("wide")
     assert len(wide) > len(family.split("train"))
     assert not set(wide) & (set(family.split("weak")) | set(family.split("holdout")))
@@ -435,7 +435,7 @@ def test_main_cli_treats_a_pearl_run_like_a_fit(tmp_path):
 
 def test_sample_efficiency_ratio_from_real_metric_files(tmp_path):
     from ghp_pyro.plots import sample_efficiency
-    from ghp_pyro.runs import RunDir
+    from ghp_pyro.run_dir import RunDir
 
     def write_run(path, structure, lines):
         path.mkdir()

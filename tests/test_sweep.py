@@ -11,12 +11,12 @@ import torch
 from click.testing import CliRunner
 
 from ghp_pyro import loop
-from ghp_pyro.adaptation import Run
+from ghp_pyro.adaptation import FittedRun
 from ghp_pyro.cli.sweep import sweep
 from ghp_pyro.config import resolve
 from ghp_pyro.envs.families import get_family
 from ghp_pyro.episodes import Progress
-from ghp_pyro.runs import default_run_dir
+from ghp_pyro.run_dir import default_run_dir
 from ghp_pyro.sweep import SweepError, episodes_planned, episodes_played, parse_seeds
 
 needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None,
@@ -89,7 +89,7 @@ def test_smoke_sweep_writes_runs_table_and_plots(swept):
     family = get_family(ENV)
     tests = len(family.split("weak")) + len(family.split("holdout"))
     planned = len(loop.schedule(cfg, family.split("train"))) + tests * cfg.adapt.eval_episodes
-    assert episodes_planned(cfg) == planned
+    assert episodes_planned(cfg, family) == planned
     assert episodes_played(run_dir(root, "joint", 0)) == planned
     assert episodes_played(root / "not_a_run") == 0
     for name in ("sweep.json", "sweep.md", "learning_curves.png", "adaptation.png",
@@ -149,7 +149,7 @@ def test_rerun_redoes_only_unfinished_runs_and_matches_a_direct_fit(swept, share
             raise Stop
 
     with pytest.raises(Stop):
-        loop.fit(cfg, killed, progress=Progress(advance=advance))
+        loop.fit(cfg, get_family(ENV), killed, progress=Progress(advance=advance))
     assert not (killed / "summary.json").exists() and len(read_jsonl(killed / "metrics.jsonl"))
     checkpointed = torch.load(killed / "checkpoint.pt", weights_only=True)["episode"]
     finished = (killed / "metrics.jsonl").read_text().splitlines()[:checkpointed]
@@ -176,8 +176,8 @@ def test_rerun_redoes_only_unfinished_runs_and_matches_a_direct_fit(swept, share
         assert (d / "summary.json").exists() and (d / "evaluation.json").exists()
 
     direct = tmp_path / "direct"
-    loop.fit(cfg, direct)
-    Run.load(direct).evaluate()
+    loop.fit(cfg, get_family(ENV), direct)
+    FittedRun.load(direct).evaluate()
     assert read_jsonl(killed / "metrics.jsonl") != []
     assert no_timing(read_jsonl(killed / "metrics.jsonl")) == no_timing(
         read_jsonl(direct / "metrics.jsonl"))
@@ -213,7 +213,8 @@ def test_a_failed_run_stops_no_other_and_exits_1(swept, shared_ray, tmp_path):
     # not --quiet: the progress bar, its last state what both runs' files hold (the broken
     # checkpoint's run was copied whole), and a line per run above it
     bar = [x for x in r.output.replace("\r", "\n").splitlines() if x.startswith("sweep:")]
-    total = 2 * episodes_planned(resolve(ENV, "smoke", structure="joint", seed=0))
+    total = 2 * episodes_planned(resolve(ENV, "smoke", structure="joint", seed=0),
+                                 get_family(ENV))
     assert bar and all(f"/{total} [" in x for x in bar), r.output
     played = int(re.search(rf"(\d+)/{total} \[", bar[-1]).group(1))
     assert played == episodes_played(good) + episodes_played(bad) > 0

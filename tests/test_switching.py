@@ -114,10 +114,10 @@ def test_without_a_switch_change_handling_leaves_the_adaptation_as_it_was(smoke_
 
 
 def test_factor_reset_puts_the_suspected_factors_latents_back_at_the_prior(smoke_run):
-    from ghp_pyro.adaptation import Run, TestTimeLearner
+    from ghp_pyro.adaptation import FittedRun, TestTimeLearner
     from ghp_pyro.switching import ChangeHandling
 
-    run = Run.load(smoke_run)
+    run = FittedRun.load(smoke_run)
     tasks = CARTPOLE.split("holdout")[:2]
     learner = TestTimeLearner(run, tasks)
     structure = learner.model.adapter.structure
@@ -181,23 +181,23 @@ def test_the_oracle_on_a_switched_schedule_is_told_at_the_switch(tmp_path):
     tasks = CARTPOLE.split("holdout")[:2]
     env = CARTPOLE.make_env(tasks[0])
     switch = parse_switch("12:goal_x=-1.0", CARTPOLE, 24)
-    plain = _plan_oracle(cfg, env, tasks, "test")
-    switched = _plan_oracle(cfg, env, tasks, "test", switch)
+    plain = _plan_oracle(cfg, CARTPOLE, env, tasks, "test")
+    switched = _plan_oracle(cfg, CARTPOLE, env, tasks, "test", switch)
     for p, s in zip(plain, switched):
         assert p.reward[:12] == s.reward[:12]
         assert np.array_equal(np.stack(p.obs[:13]), np.stack(s.obs[:13]))
         assert p.reward[12:] != s.reward[12:]  # another goal scores the same states otherwise
     cache = tmp_path / "oracle.json"
-    (first, _) = oracle_episodes(cfg, env, tasks, "test", cache, switch=switch)
+    (first, _) = oracle_episodes(cfg, CARTPOLE, env, tasks, "test", cache, switch=switch)
     assert first["return"] == pytest.approx(switched[0].ret)
     assert first["return_before_switch"] == pytest.approx(sum(switched[0].reward[:12]))
     assert first["return_after_switch"] == pytest.approx(sum(switched[0].reward[12:]))
     assert len(list(shared_cache_dir().glob("*.json"))) == 2
     other = parse_switch("12:goal_x=1.0", CARTPOLE, 24)
-    oracle_episodes(cfg, env, tasks[:1], "test", cache, switch=other)
+    oracle_episodes(cfg, CARTPOLE, env, tasks[:1], "test", cache, switch=other)
     assert len(list(shared_cache_dir().glob("*.json"))) == 3  # another switch, another entry
     own_goal = parse_switch(f"12:goal_x={tasks[0]['goal_x']}", CARTPOLE, 24)
-    (same,) = oracle_episodes(cfg, env, tasks[:1], "test", cache, switch=own_goal)
+    (same,) = oracle_episodes(cfg, CARTPOLE, env, tasks[:1], "test", cache, switch=own_goal)
     assert same == {"return": pytest.approx(plain[0].ret)}
     # the run's own cache keeps what it used, switched entries with their parts
     assert sorted(len(v) if isinstance(v, dict) else 1
@@ -227,7 +227,8 @@ def test_the_readme_python_schedule_runs(smoke_run):
     scope = {}
     exec(snippet, scope)
     assert scope["summary"]["schedule"]["switches"] == ["2@6:goal_x=-1.0"]
-    assert (smoke_run / "adapt" / "holdout_switch-2@6-goal_x--1.0_factor" / "summary.json").exists()
+    out = smoke_run / "adapt" / "holdout_switch-2@6-goal_x--1.0_factor"
+    assert (out / "summary.json").exists() and (out / "posterior_trace.png").exists()
 
 
 def test_a_bad_switch_in_a_fits_config_is_one_line_before_the_fit(tmp_path):

@@ -92,7 +92,7 @@ def test_builtin_fresh_latents_start_exactly_at_the_standard_normal():
 
 
 def test_a_learned_prior_scale_and_settings_survive_save_and_load(tmp_path):
-    from ghp_pyro.adaptation import Run
+    from ghp_pyro.adaptation import FittedRun
 
     structure_file = readme_file(tmp_path)
     config = tmp_path / "settings.yaml"
@@ -106,7 +106,7 @@ def test_a_learned_prior_scale_and_settings_survive_save_and_load(tmp_path):
     (saved,) = [v for k, v in state["learner"]["structures"][0].items()
                 if k.endswith("spread_unconstrained")]
     assert not torch.allclose(saved.exp(), torch.full((3,), 0.3))  # trained
-    loaded = Run.load(run).learner.structures[0]
+    loaded = FittedRun.load(run).learner.structures[0]
     assert torch.equal(loaded.spread_unconstrained, saved)  # bit for bit
     r = CliRunner().invoke(main, ["adapt", "--run-dir", str(run), "--quiet"])
     assert r.exit_code == 0, r.output
@@ -181,10 +181,10 @@ def test_structure_args_must_fit_the_structure(tmp_path):
 
 
 def test_an_agent_plans_with_fixed_latents_and_posteriors_are_read_by_factor_value(smoke_run):
-    from ghp_pyro.adaptation import Run
-    from ghp_pyro.runs import RunError
+    from ghp_pyro.adaptation import FittedRun
+    from ghp_pyro.run_dir import RunError
 
-    run = Run.load(smoke_run)
+    run = FittedRun.load(smoke_run)
     structure = run.learner.structures[0]
     loc, scale = run.posterior("goal_x", 1.0)
     i = FAMILY.factor("goal_x").index(1.0)
@@ -214,9 +214,9 @@ def test_builtin_latent_sizes_per_factor(tmp_path):
     r = CliRunner().invoke(main, ["fit", "--preset", "smoke", "--config", str(config),
                                   "--run-dir", str(run), "--quiet"])
     assert r.exit_code == 0, r.output
-    from ghp_pyro.adaptation import Run
+    from ghp_pyro.adaptation import FittedRun
 
-    posterior = Run.load(run).learner.structures[0].posterior()
+    posterior = FittedRun.load(run).learner.structures[0].posterior()
     assert {k: v[0].shape[-1] for k, v in posterior.items()} == {
         "z_pole_length": 1, "z_action_scale": 2, "z_goal_x": 3}
     config.write_text("model:\n  latent_dim: {pole_length: 1}\n")

@@ -9,20 +9,19 @@ Probabilistic Dynamics Models", NeurIPS 2018). No Pyro inside: latents arrive as
   sequences, warm-started MPC);
 - :mod:`~ghp_pyro.planning.rollout`: :func:`evaluate_action_sequences` (TS-infinity
   particles, the early-termination rule), :class:`RolloutResult`;
-- :mod:`~ghp_pyro.planning.models`: the model interface (:class:`PlanningModel`,
-  :class:`Rollout`, the row layout), :class:`FunctionModel` (known dynamics and reward),
-  :class:`LearnedModel` (two :class:`~ghp_pyro.nets.GaussianEnsemble`, fast rollout).
+- :mod:`~ghp_pyro.planning.rows`: :class:`RowLayout`, where each task, candidate and
+  particle of a rollout sits in the rows a model evaluates;
+- :mod:`~ghp_pyro.planning.planning_model`: the model interface (:class:`PlanningModel`,
+  :class:`Rollout`), :class:`FunctionModel` (known dynamics and reward);
+- :mod:`~ghp_pyro.planning.learned_model`: :class:`LearnedModel` (two
+  :class:`~ghp_pyro.nets.GaussianEnsemble`, fast rollout).
 """
 
 from ghp_pyro.planning.cem import CEMConfig, CEMPlanner, LatentSamples
-from ghp_pyro.planning.models import (
-    FunctionModel,
-    LearnedModel,
-    PlanningModel,
-    Rollout,
-    RowLayout,
-)
+from ghp_pyro.planning.learned_model import LearnedModel
+from ghp_pyro.planning.planning_model import FunctionModel, PlanningModel, Rollout
 from ghp_pyro.planning.rollout import RolloutResult, TerminationFn, evaluate_action_sequences
+from ghp_pyro.planning.rows import RowLayout
 
 __all__ = [
     "CEMConfig",

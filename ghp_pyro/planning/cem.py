@@ -22,7 +22,7 @@ Latents
 Tasks in lockstep
     :meth:`CEMPlanner.plan_tasks` plans ``T`` tasks in one step: observations ``[T, ds]``,
     latents ``[T, N, d]``, one sampling distribution and warm start per task, every task's
-    candidates rolled out by the same batched matmuls (see :mod:`ghp_pyro.planning.models`),
+    candidates rolled out by the same batched matmuls (see :mod:`ghp_pyro.planning.rows`),
     one elite selection for all. Its ``tasks`` argument names the task slots planned, so that
     a task whose episode has ended drops out of the batch and the others keep their own warm
     starts. :meth:`CEMPlanner.plan` is the case of one task.
@@ -39,7 +39,7 @@ from typing import Literal
 import torch
 
 from ghp_pyro import validation
-from ghp_pyro.planning.models import PlanningModel
+from ghp_pyro.planning.planning_model import PlanningModel
 from ghp_pyro.planning.rollout import RolloutResult, TerminationFn, evaluate_action_sequences
 
 Tensor = torch.Tensor
@@ -127,7 +127,7 @@ class CEMPlanner:
     """MPC by CEM over action sequences with TS-infinity particles (Algorithm 1), for one task
     or several in lockstep.
 
-    :param model: the model to plan with (see :mod:`ghp_pyro.planning.models`).
+    :param model: the model to plan with (see :mod:`ghp_pyro.planning.planning_model`).
     :param action_low: lower action bounds ``[da]``.
     :param action_high: upper action bounds ``[da]``.
     :param config: CEM settings.

@@ -6,7 +6,7 @@
 NeurIPS 2018): each of the ``P`` particles of a candidate keeps one ensemble member for the
 whole horizon and, as in GHP-MDPs, its own sample of the task latents. Several tasks are rolled
 out together, each from its own observation with its own candidates and latents; rows are laid
-out as described in :mod:`ghp_pyro.planning.models`. The result, a :class:`RolloutResult`,
+out as described in :mod:`ghp_pyro.planning.rows`. The result, a :class:`RolloutResult`,
 holds each candidate's predicted return.
 
 Early termination
@@ -29,7 +29,8 @@ from typing import Literal
 
 import torch
 
-from ghp_pyro.planning.models import PlanningModel, RowLayout
+from ghp_pyro.planning.planning_model import PlanningModel
+from ghp_pyro.planning.rows import RowLayout
 
 Tensor = torch.Tensor
 TerminationFn = Callable[[Tensor], Tensor]

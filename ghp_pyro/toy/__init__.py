@@ -13,7 +13,7 @@ Modules
     :mod:`~ghp_pyro.toy.inference`
         The parameterization (:func:`to_eta`), the episode model, guide and SVI with
         restarts (:func:`infer_episode`), the Laplace check and the natural-unit posterior.
-    :mod:`~ghp_pyro.toy.run`
+    :mod:`~ghp_pyro.toy.control`
         :func:`run_toy`: the episodes of each task, control by CEM, the result dict.
     :mod:`~ghp_pyro.toy.plot`
         ``toy.json`` and the Figure 2 plot (:func:`write_outputs`, :func:`plot_toy`).
@@ -22,6 +22,7 @@ Bad settings and a diverged SVI raise :class:`~ghp_pyro.config.ConfigError`.
 """
 
 from ghp_pyro.toy.config import ToyConfig
+from ghp_pyro.toy.control import run_toy
 from ghp_pyro.toy.inference import (
     FACTORS,
     SITES,
@@ -35,7 +36,6 @@ from ghp_pyro.toy.inference import (
     to_eta,
 )
 from ghp_pyro.toy.plot import plot_toy, write_outputs
-from ghp_pyro.toy.run import run_toy
 
 __all__ = [
     "FACTORS",

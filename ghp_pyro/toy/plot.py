@@ -25,7 +25,7 @@ _LABELS = {"eta_a": r"$\eta_a$ action scale", "eta_l": r"$\eta_l$ pole length (m
 def write_outputs(result: dict, out: Path) -> tuple[Path, Path]:
     """Write ``toy.json`` and ``toy.png`` under ``out`` (created).
 
-    :param result: what :func:`~ghp_pyro.toy.run.run_toy` returns.
+    :param result: what :func:`~ghp_pyro.toy.control.run_toy` returns.
     :returns: the paths of ``toy.json`` and ``toy.png``.
     """
     out.mkdir(parents=True, exist_ok=True)

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from ghp_pyro.claims import seed_of, t_interval
-from ghp_pyro.runs import RunDir, structure_of
+from ghp_pyro.run_dir import RunDir, structure_of
 
 PARTS = ("forward", "ctrl", "survive")
 #: m/s along the direction: 2.5 m in a 200-step (10 s) episode, a few body lengths.

@@ -36,7 +36,7 @@ def main() -> None:
             cfg = dataclasses.replace(cfg, planner=dataclasses.replace(cfg.planner, smoothing=rule))
             for task in tasks:
                 # the training phase: done penalty 0
-                ret = oracle_return(cfg, family.make_env(task), task, "train", None)
+                ret = oracle_return(cfg, family, family.make_env(task), task, "train", None)
                 returns[rule].append(round(ret, 3))
         print(f"{rule:>8}: mean {statistics.mean(returns[rule]):.2f} over {len(returns[rule])} "
               f"episodes (min {min(returns[rule]):.2f})")

@@ -37,7 +37,7 @@ import numpy as np  # noqa: E402
 
 from ghp_pyro import claims  # noqa: E402
 from ghp_pyro.config import Config, resolve  # noqa: E402
-from ghp_pyro.runs import RunDir, structure_of  # noqa: E402
+from ghp_pyro.run_dir import RunDir, structure_of  # noqa: E402
 
 HERE = Path(__file__).parent
 SEEDS = 10  # the protocol's seeds per structure: 0 to 9

@@ -62,7 +62,7 @@ def oracle_after_switch(run: Path, lines: list[dict]) -> None:
         mine = [m for m in todo if m["switch"] == text]
         tasks = [family.parse_task(m["task"]) for m in mine]
         switch = parse_switch(text, family, cfg.loop.episode_steps)
-        found = oracle_episodes(cfg, family.make_env(tasks[0]), tasks, "test", None, switch)
+        found = oracle_episodes(cfg, family, family.make_env(tasks[0]), tasks, "test", None, switch)
         for m, o in zip(mine, found, strict=True):
             m["oracle_fraction_after_switch"] = m["return_after_switch"] / o["return_after_switch"]
 

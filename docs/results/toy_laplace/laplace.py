@@ -28,7 +28,7 @@ import torch
 from ghp_pyro import toy
 from ghp_pyro.envs.cartpole import CartPoleSwingUpEnv
 from ghp_pyro.episodes import play
-from ghp_pyro.toy import run as toy_run
+from ghp_pyro.toy import control as toy_run
 
 OUT = Path(__file__).with_name("laplace.json")
 BUDGETS = (400, 1000, 3000)

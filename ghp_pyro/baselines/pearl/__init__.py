@@ -9,7 +9,7 @@ out as Stable Baselines' SAC:
 - :mod:`~ghp_pyro.baselines.pearl.nets`: the MLPs, the context encoder, the policy;
 - :mod:`~ghp_pyro.baselines.pearl.buffers`: per-task replay and encoder buffers;
 - :mod:`~ghp_pyro.baselines.pearl.learner`: SAC plus the encoder, batched over tasks;
-- :mod:`~ghp_pyro.baselines.pearl.run`: a run's collection, training, checkpoints and test
+- :mod:`~ghp_pyro.baselines.pearl.pearl_run`: a run's collection, training, checkpoints and test
   protocol (:class:`PearlRun`, :func:`fit_pearl`).
 
 What is the same as the original
@@ -56,7 +56,7 @@ from ghp_pyro.baselines.pearl.nets import (
     kl_to_standard_normal,
     mlp,
 )
-from ghp_pyro.baselines.pearl.run import (
+from ghp_pyro.baselines.pearl.pearl_run import (
     ALGORITHM,
     PHASES,
     PearlRun,
@@ -66,7 +66,7 @@ from ghp_pyro.baselines.pearl.run import (
     summarize_pearl,
     training_tasks,
 )
-from ghp_pyro.runs import default_run_dir
+from ghp_pyro.run_dir import default_run_dir
 
 __all__ = [
     "ALGORITHM",

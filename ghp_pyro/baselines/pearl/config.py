@@ -19,9 +19,9 @@ from ghp_pyro import config as ghp_config
 from ghp_pyro import validation
 from ghp_pyro.config import ConfigError
 from ghp_pyro.envs.families import DEFAULT_ENV, get_family
-from ghp_pyro.runs import write_text
+from ghp_pyro.files import write_text
 
-#: The run kind recorded in a PEARL run's ``config.yaml`` (see :attr:`ghp_pyro.runs.RunDir.kind`).
+#: The run kind recorded in a PEARL run's ``config.yaml`` (:attr:`ghp_pyro.run_dir.RunDir.kind`).
 KIND = "pearl"
 #: The presets of :func:`pearl_preset`: the names of the model's presets (PEARL's ``cpu`` and
 #: ``paper`` are its oracle's).

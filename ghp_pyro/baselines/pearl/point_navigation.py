@@ -11,7 +11,7 @@ the first 80 are trained on, the last 20 are held out. Episodes have 20 steps.
 Goals are continuous, so this is not a :class:`~ghp_pyro.envs.families.TaskFamily` (whose
 factors are discrete) and it runs its own short loop around the port's parts: the learner
 (:class:`~ghp_pyro.baselines.pearl.learner.PearlLearner`), the buffers, and the collection
-plan of a PEARL run (:func:`~ghp_pyro.baselines.pearl.run.collection_plan`). Its test
+plan of a PEARL run (:func:`~ghp_pyro.baselines.pearl.pearl_run.collection_plan`). Its test
 protocol is the run's: one exploration episode with ``z`` from the prior, then ``z`` from the
 posterior of every transition seen in the task so far, with the policy's mean.
 
@@ -32,8 +32,8 @@ import torch
 from ghp_pyro.baselines.pearl.buffers import TaskBuffers, context_of
 from ghp_pyro.baselines.pearl.config import PearlConfig
 from ghp_pyro.baselines.pearl.learner import PearlLearner
-from ghp_pyro.baselines.pearl.run import buffer_posterior, collection_plan
-from ghp_pyro.episodes import Episode, play, reseed, seed_for
+from ghp_pyro.baselines.pearl.pearl_run import buffer_posterior, collection_plan
+from ghp_pyro.episodes import Episode, adapt_episode_index, play, reseed, seed_for
 
 #: oyster's point robot: the largest move along an axis per step, and the episode length.
 MAX_STEP = 0.1
@@ -205,7 +205,7 @@ class PointNavigationPearl:
 
     def test_goals(self, goal_set: np.ndarray, seed_offset: int = 0) -> dict[str, list[float]]:
         """Means over ``goal_set`` per test episode: ``score``, ``return``, ``final_distance``."""
-        rows = [self.test(g, seed_for(self.cfg, "adapt", 1000 * (seed_offset + i)))
+        rows = [self.test(g, seed_for(self.cfg, "adapt", adapt_episode_index(seed_offset + i, 0)))
                 for i, g in enumerate(goal_set)]
         return {k: [float(np.mean([r[ep][k] for r in rows])) for ep in range(len(rows[0]))]
                 for k in ("score", "return", "final_distance")}

@@ -1,11 +1,11 @@
-"""Run directories: the files of one run, written atomically, and what every kind of run
-writes into them alike (summaries, evaluations, versions).
+"""Run directories: the files of one run, and which run a directory holds.
 
 A run directory holds ``config.yaml`` (with the run's ``kind``: ``fit`` for a GHP-MDP fit,
 ``pearl`` for the PEARL baseline), ``metrics.jsonl`` (one line per episode, appended and
-fsynced), ``checkpoint.pt`` (:mod:`ghp_pyro.checkpoint`), ``summary.json``, ``oracle.json``,
-``evaluation.json`` and ``adapt/<split or task>/``. Every file but the appended metrics is
-replaced atomically (:func:`write_text`), so a crash never leaves a half-written one.
+fsynced), ``checkpoint.pt`` (:mod:`ghp_pyro.checkpoint`), ``summary.json``
+(:mod:`ghp_pyro.summaries`), ``oracle.json``, ``evaluation.json`` and ``adapt/<split or
+task>/``. Every file but the appended metrics is replaced atomically
+(:func:`ghp_pyro.files.write_text`), so a crash never leaves a half-written one.
 """
 
 from __future__ import annotations
@@ -13,7 +13,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import math
 import os
 import sys
 import warnings
@@ -21,43 +20,17 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 import yaml
 
-from ghp_pyro.files import write_atomically
+from ghp_pyro.files import load_yaml, write_json, write_text
+from ghp_pyro.scores import MIN_ORACLE_RETURN
 
 KINDS = ("fit", "pearl")
 
 
 class RunError(ValueError):
     """A run directory that cannot be used as asked; one line naming the problem."""
-
-
-def write_text(path: str | os.PathLike, text: str) -> None:
-    """Replace ``path``'s contents with ``text`` atomically (a temporary file, then a rename)."""
-    write_atomically(path, text.encode())
-
-
-def write_json(path: str | os.PathLike, data: Any) -> None:
-    write_text(path, json.dumps(data, indent=2))
-
-
-#: libyaml's safe loader where PyYAML has it: reports parse every run's config.yaml, and the
-#: pure-Python parser made that most of a report's time
-_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
-
-
-def load_yaml(text: str) -> Any:
-    """``yaml.safe_load``, by libyaml where it is installed."""
-    return yaml.load(text, Loader=_YAML_LOADER)
-
-
-#: An oracle return below this is an oracle that failed its task (CEM on the true model can
-#: miss a swing-up: protocol seed 6's ``pole_length=0.9, action_scale=1.2, goal_x=1.0`` scored
-#: 0.018 against 58 to 85 on its other tasks), and a return over it means nothing. In return
-#: units, about 1% of a swung-up cartpole episode's (the one family with a known model).
-MIN_ORACLE_RETURN = 1.0
 
 
 class RunDir:
@@ -269,115 +242,3 @@ def point_latest(run_dir: Path) -> None:
         latest.symlink_to(run_dir.name)
     except OSError:
         pass
-
-
-def provenance() -> dict[str, str | None]:
-    """Where a run ran: the CPU model (fits are deterministic per seed and CPU, not across
-    CPUs) and the git commit of the ghp-pyro source it imported, with ``+dirty`` when that
-    tree had uncommitted changes (``None`` outside a git checkout)."""
-    import subprocess
-
-    from ghp_pyro.machine import cpu_model
-
-    source = Path(__file__).resolve().parent
-
-    def git(*args: str) -> str | None:
-        try:
-            out = subprocess.run(["git", "-C", str(source), *args], capture_output=True,
-                                 text=True, timeout=10)
-        except (OSError, subprocess.SubprocessError):
-            return None
-        return out.stdout.strip() if out.returncode == 0 else None
-
-    commit = git("rev-parse", "HEAD")
-    if commit and git("status", "--porcelain", "--untracked-files=no", "--", "."):
-        commit += "+dirty"
-    return {"cpu": cpu_model(), "commit": commit}
-
-
-def versions() -> dict[str, str]:
-    import gymnasium
-    import mujoco
-    import pyro
-
-    import ghp_pyro
-
-    return {"ghp_pyro": ghp_pyro.__version__, "pyro": pyro.__version__,
-            "torch": torch.__version__, "gymnasium": gymnasium.__version__,
-            "mujoco": mujoco.__version__}
-
-
-# ---------------------------------------------------------------------------------------------
-# Numbers as the run files hold them
-
-
-def rounded(x: float | None, digits: int = 4) -> float | None:
-    return None if x is None else round(x, digits)
-
-
-def mean_or_none(xs: list) -> float | None:
-    """The mean of the values that are not ``None``; ``None`` if there are none."""
-    xs = [x for x in xs if x is not None]
-    return float(np.mean(xs)) if xs else None
-
-
-def fraction(ret: float, oracle: float | None) -> float | None:
-    """``ret`` as a fraction of the oracle's return, where there is a meaningful one."""
-    if oracle is None or not math.isfinite(ret) or abs(oracle) < MIN_ORACLE_RETURN:
-        return None
-    return ret / oracle
-
-
-# ---------------------------------------------------------------------------------------------
-# Summaries and evaluations, the same for every kind of run
-
-
-def write_summary(rd: RunDir, summary: dict, last: list[dict]) -> dict:
-    """Write ``summary.json``: ``summary`` plus, as ``train``, the mean return and oracle
-    fraction of ``last`` (each training task's latest episode), keeping the ``weak`` and
-    ``holdout`` entries an evaluation wrote before."""
-    summary = dict(summary, train={
-        "return": rounded(mean_or_none([m["return"] for m in last])),
-        "oracle_fraction": rounded(mean_or_none([m["oracle_fraction"] for m in last])),
-    })
-    previous = json.loads(rd.summary.read_text()) if rd.summary.exists() else {}
-    for split in ("weak", "holdout"):
-        if split in previous:
-            summary[split] = previous[split]
-    write_json(rd.summary, summary)
-    return summary
-
-
-def summarize_adapt(cfg: Any, split: str, lines: list[dict]) -> dict:
-    """An adaptation's ``summary.json``: per task and over tasks, the mean return, the first
-    episode's return and the mean oracle fraction."""
-    per_task: dict[str, dict] = {}
-    for task in dict.fromkeys(m["task"] for m in lines):
-        mine = [m for m in lines if m["task"] == task]
-        per_task[task] = {
-            "return": rounded(mean_or_none([m["return"] for m in mine])),
-            "first_episode_return": mine[0]["return"],
-            "oracle_fraction": rounded(mean_or_none([m["oracle_fraction"] for m in mine])),
-        }
-    return {
-        "env": cfg.env, "structure": cfg.structure, "seed": cfg.seed, "split": split,
-        "episodes_per_task": len(lines) // max(1, len(per_task)),
-        "return": rounded(mean_or_none([t["return"] for t in per_task.values()])),
-        "first_episode_return": rounded(mean_or_none([t["first_episode_return"]
-                                                      for t in per_task.values()])),
-        "oracle_fraction": rounded(mean_or_none([t["oracle_fraction"]
-                                                 for t in per_task.values()])),
-        "tasks": per_task,
-    }
-
-
-def record_evaluation(rd: RunDir, result: dict) -> dict:
-    """Write ``evaluation.json`` and each split's returns into ``summary.json``."""
-    write_json(rd.evaluation, result)
-    if rd.summary.exists():
-        summary = json.loads(rd.summary.read_text())
-        for split, s in result["splits"].items():
-            summary[split] = {"return": s["return"], "oracle_fraction": s["oracle_fraction"],
-                              "first_episode_return": s["first_episode_return"]}
-        write_json(rd.summary, summary)
-    return result

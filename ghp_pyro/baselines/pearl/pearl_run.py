@@ -44,17 +44,19 @@ from ghp_pyro.checkpoint import (
     save_checkpoint,
 )
 from ghp_pyro.envs.families import Task, TaskFamily, get_family
-from ghp_pyro.episodes import Episode, Progress, env_dims, reseed, run_episode, seed_for
-from ghp_pyro.evaluation import TestableRun, TestClock
-from ghp_pyro.runs import (
-    RunDir,
-    RunError,
-    on_device,
-    point_latest,
-    provenance,
-    versions,
-    write_summary,
+from ghp_pyro.episodes import (
+    Episode,
+    Progress,
+    adapt_episode_index,
+    env_dims,
+    reseed,
+    run_episode,
+    seed_for,
 )
+from ghp_pyro.evaluation import TestableRun, TestClock
+from ghp_pyro.provenance import provenance, versions
+from ghp_pyro.run_dir import RunDir, RunError, on_device, point_latest
+from ghp_pyro.summaries import write_summary
 
 #: The phases of training episodes, in the order an iteration collects them.
 PHASES = ("initial", "prior", "posterior", "posterior_rl")
@@ -65,9 +67,8 @@ CHECKPOINT_KEYS = ("algorithm", "env", "tasks", "structure", "iteration", "episo
                    "total_steps", "wall_s", "learner", "replay", "context")
 
 
-def training_tasks(cfg: PearlConfig, family: TaskFamily | None = None) -> list[Task]:
+def training_tasks(cfg: PearlConfig, family: TaskFamily) -> list[Task]:
     """The tasks a run trains on: the family's ``train`` or ``wide`` split."""
-    family = family or get_family(cfg.env)
     return family.split(cfg.tasks, cfg.split_seed)
 
 
@@ -124,9 +125,9 @@ class PearlRun(TestableRun):
     progress_name = "pearl"
 
     @classmethod
-    def create(cls, cfg: PearlConfig, run_dir: str | os.PathLike) -> PearlRun:
-        """Fresh nets (seeded by the run seed) and empty buffers."""
-        family = get_family(cfg.env)
+    def create(cls, cfg: PearlConfig, family: TaskFamily, run_dir: str | os.PathLike
+               ) -> PearlRun:
+        """Fresh nets (seeded by the run seed) and empty buffers, on ``family``'s tasks."""
         tasks = training_tasks(cfg, family)
         env = family.make_env(tasks[0])
         obs_dim, act_dim = env_dims(env)
@@ -154,7 +155,7 @@ class PearlRun(TestableRun):
         if rd.kind != KIND:
             raise RunError(f"{rd.path} holds a GHP-MDP run, not a PEARL run")
         cfg = on_device(PearlConfig.load(rd.config), device, rd.path)
-        run = cls.create(cfg, rd.path)
+        run = cls.create(cfg, get_family(cfg.env), rd.path)  # the name its config.yaml gives
         run.restore(load_checkpoint(rd.checkpoint))
         return run
 
@@ -220,7 +221,8 @@ class PearlRun(TestableRun):
         """
         ocfg = self.oracle_config
         score = (None if ocfg is None
-                 else oracle.oracle_return(ocfg, self.env, task, planning_phase, self.rd.oracle))
+                 else oracle.oracle_return(ocfg, self.family, self.env, task, planning_phase,
+                                            self.rd.oracle))
         return oracle.episode_line(index, phase, task, episode, total_before, wall, score)
 
     # Training -----------------------------------------------------------------------------
@@ -260,7 +262,7 @@ class PearlRun(TestableRun):
         cfg, learner = self.cfg, self.learner
         seen: list[Tensor] = []
         for ep in range(episodes):
-            seed = seed_for(cfg, "adapt", task_index * 1000 + ep)
+            seed = seed_for(cfg, "adapt", adapt_episode_index(task_index, ep))
             reseed(seed)
             use_posterior = ep >= cfg.exploration_episodes and bool(seen)
             context = torch.cat(seen) if seen else torch.zeros(0, learner.context_dim)
@@ -280,9 +282,9 @@ class PearlRun(TestableRun):
             yield line
 
 
-def fit_pearl(cfg: PearlConfig, run_dir: str | os.PathLike, resume: bool = False,
-              progress: Progress | None = None) -> dict:
-    """Train (or resume) PEARL on the run's tasks; returns the summary.
+def fit_pearl(cfg: PearlConfig, family: TaskFamily, run_dir: str | os.PathLike,
+              resume: bool = False, progress: Progress | None = None) -> dict:
+    """Train (or resume) PEARL on the run's tasks of ``family``; returns the summary.
 
     Writes ``config.yaml``, ``metrics.jsonl`` (one line per episode), an atomic checkpoint
     after every iteration and ``summary.json``. A resumed fit reruns the interrupted iteration
@@ -295,7 +297,7 @@ def fit_pearl(cfg: PearlConfig, run_dir: str | os.PathLike, resume: bool = False
     rd = RunDir(run_dir)
     if resume and rd.config.exists() and rd.kind != KIND:
         raise RunError(f"{rd.path} holds a GHP-MDP run, not a PEARL run")
-    run = PearlRun.create(cfg, rd.path)
+    run = PearlRun.create(cfg, family, rd.path)
     start, done, total_steps, wall_before, last_train = 0, 0, 0, 0.0, {}
     if resume:
         state = load_checkpoint(rd.checkpoint)

@@ -25,7 +25,7 @@ from ghp_pyro.envs.families import get_family
 from ghp_pyro.episodes import env_dims, reseed, run_tasks, seed_for
 from ghp_pyro.learners import make_learner
 from ghp_pyro.machine import cpu_model
-from ghp_pyro.runs import versions
+from ghp_pyro.provenance import versions
 
 
 def _flop_per_row(net: torch.nn.Module) -> int:
