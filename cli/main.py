@@ -30,7 +30,7 @@ from ghp_pyro.cli.common import (
 from ghp_pyro.cli.pearl import pearl
 from ghp_pyro.cli.sweep import sweep
 from ghp_pyro.cli.toy import toy
-from ghp_pyro.config import DEVICES, ON_CHANGE
+from ghp_pyro.config import DETECTORS, DEVICES, ON_CHANGE
 from ghp_pyro.envs.families import FAMILIES, get_family
 
 
@@ -201,11 +201,18 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
                    "one), reset (every test latent back to its prior) or factor (the "
                    "suspected factors' latents alone), then adapt on the data since. "
                    "Default: the config's adapt.on_change (continue).")
+@click.option("--detector", type=click.Choice(DETECTORS), default=None,
+              help="How a change is detected, with --switch or --on-change: nll (a net's "
+                   "latest window explained worse than the data since the last change) or "
+                   "cusum (a CUSUM of the log Bayes factor of a factor's latent drawn afresh "
+                   "from its prior). Default: the config's adapt.detector (nll).")
 @click.option("--change-threshold", type=click.FloatRange(min=0, min_open=True), default=None,
-              help="Standard errors by which a net's latest window must be explained worse "
-                   "than the data since the last change to count as one, with --switch or "
-                   "--on-change (default: the config's adapt.change_threshold, 5).")
-def adapt(run_dir, split, episodes, device, quiet, switches, on_change, change_threshold):
+              help="The detector's threshold, with --switch or --on-change: nll, the standard "
+                   "errors by which a net's latest window must be explained worse (default: "
+                   "adapt.change_threshold, 5); cusum, the nats a factor's cumulative log "
+                   "Bayes factor must pass (default: adapt.cusum_threshold, 4.6).")
+def adapt(run_dir, split, episodes, device, quiet, switches, on_change, detector,
+          change_threshold):
     """Test-time inference on unseen tasks, with the nets frozen (the paper's protocol).
 
     Fresh test-task latents start at the prior; every adapt.every steps, adapt.iterations SVI
@@ -221,7 +228,8 @@ def adapt(run_dir, split, episodes, device, quiet, switches, on_change, change_t
 
     with user_errors(), _unfinished_on_interrupt("adapt"):
         run = load_run(_latest_run(run_dir), device)
-        schedule = schedule_for(run.cfg, run.family, switches, on_change, change_threshold)
+        schedule = schedule_for(run.cfg, run.family, switches, on_change, change_threshold,
+                                detector)
         summary = run.adapt(split, episodes, progress_bar(quiet), schedule=schedule)
         if "schedule" in summary:  # the posterior's way through each switched episode
             out = run.adaptation_dir(split, schedule)

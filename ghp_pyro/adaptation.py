@@ -155,17 +155,22 @@ class FittedRun(TestableRun):
         reseed(seed_for(cfg, "adapt", FRESH_WEIGHTS_INDEX))  # a Specialist's fresh weights
         learner = TestTimeLearner(self, tasks)
         changes = None if schedule is None or schedule.is_plain else ChangeHandling(
-            learner.model, learner.contexts, schedule, cfg.adapt.every)
+            learner.model, learner.contexts, schedule, cfg.adapt.every,
+            [seed_for(cfg, "detector", ti) for ti in range(len(tasks))])
         data = [ReplayBuffer(family, [task]) for task in tasks]
         envs = [family.make_env(task) for task in tasks]
-        oracles = oracle_returns(cfg, family, self.env, tasks, "test", self.rd.oracle)
-        switched_oracles = {  # the oracle on each switched schedule (told at the switch)
-            s: oracle_episodes(cfg, family, self.env, tasks, "test", self.rd.oracle, switch=s)
-            for s in (schedule.switches if changes is not None else ())}
         for ep in range(episodes):
+            seeds = [seed_for(cfg, "adapt", adapt_episode_index(ti, ep))
+                     for ti in range(len(tasks))]
+            switch = None if changes is None else schedule.switch_in(ep)
+            # the oracle from each episode's start state; on a switched schedule told of the
+            # change at the switch (before the episode's draws: they stay the agent's)
+            oracles = (oracle_returns(cfg, family, self.env, tasks, "test", self.rd.oracle,
+                                      start_seeds=seeds) if switch is None else
+                       oracle_episodes(cfg, family, self.env, tasks, "test", self.rd.oracle,
+                                       switch=switch, start_seeds=seeds))
             reseed(seed_for(cfg, "adapt", ep))
             learner.agent.reset()
-            switch = None if changes is None else schedule.switch_in(ep)
 
             def on_step(episodes_so_far: list[Episode], stepped: list[int],
                         switch: Switch | None = switch, ep: int = ep) -> None:
@@ -184,16 +189,15 @@ class FittedRun(TestableRun):
                         so_far = changes.before_round(so_far, ep, steps)
                     learner.update_tasks(so_far)
 
-            seeds = [seed_for(cfg, "adapt", adapt_episode_index(ti, ep))
-                     for ti in range(len(tasks))]
             played = run_tasks(envs, family, tasks, learner.agent.act_tasks,
                                cfg.loop.episode_steps, seeds, on_step)
             total = clock.total_steps
             for i, (task, episode) in enumerate(zip(tasks, played)):
                 episode.add_to(data[i], task)
-                oracle = switched_oracles[switch][i] if switch is not None else None
+                oracle = oracles[i] if switch is not None else None  # the switched one's
                 line = episode_line(ep, "adapt", task, episode, total, clock.wall(),
-                                    oracles[i] if oracle is None else oracle["return"])
+                                    oracles[i] if switch is None
+                                    else None if oracle is None else oracle["return"])
                 total = line["total_steps"]
                 line["adapt_rounds"] = learner.rounds[i]
                 line["posterior"] = learner.posterior(i)

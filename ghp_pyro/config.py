@@ -75,6 +75,10 @@ class LoopConfig:
 
 #: What adaptation does about a detected change of a test task (:mod:`ghp_pyro.switching`).
 ON_CHANGE = ("continue", "reset", "factor")
+#: The change detectors (:mod:`ghp_pyro.switching`): ``nll``, a window's predictive NLL
+#: against the data since the last change; ``cusum``, a CUSUM of the log Bayes factor of a
+#: factor's latent drawn afresh from its prior.
+DETECTORS = ("nll", "cusum")
 
 
 @dataclass
@@ -91,9 +95,13 @@ class AdaptConfig:
         ``[EPISODE@]STEP:factor=value,...`` (:mod:`ghp_pyro.switching`; ``--switch``).
     :param on_change: what adaptation does about a change: ``continue`` (the paper's
         adaptation, unaware of changes), ``reset`` or ``factor`` (``--on-change``).
-    :param change_threshold: a net's latest window of transitions counts as a change when
-        its mean predictive NLL exceeds that of the transitions since the last change by this
-        many standard errors.
+    :param detector: how a change is detected: ``nll`` or ``cusum`` (see :data:`DETECTORS`).
+    :param change_threshold: ``nll``: a net's latest window of transitions counts as a change
+        when its mean predictive NLL exceeds that of the transitions since the last change by
+        this many standard errors.
+    :param cusum_threshold: ``cusum``: an alarm when a factor's cumulative log Bayes factor
+        passes this many nats (log 100: posterior odds of 100 to 1 for a change, at even
+        prior odds).
     """
 
     every: int = 10
@@ -104,13 +112,16 @@ class AdaptConfig:
     done_penalty: float = -100.0
     switches: tuple[str, ...] = ()
     on_change: str = "continue"
+    detector: str = "nll"
     change_threshold: float = 5.0
+    cusum_threshold: float = 4.6
 
     def __post_init__(self) -> None:
         validation.at_least(self, 1, "every", "iterations", "episodes", "eval_episodes")
-        validation.positive(self, "lr_multiplier", "change_threshold")
+        validation.positive(self, "lr_multiplier", "change_threshold", "cusum_threshold")
         validation.number(self, "done_penalty")
         validation.one_of(self, "on_change", ON_CHANGE)
+        validation.one_of(self, "detector", DETECTORS)
         if not all(isinstance(s, str) for s in self.switches):
             raise ValueError(f"switches must be strings like 2@50:goal_x=1.0, got "
                              f"{list(self.switches)!r}")

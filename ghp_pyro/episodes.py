@@ -23,7 +23,10 @@ if TYPE_CHECKING:
 
 # One table for every kind of run, so that runs of different kinds share the seeds of the
 # purposes they share (PEARL's oracle episodes are the fit's).
-_PURPOSES = {"episode": 0, "train": 1, "adapt": 2, "oracle": 3, "init": 4, "tasks": 5}
+# (train: a round's ELBO noise and guide draws; bootstrap: its minibatches, a stream apart;
+# detector: the change detector's latent draws, apart from the agent's)
+_PURPOSES = {"episode": 0, "train": 1, "adapt": 2, "oracle": 3, "init": 4, "tasks": 5,
+             "bootstrap": 6, "detector": 7}
 #: The ``adapt`` index of a Specialist's fresh weights at test time.
 FRESH_WEIGHTS_INDEX = 999
 #: ``adapt`` indices per test task: task ``i``'s episodes start at ``i * TEST_TASK_STRIDE``.

@@ -13,6 +13,7 @@ first run, and :func:`reset_test_latents` at the start of every test-time infere
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from contextlib import ExitStack
 from operator import attrgetter
 
@@ -20,10 +21,12 @@ import pyro
 import pyro.distributions as dist
 import torch
 from pyro import poutine
+from pyro.distributions.transforms import biject_to
 from pyro.infer.autoguide import AutoNormal
 from pyro.infer.autoguide.initialization import init_to_mean
 from pyro.infer.autoguide.utils import deep_setattr
 from pyro.nn import PyroModule, PyroParam
+from torch.distributions import transform_to
 
 from ghp_pyro.buffer import Context, TransitionBatch
 from ghp_pyro.structure_checks import check_first_run, check_refit_at_test
@@ -116,16 +119,63 @@ class TestTimeGuide(LatentGuide):
                     for name in self.global_sites}
         return {**globals_, **super().median(*args, **kwargs)}
 
+    def latent_shapes(self) -> dict[str, tuple[torch.Size, int]]:
+        """Each latent site's shape and event dims: the global ones' and the fresh ones'."""
+        out = {name: (self._trained._get_loc_and_scale(name)[0].shape,
+                      self._trained._event_dims[name]) for name in self.global_sites}
+        for name, _ in self.prototype_trace.iter_stochastic_nodes():
+            out[name] = (self._get_loc_and_scale(name)[0].shape, self._event_dims[name])
+        return out
+
+    @torch.no_grad()
+    def draws(self, eps: dict[str, torch.Tensor], from_prior: Collection[str] = ()
+              ) -> dict[str, torch.Tensor]:
+        """Every latent's value from the standard normal draws ``eps`` (each of its shape,
+        :meth:`latent_shapes`, with leading sample dims): the global sites' from the trained
+        guide, the fresh ones' from this guide, or, for the sites ``from_prior``, from where
+        this guide started (their prior)."""
+        values = {}
+        for name in self.global_sites:  # (sampled as Normals: sample_globals)
+            loc, scale = self._trained._get_loc_and_scale(name)
+            values[name] = loc + scale * eps[name]
+        for name, site in self.prototype_trace.iter_stochastic_nodes():
+            if name in from_prior:
+                loc = self._initial["locs", name]
+                scale = transform_to(self.scale_constraint)(self._initial["scales", name])
+            else:
+                loc, scale = self._get_loc_and_scale(name)
+            values[name] = biject_to(site["fn"].support)(loc + scale * eps[name])
+        return values
+
+    def task_rows(self) -> dict[torch.Tensor, int]:
+        """Each parameter (unconstrained) of a site under a plate -> the dim of its rows, one
+        per test task (the context plates are at the batch's last dim); a site outside every
+        plate (shared by the tasks) is not named."""
+        rows = {}
+        for name, site in self.prototype_trace.iter_stochastic_nodes():
+            if not any(f.vectorized for f in site["cond_indep_stack"]):
+                continue
+            for part in ("locs", "scales"):
+                param = getattr(getattr(self, part), name + "_unconstrained")
+                rows[param] = param.dim() - self._event_dims[name] - 1
+        return rows
+
     @torch.no_grad()
     def reset_rows(self, sites: list[str], index: int) -> list[torch.Tensor]:
         """Put test task ``index``'s loc and scale of ``sites`` back where they started (at
-        their prior); returns the parameters touched (unconstrained), whose optimizer moments
-        the caller resets."""
+        their prior); a site shared by the tasks, outside every plate, all of it. Returns
+        the parameters touched (unconstrained), whose optimizer state the caller resets."""
+        rows = {id(p): dim for p, dim in self.task_rows().items()}
         touched = []
         for part in ("locs", "scales"):
             for name in sites:
                 param = getattr(getattr(self, part), name + "_unconstrained")
-                param[index] = self._initial[part, name][index]
+                initial = self._initial[part, name]
+                if id(param) in rows:
+                    dim = rows[id(param)]
+                    param.select(dim, index).copy_(initial.select(dim, index))
+                else:
+                    param.copy_(initial)
                 touched.append(param)
         return touched
 

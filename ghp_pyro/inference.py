@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Collection, Iterator
 from contextlib import contextmanager
 
 import pyro
@@ -19,7 +19,7 @@ from pyro import poutine
 from pyro.infer import SVI, Trace_ELBO
 
 from ghp_pyro.buffer import Context, ReplayBuffer, TransitionBatch
-from ghp_pyro.optim import MultiTensorAdam
+from ghp_pyro.optim import MultiTensorAdam, TaskRowsAdam
 from ghp_pyro.structure import Structure
 
 
@@ -177,9 +177,11 @@ class Adapter:
     round (``iterations`` SVI steps on each task's transitions so far), and the posterior
     carries over between rounds. Test task ``i`` of ``num_tasks`` is context ``i`` of every
     plate (``Context.test(family, i, num_tasks)``), with a guide of its own. The ELBO is a
-    sum over the tasks, each term depending on its task's guide alone, and Adam is elementwise:
-    so with the same minibatches and guide draws, each task's posterior follows exactly the
-    path it would alone (a test checks it). One SVI step serves every task.
+    sum over the tasks, each term depending on its task's guide alone, and Adam is elementwise
+    with a step count per task (:class:`~ghp_pyro.optim.TaskRowsAdam`); a round moves only the
+    tasks it has data of, so a task whose episode ended keeps its posterior and optimizer
+    state. With the same minibatches and guide draws, each task's posterior follows the path
+    it would alone (tests check it). One SVI step serves every task.
 
     :param structure: a trained structure.
     :param lr: learning rate (the paper uses 5x the training rate).
@@ -195,19 +197,16 @@ class Adapter:
         self.context = self.contexts[0]
         # Blocking the nets' param sites keeps them out of the optimizer.
         model = poutine.block(structure.model, hide_types=["param"])
-        self.svi = CheckedOnceSVI(model, structure.test_guide, MultiTensorAdam({"lr": lr}),
+        self.optim = TaskRowsAdam({"lr": lr}, structure.test_guide.task_rows())
+        self.svi = CheckedOnceSVI(model, structure.test_guide, self.optim,
                                   loss=make_elbo(structure, num_particles))
 
     def reset_sites(self, sites: list[str], index: int) -> None:
-        """Put test task ``index``'s latents ``sites`` back at their prior, with fresh Adam
-        moments, the other tasks' and sites' untouched (a detected change of a factor)."""
-        params = self.structure.test_guide.reset_rows(sites, index)
-        adam = getattr(self.svi.optim, "_adam", None)
-        for param in params:
-            state = adam.state.get(param) if adam is not None else None
-            for key in ("exp_avg", "exp_avg_sq"):
-                if state and key in state:
-                    state[key][index] = 0.0
+        """Put test task ``index``'s latents ``sites`` back at their prior, with the optimizer
+        of a fresh guide (no moments, no steps), the other tasks' and sites' untouched (a
+        detected change of a factor); a site shared by the tasks (a global latent
+        ``refit_at_test`` names) starts over whole."""
+        self.optim.reset_rows(self.structure.test_guide.reset_rows(sites, index), index)
 
     def step(
         self,
@@ -238,6 +237,7 @@ class Adapter:
         if not self.structure.has_latents or not data:
             return []
         device = self.structure.dynamics.input_loc.device
+        dtype = self.structure.dynamics.input_loc.dtype  # (float64 nets: tests of exactness)
         gens = generators or {}
         columns: dict[str, list[torch.Tensor]] = {"obs": [], "act": [], "next_obs": [],
                                                   "reward": []}
@@ -245,7 +245,7 @@ class Adapter:
         for i, buffer in data.items():
             n = len(buffer)
             for key in columns:
-                columns[key].append(getattr(buffer, key).to(device))
+                columns[key].append(getattr(buffer, key).to(device=device, dtype=dtype))
             steps = torch.stack(list(_minibatches(n, batch_size, iterations, gens.get(i))))
             schedule.append(steps.to(device) + offset)
             b = steps.shape[1]
@@ -253,6 +253,7 @@ class Adapter:
             weights.append(torch.full((b,), n / b, device=device))
             offset += n
         rows = {k: torch.cat(v) for k, v in columns.items()}
+        self.optim.active = set(data)  # the others' rows and optimizer state stay as they are
         positions = torch.cat(schedule, dim=1)  # [iterations, sum of B_t]
         members = self.structure.config.ensemble_size
         width = positions.shape[1]
@@ -340,3 +341,45 @@ def transition_nll(
     """Negative log-likelihood of each transition of ``buffer``, averaged over the members:
     ``[n]`` (arguments as for :func:`member_nll`)."""
     return -_log_likelihood(structure, buffer, context, latents, sites).mean(0)
+
+
+@torch.no_grad()
+def log_bayes_factors(structure: Structure, window: ReplayBuffer, context: Context,
+                      hypotheses: dict[str, Collection[str]], samples: int,
+                      generator: torch.Generator) -> dict[str, float]:
+    """Per hypothesis, the log Bayes factor of a window of a test task's transitions: its
+    predictive log-likelihood with the hypothesis' latent sites drawn afresh from their prior
+    against with every latent from the current test guide.
+
+    Each of ``samples`` latent draws (the same standard normal draws under every hypothesis)
+    keeps one member (draw ``s``: member ``s mod E``) along the whole window, as TS-infinity's
+    particles do; the predictive likelihood is the mean over the draws of each one's
+    likelihood of the window (log-mean-exp).
+
+    :param hypotheses: name -> the latent sites it redraws from the prior (e.g. a factor's).
+    :param generator: the draws' stream (the global one is left alone: the agent's).
+    """
+    guide = structure.test_guide
+    members, n = structure.config.ensemble_size, len(window)
+    device = structure.dynamics.input_loc.device
+    batch = window.to(device).batch(torch.arange(n).expand(members, -1), torch.arange(n),
+                                    context)
+    nesting = structure.max_plate_nesting
+    eps = {}
+    for name, (shape, event_dim) in guide.latent_shapes().items():
+        lead = (samples,) + (1,) * (nesting - (len(shape) - event_dim))
+        eps[name] = torch.randn(lead + tuple(shape), generator=generator).to(device)
+    member = torch.arange(samples, device=device) % members
+
+    def log_likelihood(values: dict[str, torch.Tensor]) -> float:
+        with pyro.plate("detector_samples", samples, dim=-(nesting + 1)):
+            trace = poutine.trace(poutine.condition(structure.model, data=values)
+                                  ).get_trace(batch)
+        log_p = sum(trace.nodes[site]["fn"].log_prob(trace.nodes[site]["value"])
+                    for site in ("delta", "reward")).reshape(samples, members, n)
+        per_draw = log_p[torch.arange(samples, device=device), member].sum(-1)
+        return float(torch.logsumexp(per_draw, 0) - math.log(samples))
+
+    current = log_likelihood(guide.draws(eps))
+    return {h: log_likelihood(guide.draws(eps, sites)) - current
+            for h, sites in hypotheses.items()}

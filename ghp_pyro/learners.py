@@ -26,7 +26,7 @@ from ghp_pyro.buffer import Context, ReplayBuffer, task_context
 from ghp_pyro.checkpoint import CheckpointError, missing_keys
 from ghp_pyro.config import Config, ConfigError
 from ghp_pyro.envs.families import Task, TaskFamily
-from ghp_pyro.episodes import TaskPolicy, env_dims, reseed
+from ghp_pyro.episodes import TaskPolicy, env_dims, reseed, seed_for
 from ghp_pyro.inference import Adapter, Trainer
 from ghp_pyro.models import Generalist, load_structure
 from ghp_pyro.run_dir import RunError
@@ -150,9 +150,15 @@ class Learner:
         """``task``'s context in the model that plans on it."""
         raise NotImplementedError
 
-    def train(self, buffer: ReplayBuffer, seed: int) -> dict[str, float]:
-        """One training round on all data so far."""
+    def train(self, buffer: ReplayBuffer, round_index: int) -> dict[str, float]:
+        """Training round ``round_index`` on all data so far."""
         raise NotImplementedError
+
+    def round_streams(self, round_index: int) -> torch.Generator:
+        """Seed a training round's two streams apart: the global one (the ELBO's latent and
+        guide draws) and the returned generator (the minibatches' bootstrap indices)."""
+        reseed(seed_for(self.cfg, "train", round_index))
+        return torch.Generator().manual_seed(seed_for(self.cfg, "bootstrap", round_index))
 
     def agent(self, env: gym.Env, phase: str) -> Agent:
         """An agent planning all training tasks in lockstep (task slot ``i``: ``tasks[i]``)."""
@@ -250,9 +256,8 @@ class SharedLearner(Learner):
     def context_for(self, task: Task) -> Context:
         return task_context(self.family, self.tasks, task)
 
-    def train(self, buffer: ReplayBuffer, seed: int) -> dict[str, float]:
-        reseed(seed)
-        gen = torch.Generator().manual_seed(seed)
+    def train(self, buffer: ReplayBuffer, round_index: int) -> dict[str, float]:
+        gen = self.round_streams(round_index)
         return {"train_loss": self._fit(self.trainers[0], buffer, self.cfg.train.steps, gen)}
 
     def agent(self, env: gym.Env, phase: str) -> Agent:
@@ -280,9 +285,8 @@ class SpecialistLearner(Learner):
     def context_for(self, task: Task) -> Context:
         return task_context(self.family, [task], task)
 
-    def train(self, buffer: ReplayBuffer, seed: int) -> dict[str, float]:
-        reseed(seed)
-        gen = torch.Generator().manual_seed(seed)  # one stream through the tasks, in order
+    def train(self, buffer: ReplayBuffer, round_index: int) -> dict[str, float]:
+        gen = self.round_streams(round_index)  # one stream through the tasks, in order
         steps = self.cfg.train.specialist_steps
         steps = self.cfg.train.steps if steps is None else steps
         losses = [self._fit(trainer, buffer.of_task(task), steps, gen)

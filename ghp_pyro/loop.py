@@ -242,7 +242,7 @@ def play_batch(state: FitState, batch: Batch) -> list[Episode]:
     round's training."""
     cfg = state.cfg
     if batch.starts_round:
-        state.last_train = state.learner.train(state.buffer, seed_for(cfg, "train", batch.round))
+        state.last_train = state.learner.train(state.buffer, batch.round)
     reseed(seed_for(cfg, "episode", batch.episodes[0]))
     policy = None
     if batch.phase == "train":
@@ -256,11 +256,12 @@ def play_batch(state: FitState, batch: Batch) -> list[Episode]:
 
 def score_batch(state: FitState, batch: Batch, episodes: list[Episode],
                 clock: Callable[[], float]) -> list[dict]:
-    """The batch's ``metrics.jsonl`` lines: each episode against the oracle and, in a round,
-    the one-step error of the model that planned it on its transitions (``clock``: the fit's
-    seconds so far, read once the oracle is known)."""
+    """The batch's ``metrics.jsonl`` lines: each episode against the oracle's from the same
+    start state and, in a round, the one-step error of the model that planned it on its
+    transitions (``clock``: the fit's seconds so far, read once the oracle is known)."""
+    starts = [seed_for(state.cfg, "episode", i) for i in batch.episodes]  # as play_batch's
     oracles = oracle_returns(state.cfg, state.family, state.env, batch.tasks, "train",
-                             state.rd.oracle)
+                             state.rd.oracle, start_seeds=starts)
     wall = clock()
     lines, total_steps = [], state.total_steps
     for index, task, episode, oracle in zip(batch.episodes, batch.tasks, episodes, oracles):

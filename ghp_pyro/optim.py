@@ -112,3 +112,131 @@ def _state_value(key: str, value: Any, param: torch.Tensor, adam: torch.optim.Ad
     if key == "step" and adam.defaults.get("fused"):
         return value.to(device=param.device, dtype=torch.float32, copy=True)
     return value.clone()
+
+
+class TaskRowsAdam(MultiTensorAdam):
+    """:class:`MultiTensorAdam` for the guide of several test tasks adapted together, whose
+    parameters hold one row per task: each row steps as if its task were adapted alone.
+
+    A step moves only the rows of the tasks in :attr:`active` (those with data this round):
+    the others keep their values and Adam moments, and each row keeps its own step count, so
+    that a task whose episode ended early, or whose row was put back at the prior
+    (:meth:`reset_rows`), resumes with the bias correction of its own history. Rows of one
+    step count step in one fused Adam call, the other rows then put back: with every task
+    active and in step, one call, as :class:`MultiTensorAdam`.
+
+    :param optim_args: as :class:`MultiTensorAdam`'s.
+    :param row_dims: each parameter whose rows are tasks -> the dim of its rows; a parameter
+        not named (a latent shared by the tasks) is one row, which steps when any task does.
+    """
+
+    def __init__(self, optim_args: dict[str, Any] | Callable[..., dict[str, Any]],
+                 row_dims: dict[torch.Tensor, int]) -> None:
+        super().__init__(optim_args)
+        self._row_dims = {id(p): d for p, d in row_dims.items()}
+        self._steps: dict[int, torch.Tensor] = {}  # id(param) -> each row's step count
+        #: the tasks whose rows the next steps move (``None``: all)
+        self.active: set[int] | None = None
+
+    def _rows(self, p: torch.Tensor) -> tuple[int | None, int]:
+        dim = self._row_dims.get(id(p))
+        return dim, 1 if dim is None else p.shape[dim]
+
+    def _counts(self, p: torch.Tensor) -> torch.Tensor:
+        if id(p) not in self._steps:
+            self._steps[id(p)] = torch.zeros(self._rows(p)[1], dtype=torch.long)
+        return self._steps[id(p)]
+
+    def _moving(self, p: torch.Tensor) -> torch.Tensor:
+        """Which rows of ``p`` the step moves."""
+        dim, rows = self._rows(p)
+        if self.active is None:
+            return torch.ones(rows, dtype=torch.bool)
+        if dim is None:  # shared by the tasks: moves with any of them
+            return torch.tensor([bool(self.active)])
+        moving = torch.zeros(rows, dtype=torch.bool)
+        moving[[i for i in self.active if i < rows]] = True
+        return moving
+
+    def __call__(self, params: Iterable[torch.Tensor], *args: Any, **kwargs: Any) -> None:
+        params = [p for p in params if p.grad is not None]
+        moving = {id(p): self._moving(p) for p in params}
+        counts = sorted({int(c) for p in params for c in self._counts(p)[moving[id(p)]]})
+        for count in counts:  # (one pass where every moving row has the same history)
+            chosen = [p for p in params if (self._counts(p)[moving[id(p)]] == count).any()]
+            kept = {}
+            for p in chosen:
+                keep = ~moving[id(p)] | (self._counts(p) != count)
+                kept[id(p)] = (keep, self._snapshot(p, keep))
+                state = self._adam.state.get(p) if self._adam is not None else None
+                if state and "step" in state:
+                    state["step"].fill_(count)
+            super().__call__(chosen, *args, **kwargs)
+            for p in chosen:
+                keep, saved = kept[id(p)]
+                self._put_back(p, keep, saved)
+                self._counts(p)[~keep] += 1
+
+    def _snapshot(self, p: torch.Tensor, keep: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The rows ``keep`` of ``p`` and of its Adam moments, to put back after a step."""
+        if not keep.any():
+            return {}
+        dim, _ = self._rows(p)
+        state = self._adam.state.get(p, {}) if self._adam is not None else {}
+        tensors = {"param": p, **{k: state[k] for k in ("exp_avg", "exp_avg_sq") if k in state}}
+        return {k: _select_rows(t, dim, keep).detach().clone() for k, t in tensors.items()}
+
+    @torch.no_grad()
+    def _put_back(self, p: torch.Tensor, keep: torch.Tensor, saved: dict) -> None:
+        if not keep.any():
+            return
+        dim, _ = self._rows(p)
+        state = self._adam.state[p]
+        for key, rows in saved.items():
+            _assign_rows(p if key == "param" else state[key], dim, keep, rows)
+        for key in ("exp_avg", "exp_avg_sq"):  # moments a first step created: zero in kept rows
+            if key not in saved and key in state:
+                _assign_rows(state[key], dim, keep, 0.0)
+
+    def row_state(self, p: torch.Tensor, index: int) -> dict[str, torch.Tensor | int]:
+        """Task ``index``'s row of ``p``'s optimizer state: its Adam moments (none before its
+        first step) and its step count."""
+        dim, _ = self._rows(p)
+        rows = torch.zeros(self._rows(p)[1], dtype=torch.bool)
+        rows[0 if dim is None else index] = True
+        state = self._adam.state.get(p, {}) if self._adam is not None else {}
+        out: dict[str, torch.Tensor | int] = {
+            k: _select_rows(state[k], dim, rows).clone() for k in ("exp_avg", "exp_avg_sq")
+            if k in state}
+        out["step"] = int(self._counts(p)[rows][0])
+        return out
+
+    @torch.no_grad()
+    def reset_rows(self, params: Iterable[torch.Tensor], index: int) -> None:
+        """Row ``index`` of ``params`` (a parameter shared by the tasks: all of it) starts
+        over as under a fresh optimizer: zero moments and no steps."""
+        for p in params:
+            dim, _ = self._rows(p)
+            rows = torch.zeros(self._rows(p)[1], dtype=torch.bool)
+            rows[0 if dim is None else index] = True
+            state = self._adam.state.get(p) if self._adam is not None else None
+            for key in ("exp_avg", "exp_avg_sq"):
+                if state and key in state:
+                    _assign_rows(state[key], dim, rows, 0.0)
+            self._counts(p)[rows] = 0
+
+
+def _select_rows(t: torch.Tensor, dim: int | None, rows: torch.Tensor) -> torch.Tensor:
+    return t if dim is None else t.index_select(dim, rows.nonzero().flatten().to(t.device))
+
+
+def _assign_rows(t: torch.Tensor, dim: int | None, rows: torch.Tensor,
+                 value: torch.Tensor | float) -> None:
+    if dim is None:
+        t.copy_(value) if torch.is_tensor(value) else t.fill_(value)
+        return
+    index = rows.nonzero().flatten().to(t.device)
+    if torch.is_tensor(value):
+        t.index_copy_(dim, index, value)
+    else:
+        t.index_fill_(dim, index, value)

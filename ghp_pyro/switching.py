@@ -8,13 +8,23 @@ episode (``--switch [EPISODE@]STEP:factor=value,...``), and the adapter may hand
 - ``continue`` (the default, the baseline): keep adapting on all data, as without a change;
 - ``reset``: on a detected change, put every test latent back at its prior and adapt on the
   data since the change;
-- ``factor``: the structured model's re-adaptation. A change is detected per net (the
-  dynamics' or the reward's predictive log-likelihood of the latest window of transitions
-  degrades against the transitions since the last change, both under the current
-  posterior, :class:`ChangeDetector`); the suspected factors are those whose latents feed
-  exactly the nets that degraded (a factor feeding both nets, like the cartpole's pole
-  length, is suspected only when both do); their test latents go back to the prior, the
-  others keep their posterior, and adaptation continues on the data since the change.
+- ``factor``: the structured model's re-adaptation: the suspected factors' test latents go
+  back to the prior, the others keep their posterior, and adaptation continues on the data
+  since the change.
+
+Two detectors (``--detector``):
+
+- ``cusum`` (:class:`BayesFactorDetector`): at each adaptation round, the transitions not yet
+  adapted on are scored under two hypotheses, their predictive log-likelihood when a factor's
+  latent is drawn afresh from its prior against when every latent comes from the current
+  guide (TS-infinity's members and latent samples, each kept along the window, log-mean-exp
+  over them); a CUSUM of that log Bayes factor per factor alarms when one passes the
+  threshold (in nats), and suspects the factor with the largest sum (Page's CUSUM, Biometrika
+  1954, on the likelihood ratio); the change is dated to where that sum last left zero.
+- ``nll`` (:class:`ChangeDetector`): per net, the latest window's predictive NLL under the
+  current posterior against the transitions since the last change, in standard errors of the
+  latter; the suspected factors are those whose latents feed exactly the nets that degraded
+  (a factor feeding both nets, like the cartpole's pole length, only when both do).
 
 Per-factor handling needs one latent site per factor (a ``<factor>_values`` plate, as the
 structured model's and user structures written that way); the joint model has one latent per
@@ -29,16 +39,21 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import torch
 
 from ghp_pyro.buffer import Context, ReplayBuffer
-from ghp_pyro.config import ON_CHANGE, AdaptConfig, ConfigError
+from ghp_pyro.config import DETECTORS, ON_CHANGE, AdaptConfig, ConfigError
 from ghp_pyro.envs.families import Task, TaskFamily
-from ghp_pyro.inference import transition_nll
+from ghp_pyro.inference import log_bayes_factors, transition_nll
 from ghp_pyro.scores import fraction, rounded
 from ghp_pyro.structure import Structure
 
 NETS = {"dynamics": "delta", "reward": "reward"}  # each net's observed site
 DEFAULT_THRESHOLD = AdaptConfig.change_threshold
+#: Each detector's default threshold: standard errors (``nll``), nats (``cusum``).
+DEFAULT_THRESHOLDS = {"nll": AdaptConfig.change_threshold, "cusum": AdaptConfig.cusum_threshold}
+#: The latent draws of each look of the ``cusum`` detector.
+DETECTOR_SAMPLES = 20
 
 
 @dataclass(frozen=True)
@@ -109,21 +124,30 @@ class Schedule:
 
     :param switches: the scheduled changes.
     :param on_change: ``continue``, ``reset`` or ``factor`` (see the module docstring).
-    :param threshold: a net degrades when the mean negative log-likelihood of the latest
-        window exceeds that of the transitions since the last change by this many standard
-        errors (both under the current posterior).
-    :param window: transitions per window (default: the adaptation interval).
+    :param detector: ``nll`` or ``cusum`` (see the module docstring).
+    :param threshold: ``nll``: a net degrades when the mean negative log-likelihood of the
+        latest window exceeds that of the transitions since the last change by this many
+        standard errors (both under the current posterior); ``cusum``: an alarm when a
+        factor's cumulative log Bayes factor passes this many nats. Default: the detector's
+        (:data:`DEFAULT_THRESHOLDS`).
+    :param window: ``nll``'s transitions per window (default: the adaptation interval).
     """
 
     switches: tuple[Switch, ...] = ()
     on_change: str = "continue"
-    threshold: float = DEFAULT_THRESHOLD
+    threshold: float | None = None
     window: int | None = None
+    detector: str = "nll"
 
     def __post_init__(self) -> None:
         if self.on_change not in ON_CHANGE:
             raise ConfigError(f"unknown on_change {self.on_change!r}; valid: "
                               f"{', '.join(ON_CHANGE)}")
+        if self.detector not in DETECTORS:
+            raise ConfigError(f"unknown detector {self.detector!r}; valid: "
+                              f"{', '.join(DETECTORS)}")
+        if self.threshold is None:
+            object.__setattr__(self, "threshold", DEFAULT_THRESHOLDS[self.detector])
         if not self.threshold > 0:
             raise ConfigError(f"change_threshold must be > 0, got {self.threshold!r}")
 
@@ -133,13 +157,17 @@ class Schedule:
         return not self.switches and self.on_change == "continue"
 
     def name(self) -> str:
-        """The schedule in a directory name, e.g. ``switch-2@50-goal_x-1.0_factor`` (and
-        ``_threshold-3`` where the threshold is not the default)."""
+        """The schedule in a directory name, e.g. ``switch-2@50-goal_x-1.0_factor`` (then
+        ``_cusum`` for that detector, and ``_threshold-3`` where the threshold is not the
+        detector's default)."""
         parts = [f"switch-{s}".replace(":", "-").replace("=", "-").replace(",", "_")
                  for s in self.switches]
-        if self.threshold != DEFAULT_THRESHOLD:
-            return "_".join([*parts, self.on_change, f"threshold-{self.threshold:g}"])
-        return "_".join([*parts, self.on_change])
+        parts.append(self.on_change)
+        if self.detector != "nll":
+            parts.append(self.detector)
+        if self.threshold != DEFAULT_THRESHOLDS[self.detector]:
+            parts.append(f"threshold-{self.threshold:g}")
+        return "_".join(parts)
 
     def switch_in(self, episode: int) -> Switch | None:
         """The (first) switch of ``episode``, if any."""
@@ -196,6 +224,51 @@ class ChangeDetector:
         return out
 
 
+class BayesFactorDetector:
+    """Per test task, a CUSUM of the log Bayes factor of each hypothesis (a factor's latents
+    drawn afresh from their prior) on the transitions not yet adapted on, against the
+    current guide (see the module docstring).
+
+    :param structure: the structure whose test guide is adapted.
+    :param context: the task's test context.
+    :param hypotheses: name -> the latent sites it redraws (a factor's, or every site).
+    :param threshold: the alarm's level, in nats.
+    :param seed: the seed of the detector's own draws.
+    """
+
+    def __init__(self, structure: Structure, context: Context,
+                 hypotheses: dict[str, list[str]], threshold: float, seed: int) -> None:
+        self.structure, self.context, self.hypotheses = structure, context, hypotheses
+        self.threshold = threshold
+        self.generator = torch.Generator().manual_seed(seed)
+        self.sums = dict.fromkeys(hypotheses, 0.0)
+        self.left_zero = dict.fromkeys(hypotheses, 0)  # where each sum last left zero
+        self.seen = 0  # transitions scored, each once
+        self.scores: list[dict] = []
+
+    def look(self, data: ReplayBuffer) -> tuple[str, int] | None:
+        """Score the transitions of ``data`` not yet scored; on an alarm, the suspected
+        hypothesis and where its change began (a transition index), the sums back at 0."""
+        n = len(data)
+        if n <= self.seen:
+            return None
+        window = slice_buffer(data, self.seen)
+        factors = log_bayes_factors(self.structure, window, self.context, self.hypotheses,
+                                    DETECTOR_SAMPLES, self.generator)
+        for h, lbf in factors.items():
+            if self.sums[h] == 0.0:
+                self.left_zero[h] = self.seen
+            self.sums[h] = max(0.0, self.sums[h] + lbf)
+        self.seen = n
+        self.scores.append({"transitions": n, **{h: round(v, 2) for h, v in self.sums.items()}})
+        suspect = max(self.sums, key=self.sums.get)
+        if self.sums[suspect] <= self.threshold:
+            return None
+        began = self.left_zero[suspect]
+        self.sums = dict.fromkeys(self.hypotheses, 0.0)
+        return suspect, began
+
+
 def recovery_steps(rewards: list[float], switch_step: int, window: int = 10,
                    level: float = 0.9) -> int | None:
     """Steps after ``switch_step`` until the per-step reward is back to the agent's own level
@@ -227,10 +300,11 @@ class ChangeHandling:
     :param contexts: each test task's context.
     :param schedule: the changes and how to handle them.
     :param every: steps between adaptation rounds (the default window).
+    :param seeds: each task's seed of the ``cusum`` detector's draws.
     """
 
     def __init__(self, model: Any, contexts: list[Context], schedule: Schedule,
-                 every: int) -> None:
+                 every: int, seeds: list[int] | None = None) -> None:
         self.schedule = schedule
         adapter = getattr(model, "adapter", None)
         if adapter is None:
@@ -250,8 +324,17 @@ class ChangeHandling:
                 "structure has none per factor (no <factor>_values plates; the joint model has "
                 "one latent per task): use --on-change reset")
         has_latents = self.structure is not None and self.structure.has_latents
-        self.detectors = [ChangeDetector(self.structure, c, schedule.threshold, self.window)
-                          if has_latents else None for c in contexts]
+        seeds = list(range(len(contexts))) if seeds is None else seeds
+        if has_latents and schedule.detector == "cusum":
+            every_site = [name for name, _ in
+                          self.structure.test_guide.prototype_trace.iter_stochastic_nodes()]
+            hypotheses = dict(self.sites) or {"all": every_site}  # (one latent per task)
+            self.detectors = [BayesFactorDetector(self.structure, c, hypotheses,
+                                                  schedule.threshold, seed)
+                              for c, seed in zip(contexts, seeds)]
+        else:
+            self.detectors = [ChangeDetector(self.structure, c, schedule.threshold, self.window)
+                              if has_latents else None for c in contexts]
         self.data_from = [0] * len(contexts)
         self.detections: list[list[dict]] = [[] for _ in contexts]
 
@@ -263,30 +346,45 @@ class ChangeHandling:
         for i, data in so_far.items():
             detector = self.detectors[i]
             scored = len(detector.scores) if detector is not None else 0
-            degraded = detector.degraded(data) if detector is not None else set()
+            found = self._detect(detector, data)
             if detector is not None and len(detector.scores) > scored:
                 detector.scores[-1].update(episode=episode, step=step)
-            if degraded:
-                reset = self._reset(i, degraded)
-                start = len(data) - self.window  # the window where it showed
-                detector.since = start
+            if found is not None:
+                suspected, start, record = found
+                reset = self._reset(i, suspected)
                 if self.schedule.on_change != "continue":
                     self.data_from[i] = start
-                self.detections[i].append({"episode": episode, "step": step,
-                                           "nets": sorted(degraded), "reset": reset})
+                self.detections[i].append({"episode": episode, "step": step, **record,
+                                           "reset": reset})
             out[i] = slice_buffer(data, self.data_from[i]) if self.data_from[i] else data
         return out
 
-    def _reset(self, index: int, degraded: set[str]) -> list[str]:
+    def _detect(self, detector: Any, data: ReplayBuffer
+                ) -> tuple[list[str], int, dict] | None:
+        """A change in ``data``: the suspected factors, where the change began (a transition
+        index) and what the detection line records; ``None``: no change."""
+        if isinstance(detector, BayesFactorDetector):
+            alarm = detector.look(data)
+            if alarm is None:
+                return None
+            suspect, began = alarm
+            return ([suspect] if suspect in self.sites else []), began, {"factor": suspect}
+        degraded = detector.degraded(data) if detector is not None else set()
+        if not degraded:
+            return None
+        detector.since = len(data) - self.window  # the window where it showed
+        suspected = suspects(self.structure.family, degraded)
+        return suspected, detector.since, {"nets": sorted(degraded)}
+
+    def _reset(self, index: int, factors: list[str]) -> list[str]:
         mode = self.schedule.on_change
         if mode == "continue":
             return []
-        if mode == "reset":
+        if mode == "reset" or not self.sites:
             sites = [name for name, _ in
                      self.structure.test_guide.prototype_trace.iter_stochastic_nodes()]
         else:
-            sites = [site for f in suspects(self.structure.family, degraded)
-                     for site in self.sites.get(f, [])]
+            sites = [site for f in factors for site in self.sites.get(f, [])]
         if sites:
             self.adapter.reset_sites(sites, index)
         return sites
@@ -333,7 +431,8 @@ def summarize_schedule(schedule: Schedule, lines: list[dict]) -> dict:
     switched = [m for m in lines if m.get("switch")]
     detections = [d for m in lines for d in m.get("detections", [])]
     out: dict[str, Any] = {"switches": [str(s) for s in schedule.switches],
-                           "on_change": schedule.on_change, "threshold": schedule.threshold,
+                           "on_change": schedule.on_change, "detector": schedule.detector,
+                           "threshold": schedule.threshold,
                            "window": schedule.window, "switched_episodes": len(switched)}
     if switched:
         def remaining(m: dict) -> int:
@@ -356,19 +455,27 @@ def summarize_schedule(schedule: Schedule, lines: list[dict]) -> dict:
 
 
 def schedule_for(cfg: Any, family: TaskFamily, switches: tuple[str, ...] = (),
-                 on_change: str | None = None, threshold: float | None = None) -> Schedule:
-    """The :class:`Schedule` of a test: the given switches and handling, else the run's
-    config's (``adapt.switches``, ``adapt.on_change``, ``adapt.change_threshold``)."""
+                 on_change: str | None = None, threshold: float | None = None,
+                 detector: str | None = None) -> Schedule:
+    """The :class:`Schedule` of a test: the given switches, handling, detector and its
+    threshold, else the run's config's (``adapt.switches``, ``adapt.on_change``,
+    ``adapt.detector``, ``adapt.change_threshold`` or ``adapt.cusum_threshold``)."""
     adapt = getattr(cfg, "adapt", None)
     texts = tuple(switches) or tuple(getattr(adapt, "switches", ()) or ())
     steps = getattr(getattr(cfg, "loop", None), "episode_steps", 10**9)
+    given = {"--change-threshold": threshold, "--detector": detector}
+    detector = detector or getattr(adapt, "detector", "nll")
+    if threshold is None:
+        key = "cusum_threshold" if detector == "cusum" else "change_threshold"
+        threshold = getattr(adapt, key, None)
     schedule = Schedule(
         switches=tuple(parse_switch(t, family, steps) for t in texts),
         on_change=on_change or getattr(adapt, "on_change", "continue"),
-        threshold=threshold if threshold is not None else getattr(adapt, "change_threshold",
-                                                                  DEFAULT_THRESHOLD),
+        threshold=threshold, detector=detector,
     )
-    if threshold is not None and schedule.is_plain:  # a plain test detects nothing
-        raise ConfigError("--change-threshold sets when a change is detected; it needs a "
-                          "--switch or --on-change reset|factor")
+    for flag, value in given.items():
+        if value is not None and schedule.is_plain:  # a plain test detects nothing
+            what = "when" if flag == "--change-threshold" else "how"
+            raise ConfigError(f"{flag} sets {what} a change is detected; it needs a "
+                              "--switch or --on-change reset|factor")
     return schedule

@@ -16,6 +16,14 @@ tables, the adaptation learning-rate tables) and keeps what each printed and ``g
 ``docs/`` after them in ``OUT/reports/``, which ``compare`` then compares too (a rebuilt report
 that differs from its committed file shows as a changed file in ``git status``).
 
+``readapt BEFORE OUT`` is the check for a change that is meant to alter fits but not what a
+fitted run does at test time: it copies BEFORE's fitted runs into OUT, adapts and evaluates
+each again, as ``run`` did, with the installed code, and compares the first episode's return
+of every task of every plain adaptation with BEFORE's (``oracle_fraction`` may differ: the
+oracle is not part of what the agent does)::
+
+    python scripts/same_behaviour.py readapt /tmp/before /tmp/readapted
+
 ``compare`` prints the first differences and exits 1 where there are any. About 25 minutes
 on a 2-core AMD EPYC.
 """
@@ -25,6 +33,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -102,11 +111,43 @@ def reports(out: Path) -> None:
     status = subprocess.run(["git", "status", "--porcelain", "--", "docs"], cwd=root,
                             check=True, capture_output=True, text=True).stdout
     (out / "reports" / "git_status.txt").write_text(status)
+    diff = subprocess.run(["git", "diff", "--", "docs"], cwd=root, check=True,
+                          capture_output=True, text=True).stdout
+    (out / "reports" / "git_diff.txt").write_text(diff)  # (an ulp of a p-value differs by CPU)
     digest_path = out / "digest.json"
     files = json.loads(digest_path.read_text()) if digest_path.exists() else {}
     files.update({f"reports/{p.name}": p.read_text()
                   for p in sorted((out / "reports").iterdir())})
     digest_path.write_text(json.dumps(files, indent=1, sort_keys=True))
+
+
+def readapt(before: Path, out: Path) -> int:
+    out.mkdir(parents=True, exist_ok=False)
+    os.environ["GHP_PYRO_CACHE"] = str(out / "cache")
+    same, differ = 0, []
+    for run in sorted(p for p in before.iterdir() if (p / "config.yaml").exists()):
+        copy = out / run.name
+        shutil.copytree(run, copy, ignore=shutil.ignore_patterns("adapt", "evaluation.json"))
+        episodes = ["--episodes", "1"] if run.name.startswith("cpu_") else []
+        _ghp("adapt", "--run-dir", str(copy), "--task", "holdout", *episodes, "--threads", "1",
+             "--quiet")
+        _ghp("evaluate", "--run-dir", str(copy), *episodes, "--threads", "1", "--quiet")
+        for old in sorted((run / "adapt").glob("*/metrics.jsonl")):
+            if "switch" in old.parent.name:
+                continue
+            new = copy / old.relative_to(run)
+            firsts = [{m["task"]: m["return"] for m in (json.loads(x) for x in
+                                                          p.read_text().splitlines())
+                       if m["episode"] == 0} for p in (old, new)]
+            for task, ret in firsts[0].items():
+                if firsts[1].get(task) == ret:
+                    same += 1
+                else:
+                    differ.append(f"{new.relative_to(out)} {task}: {ret} -> {firsts[1].get(task)}")
+    for line in differ:
+        print(line)
+    print(f"first episodes: {same} the same, {len(differ)} different")
+    return 1 if differ else 0
 
 
 def _stripped(value):
@@ -173,11 +214,13 @@ def compare(before: Path, after: Path) -> int:
 if __name__ == "__main__":
     if len(sys.argv) == 3 and sys.argv[1] == "run":
         run(Path(sys.argv[2]))
+    elif len(sys.argv) == 4 and sys.argv[1] == "readapt":
+        sys.exit(readapt(Path(sys.argv[2]), Path(sys.argv[3])))
     elif len(sys.argv) == 3 and sys.argv[1] == "reports":
         reports(Path(sys.argv[2]))
     elif len(sys.argv) == 4 and sys.argv[1] == "compare":
         sys.exit(compare(Path(sys.argv[2]), Path(sys.argv[3])))
     else:
-        print("usage: same_behaviour.py run OUT | reports OUT | compare BEFORE AFTER",
-              file=sys.stderr)
+        print("usage: same_behaviour.py run OUT | reports OUT | readapt BEFORE OUT | "
+              "compare BEFORE AFTER", file=sys.stderr)
         sys.exit(2)

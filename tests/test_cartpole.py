@@ -1,6 +1,7 @@
 import dataclasses
 import json
 import math
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -139,3 +140,73 @@ def test_an_oracle_return_is_its_tasks_alone_and_is_shared_between_runs(tmp_path
     # another seed is another oracle
     other = oracle_returns(dataclasses.replace(cfg, seed=1), family, env, [a], "train", None)
     assert len(list(shared_cache_dir().glob("*.json"))) == 3 and other[0] is not None
+
+
+def test_an_episode_and_its_oracle_start_from_the_same_state(monkeypatch, smoke_run):
+    """The fit's and the adaptation's episodes are scored against the oracle reset with the
+    episode's own seed, so both start from one state."""
+    from ghp_pyro import adaptation, loop, oracle
+    from ghp_pyro.adaptation import FittedRun
+    from ghp_pyro.config import resolve
+    from ghp_pyro.envs.families import get_family
+
+    cfg = resolve("cartpole-swingup", "smoke")
+    family = get_family(cfg.env)
+    task = family.split("holdout")[0]
+    (played,) = oracle._plan_oracle(cfg, family, family.make_env(task), [task], "test",
+                                    start_seeds=[1234])
+    start, _ = family.make_env(task).reset(seed=1234)
+    assert np.array_equal(played.obs[0], start)
+
+    episode_seeds, oracle_seeds = [], []
+    for module in (loop, adaptation):
+        run_tasks = module.run_tasks
+
+        def recording(envs, fam, tasks, policy, steps, seeds, *rest, run_tasks=run_tasks):
+            episode_seeds.append(list(seeds))
+            return run_tasks(envs, fam, tasks, policy, steps, seeds, *rest)
+
+        monkeypatch.setattr(module, "run_tasks", recording)
+    oracle_returns = oracle.oracle_returns
+
+    def recorded(*args, start_seeds=None, **kwargs):
+        oracle_seeds.append(list(start_seeds))
+        return oracle_returns(*args, start_seeds=start_seeds, **kwargs)
+
+    monkeypatch.setattr(loop, "oracle_returns", recorded)
+    monkeypatch.setattr(adaptation, "oracle_returns", recorded)
+    run = FittedRun.load(smoke_run)
+    run.adapt("holdout", episodes=2, out_name="paired")
+    assert episode_seeds == oracle_seeds and len(oracle_seeds) == 2
+    assert episode_seeds[0] != episode_seeds[1]  # each episode its own start, its own oracle
+    episode_seeds.clear(), oracle_seeds.clear()
+    loop.fit(cfg, family, smoke_run.parent / "paired_fit")
+    assert episode_seeds == oracle_seeds and len(oracle_seeds) == len(loop.batches(
+        loop.schedule(cfg, family.split("train")), 0))
+
+
+def test_an_edit_to_an_envs_reward_changes_the_oracle_cache_key(tmp_path, monkeypatch):
+    import shutil
+
+    from ghp_pyro import oracle
+    from ghp_pyro.config import resolve
+    from ghp_pyro.envs.families import get_family
+
+    package = tmp_path / "ghp_pyro"
+    shutil.copytree(Path(oracle.__file__).parent, package,
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    before = oracle.code_version(package)
+    assert before == oracle.code_version(package)  # the same sources, the same version
+    cartpole = package / "envs" / "cartpole.py"
+    text = cartpole.read_text()
+    assert "def cartpole_reward(" in text
+    cartpole.write_text(text.replace("def cartpole_reward(", "def cartpole_reward(  ", 1))
+    assert oracle.code_version(package) != before
+    # and the key of every cached return carries it
+    cfg = resolve("cartpole-swingup", "smoke")
+    task = get_family("cartpole-swingup").split("train")[0]
+    keys = []
+    for root in (None, package):
+        monkeypatch.setattr(oracle, "_CODE_VERSION", [oracle.code_version(root)])
+        keys.append(oracle._oracle_key(cfg, task, "train"))
+    assert keys[0] != keys[1] and keys[0]["code"] == oracle.code_version()

@@ -405,7 +405,7 @@ def test_specialist_steps_set_each_per_task_models_training():
     for specialist_steps, expected in ((None, cfg.train.steps), (3, 3)):
         cfg.train.specialist_steps = specialist_steps
         learner = make_learner(cfg, family, tasks, *env_dims(env))
-        learner.train(buffer, seed=0)
+        learner.train(buffer, round_index=0)
         assert [adam_steps(t) for t in learner.trainers] == [{expected}] * len(tasks)
 
 
@@ -481,7 +481,7 @@ def test_saving_a_run_after_another_cleared_the_store_is_a_clear_error(smoke_run
 
     run = FittedRun.load(smoke_run)
     buffer = fit_buffer(smoke_run)
-    run.learner.train(buffer, seed=0)
+    run.learner.train(buffer, round_index=0)
     assert None not in run.learner.state_dict()["optimizers"][0]
     pyro.clear_param_store()  # what loading another run does
     with pytest.raises(RunError, match="save a run before loading another"):
@@ -621,3 +621,29 @@ def test_a_fit_plans_with_the_true_reward_where_the_family_knows_it(tmp_path, mo
                config, "--run-dir", ant, "--quiet")
     assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
     assert "has no known reward" in r.output and not ant.exists()
+
+
+@pytest.mark.parametrize("structure", ["structured", "specialist"])
+def test_a_training_rounds_minibatches_and_its_elbo_noise_are_separate_streams(monkeypatch,
+                                                                                structure):
+    """The bootstrap indices come from a generator of their own purpose, the ELBO's latent
+    and guide draws from the global stream of another: never the same numbers."""
+    from ghp_pyro.buffer import ReplayBuffer
+    from ghp_pyro.episodes import env_dims, seed_for
+    from ghp_pyro.inference import Trainer
+    from ghp_pyro.learners import make_learner
+
+    cfg = resolve("cartpole-swingup", "smoke", structure=structure)
+    family = get_family(cfg.env)
+    tasks = family.split("train")
+    learner = make_learner(cfg, family, tasks, *env_dims(family.make_env(tasks[0])))
+    seen = []
+
+    def fit(self, data, steps, batch_size, generator=None):
+        seen.append((generator.initial_seed(), torch.initial_seed()))
+        return [0.0]
+
+    monkeypatch.setattr(Trainer, "fit", fit)
+    learner.train(ReplayBuffer(family, tasks), 3)
+    bootstrap, noise = seed_for(cfg, "bootstrap", 3), seed_for(cfg, "train", 3)
+    assert bootstrap != noise and seen[0] == (bootstrap, noise)

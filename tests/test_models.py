@@ -231,3 +231,152 @@ def test_multi_tensor_adam_steps_as_pyro_adam_and_shares_its_checkpoint_format()
         assert float(ours_state["step"]) == float(their_state["step"]) == 30
         assert torch.allclose(ours_state["exp_avg_sq"], their_state["exp_avg_sq"],
                               rtol=1e-3, atol=1e-9)
+
+
+# ---------------------------------------------------------------------------------------------
+# Test-time inference of several tasks together is each task's alone (float64, same noise)
+
+
+@pytest.fixture
+def float64_structure(monkeypatch):
+    """An untrained structured model in float64, whose guide draws are fixed per (particle,
+    task, dim): the same noise for a task whether it is adapted alone or beside others."""
+    ids: list[int] = []  # the task of each test context in the next draws
+
+    def same_draws(shape, dtype, device):
+        *lead, n, d = shape
+        p = int(torch.tensor(lead).prod()) if lead else 1
+        tasks = torch.tensor(ids) if n == len(ids) else torch.arange(n)
+        grid = torch.stack(torch.meshgrid(torch.arange(p), tasks, torch.arange(d),
+                                          indexing="ij")).to(dtype)
+        return torch.sin(1.3 + 0.7 * grid[0] + 2.1 * grid[1] + 0.37 * grid[2]).reshape(
+            shape).to(device)
+
+    default = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        pyro.clear_param_store()
+        pyro.set_rng_seed(0)
+        structure = STRUCTURES["structured"](SYNTHETIC, SYNTHETIC.splits()["train"], 2, 1,
+                                             CONFIG)
+    finally:
+        torch.set_default_dtype(default)
+    monkeypatch.setattr(torch.distributions.normal, "_standard_normal", same_draws)
+    return structure, ids
+
+
+def _row(adapter: Adapter, index: int) -> dict:
+    """Test task ``index``'s posterior and optimizer state, row by row, by parameter name
+    (``locs.z_goal``: the structure's own prefix left out)."""
+    out = {}
+    for param, dim in adapter.structure.test_guide.task_rows().items():
+        name = pyro.get_param_store().param_name(param).split(".test_guide.")[1]
+        out[name] = {"value": param.detach().select(dim, index).clone(),
+                     **adapter.optim.row_state(param, index)}
+    return out
+
+
+def _assert_same_rows(a: dict, b: dict) -> None:
+    assert set(a) == set(b)
+    for name in a:
+        assert set(a[name]) == set(b[name]), name
+        for key, value in a[name].items():
+            if key == "step":
+                assert value == b[name][key], (name, value, b[name][key])
+            else:
+                torch.testing.assert_close(value, b[name][key], rtol=1e-12, atol=1e-12)
+
+
+def test_a_task_whose_episode_ends_early_keeps_its_state_as_if_adapted_alone(float64_structure):
+    structure, ids = float64_structure
+    a, b = SYNTHETIC.splits()["weak"][:2]
+    data = {0: buffer_of([a], 60, seed=400), 1: buffer_of([b], 90, seed=500)}
+
+    def adapt(tasks: list[int], rounds: list[set[int]]) -> list[dict]:
+        """Task 1's rows after every round; each task's minibatches drawn by its own round."""
+        ids[:] = tasks
+        adapter = Adapter(structure, lr=2e-2, num_tasks=len(tasks))
+        own_rounds = dict.fromkeys(range(len(tasks)), 0)
+        history = []
+        for active in rounds:
+            gens = {i: torch.Generator().manual_seed(1000 * tasks[i] + own_rounds[i])
+                    for i in active}
+            adapter.step_tasks({i: data[tasks[i]] for i in sorted(active)}, iterations=4,
+                               batch_size=32, generators=gens)
+            for i in active:
+                own_rounds[i] += 1
+            history.append(_row(adapter, tasks.index(1)))
+        return history
+
+    # task 1 ends its episode after 3 rounds; task 0 goes on for 4 more; both in the next
+    together = adapt([0, 1], [{0, 1}] * 3 + [{0}] * 4 + [{0, 1}] * 2)
+    alone = adapt([1], [{0}] * 5)
+    for k, expected in enumerate([alone[0], alone[1], alone[2], *[alone[2]] * 4, alone[3],
+                                  alone[4]]):
+        _assert_same_rows(together[k], expected)
+    assert together[-1]["locs.z_goal"]["step"] == 20  # 5 rounds of 4
+
+
+def test_a_reset_row_steps_as_under_a_fresh_optimizer(float64_structure):
+    structure, ids = float64_structure
+    a, b = SYNTHETIC.splits()["weak"][:2]
+    data = {0: buffer_of([a], 60, seed=400), 1: buffer_of([b], 90, seed=500)}
+    ids[:] = [0, 1]
+    adapter = Adapter(structure, lr=2e-2, num_tasks=2)
+    for r in range(5):  # 100 steps of both tasks: moments and step counts built up
+        adapter.step_tasks(data, iterations=20, batch_size=32,
+                           generators={i: torch.Generator().manual_seed(r + 10 * i) for i in data})
+    sites = [name for name, _ in structure.test_guide.prototype_trace.iter_stochastic_nodes()]
+    adapter.reset_sites(sites, 1)
+    reset = {name: p.detach().clone() for name, p in pyro.get_param_store().named_parameters()
+             if ".test_guide." in name}
+
+    def ten_updates(adapter: Adapter) -> list[dict]:
+        rows = []
+        for step in range(10):
+            adapter.step_tasks(data, iterations=1, batch_size=32, generators={
+                i: torch.Generator().manual_seed(100 + step + 10 * i) for i in data})
+            rows.append(_row(adapter, 1))
+        return rows
+
+    after_reset = ten_updates(adapter)
+    fresh = Adapter(structure, lr=2e-2, num_tasks=2)  # a fresh guide and optimizer...
+    with torch.no_grad():
+        for name, p in pyro.get_param_store().named_parameters():
+            if name in reset:
+                p.copy_(reset[name])  # ...in the reset guide's state
+    for ours, theirs in zip(after_reset, ten_updates(fresh)):
+        _assert_same_rows(ours, theirs)
+    first = after_reset[0]["locs.z_goal"]
+    (start,) = [value for name, value in reset.items() if name.endswith(".test_guide.locs.z_goal")]
+    moved = (first["value"] - start[1]).abs()
+    assert moved.max() <= 2e-2 * (1 + 1e-6)  # Adam's first step moves by at most lr
+
+
+def test_the_cusum_detector_stays_quiet_without_a_change_and_names_the_changed_factor(trained):
+    """On a trained structured model: looks at a task's own transitions, adapted on as they
+    come, raise no alarm; when the goal changes, the first look at the new transitions alarms,
+    suspects the reward's factor and dates the change to where its sum last left zero, at
+    most two looks before the change. (The threshold
+    here is this model's; the default is chosen on the cartpole's training tasks.)"""
+    from ghp_pyro.switching import BayesFactorDetector, factor_sites
+
+    structure = use(trained, "structured")
+    task = SYNTHETIC.splits()["weak"][0]
+    changed = SYNTHETIC.task(gain=task["gain"], goal=0.6 if task["goal"] != 0.6 else -0.6)
+    adapter = Adapter(structure, lr=2e-2)
+    detector = BayesFactorDetector(structure, adapter.context, factor_sites(structure), 20.0,
+                                   seed=0)
+    before, after = transitions(task, 60, seed=600), transitions(changed, 60, seed=700)
+    data = ReplayBuffer(SYNTHETIC, [task])
+    alarms = []
+    for look in range(8):  # 10 transitions a look: 6 of the task, then 2 of the changed one
+        source, start = (before, 10 * look) if look < 6 else (after, 10 * (look - 6))
+        data.add(task, *(column[start: start + 10] for column in source))
+        alarm = detector.look(data)
+        if alarm is not None:
+            alarms.append((look, *alarm))
+        adapter.step(data, iterations=200)
+    assert max(max(s[f] for f in ("gain", "goal")) for s in detector.scores[:6]) < 20.0
+    look, suspect, began = alarms[0]
+    assert (look, suspect) == (6, "goal") and 40 <= began <= 60, (alarms, detector.scores)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import gymnasium
 import numpy as np
 import pytest
@@ -450,3 +452,22 @@ def test_planning_with_the_true_reward_scores_each_tasks_predicted_states(per_ta
             - grid[..., 1])
     want = (want.transpose(0, 1) if per_task else want).reshape(members, -1)
     torch.testing.assert_close(got, want)
+
+
+def test_a_rollout_that_blew_up_is_never_an_elite() -> None:
+    """A return of +inf (a model that blew up, here wherever the first action is above 0.5)
+    or NaN ranks below every finite one: the planner chooses the best finite plan."""
+    def reward(o, a, o2, z):
+        r = -(a[..., 0] - 0.2).abs()
+        r = torch.where(a[..., 0] > 0.5, torch.inf, r)
+        return torch.where(a[..., 0] < -0.5, torch.nan, r)
+
+    torch.manual_seed(0)
+    planner = CEMPlanner(_line_model(reward), [-1.0], [1.0],
+                         CEMConfig(population=200, horizon=2, iterations=4, particles=1))
+    result = planner.rollout(torch.zeros(1), torch.tensor([[[0.9], [0.9]], [[-0.9], [0.0]],
+                                                            [[0.2], [0.2]]]))
+    assert result.returns.tolist()[:2] == [-math.inf, -math.inf]
+    assert math.isfinite(result.returns[2])
+    action = planner.plan(torch.zeros(1))
+    assert -0.5 <= action.item() <= 0.5, action

@@ -41,6 +41,10 @@ def test_a_switch_is_parsed_against_the_family():
              for threshold in (5.0, 3.0)}
     assert len(names) == 4
     assert Schedule((s,), "factor", 3.0).name().endswith("_factor_threshold-3")
+    # the cusum detector names itself, its threshold (nats) only where not its default
+    assert Schedule((s,), "factor", detector="cusum").name().endswith("_factor_cusum")
+    assert Schedule((s,), "factor", 9.0, detector="cusum").name().endswith(
+        "_factor_cusum_threshold-9")
     for text, message in (("100:goal_x=1.0", "step 100 is not inside an episode of 100"),
                           ("50:goal=1.0", "unknown factor 'goal'"),
                           ("50:goal_x=0.3", "goal_x has no value '0.3'"),
@@ -127,7 +131,7 @@ def test_factor_reset_puts_the_suspected_factors_latents_back_at_the_prior(smoke
     adapted = structure.posterior(test=True)  # (copies)
     handling = ChangeHandling(learner.model, learner.contexts,
                               Schedule(on_change="factor"), every=5)
-    assert handling._reset(1, {"reward"}) == ["z_goal_x"]
+    assert handling._reset(1, suspects(CARTPOLE, {"reward"})) == ["z_goal_x"]
     now = structure.posterior(test=True)
     assert torch.equal(now["z_goal_x"][0][1], torch.zeros(4))  # task 1's goal: at the prior
     assert torch.allclose(now["z_goal_x"][1][1], torch.ones(4))
@@ -239,3 +243,25 @@ def test_a_bad_switch_in_a_fits_config_is_one_line_before_the_fit(tmp_path):
     assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
     assert "adapt.switches: --switch '6:goal_x=7.5': goal_x has no value '7.5'" in r.output
     assert not (tmp_path / "run").exists()
+
+
+def test_the_cusum_detector_runs_end_to_end_and_names_its_factor(smoke_run):
+    r = invoke("adapt", "--run-dir", smoke_run, "--episodes", 2, "--switch", "6:goal_x=1.0",
+               "--on-change", "factor", "--detector", "cusum", "--change-threshold", "0.01",
+               "--quiet")
+    assert r.exit_code == 0, r.output
+    out = smoke_run / "adapt" / "holdout_switch-6-goal_x-1.0_factor_cusum_threshold-0.01"
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["schedule"]["detector"] == "cusum"
+    lines = read_jsonl(out / "metrics.jsonl")
+    factors = {f.name for f in CARTPOLE.factors}
+    for m in lines:
+        # every look scored, a CUSUM per factor, never below 0
+        assert m["change_scores"] and all(set(s) == {"step", *factors} for s in
+                                          m["change_scores"])
+        assert all(s[f] >= 0 for s in m["change_scores"] for f in factors)
+        for d in m["detections"]:  # each alarm names the factor whose latent it reset
+            assert d["factor"] in factors and d["reset"] == [f"z_{d['factor']}"]
+    assert (out / "posterior_trace.png").exists()
+    r = invoke("adapt", "--run-dir", smoke_run, "--detector", "cusum", "--quiet")
+    assert r.exit_code == 2 and "--detector sets how a change is detected" in r.output

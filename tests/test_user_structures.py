@@ -271,3 +271,37 @@ def test_a_global_site_marked_for_refitting_gets_a_fresh_guide_at_test_time(tmp_
     wrong = type("Wrong", (cls,), {"refit_at_test": ("z_goal_x",)})
     with pytest.raises(StructureError, match="refit_at_test names 'z_goal_x', not a global"):
         wrong(FAMILY, FAMILY.split("train"), 5, 1, SMALL)
+
+
+def test_a_reset_of_a_refitted_global_site_starts_it_over_whole(tmp_path):
+    """A global site that ``refit_at_test`` names is shared by the test tasks: resetting it
+    for one task puts all of it back at its prior, with a fresh optimizer, and leaves the
+    tasks' own latents alone."""
+
+    cls = load_structure(str(readme_file(tmp_path)))
+    marked = type("Refitted", (cls,), {"refit_at_test": ("mu_goal_x",)})
+    pyro.clear_param_store()
+    pyro.set_rng_seed(0)
+    structure = marked(FAMILY, FAMILY.split("train"), 5, 1, SMALL)
+    tasks = FAMILY.split("holdout")[:1] + FAMILY.split("weak")[:1]
+    data = {}
+    for i, task in enumerate(tasks):
+        g = torch.Generator().manual_seed(i)
+        data[i] = ReplayBuffer(FAMILY, [task])
+        data[i].add(task, torch.randn(40, 5, generator=g), torch.rand(40, 1, generator=g),
+                    torch.randn(40, 5, generator=g), torch.rand(40, generator=g))
+    adapter = Adapter(structure, lr=5e-2, num_tasks=2)
+    start = structure.posterior(test=True)
+    adapter.step_tasks(data, iterations=30, batch_size=16)
+    moved = structure.posterior(test=True)
+    assert (moved["mu_goal_x"][0] - start["mu_goal_x"][0]).abs().min() > 1e-3
+    adapter.reset_sites(["mu_goal_x"], 1)
+    after = structure.posterior(test=True)
+    for part in (0, 1):  # loc and scale, every coordinate
+        torch.testing.assert_close(after["mu_goal_x"][part], start["mu_goal_x"][part])
+        torch.testing.assert_close(after["z_goal_x"][part], moved["z_goal_x"][part])
+    guide = structure.test_guide
+    for part in ("locs", "scales"):
+        param = getattr(guide, part).mu_goal_x_unconstrained
+        state = adapter.optim.row_state(param, 1)
+        assert state["step"] == 0 and all(not v.any() for k, v in state.items() if k != "step")

@@ -70,7 +70,7 @@ def bench_fit(env: str = "cartpole-swingup", structure: str = "structured",
     load_before = os.getloadavg()[0]
 
     start = time.perf_counter()
-    learner.train(buffer, seed_for(cfg, "train", 0))
+    learner.train(buffer, 0)
     train_s = time.perf_counter() - start
 
     agent = learner.agent(envs[0], "train")

@@ -137,7 +137,9 @@ def evaluate_action_sequences(
         returns = particle_returns.mean(2)
     else:
         returns = torch.where(terminated.any(2), penalty, per_candidate(total).mean(2))
-    returns = torch.nan_to_num(returns, nan=-math.inf)
+    # A rollout that blew up (NaN, or an infinite return either way) ranks last, never an elite
+    # while any candidate's return is finite.
+    returns = torch.where(returns.isfinite(), returns, -math.inf)
     result = RolloutResult(
         returns=returns,
         particle_returns=particle_returns,

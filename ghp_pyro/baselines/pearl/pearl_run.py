@@ -214,15 +214,20 @@ class PearlRun(TestableRun):
         return ocfg
 
     def episode_line(self, index: int, phase: str, task: Task, episode: Episode,
-                     total_before: int, wall: float, planning_phase: str) -> dict[str, Any]:
+                     total_before: int, wall: float, planning_phase: str,
+                     start_seed: int | None = None) -> dict[str, Any]:
         """A metrics line, with the oracle fraction where an oracle is known.
 
         :param planning_phase: ``train`` or ``test``: the oracle's planner settings.
+        :param start_seed: the seed the episode's env was reset with, where its oracle starts
+            from the same state (the test episodes); ``None``: the task's one oracle (the
+            training episodes, collected one at a time: an oracle each would cost one more
+            planned episode per episode collected).
         """
         ocfg = self.oracle_config
         score = (None if ocfg is None
                  else oracle.oracle_return(ocfg, self.family, self.env, task, planning_phase,
-                                            self.rd.oracle))
+                                            self.rd.oracle, start_seed))
         return oracle.episode_line(index, phase, task, episode, total_before, wall, score)
 
     # Training -----------------------------------------------------------------------------
@@ -275,7 +280,7 @@ class PearlRun(TestableRun):
             if len(episode):
                 seen.append(context_of(episode.tensors(), cfg.use_next_obs_in_context))
             line = self.episode_line(ep, "adapt", task, episode, clock.total_steps,
-                                     clock.wall(), "test")
+                                     clock.wall(), "test", start_seed=seed)
             line["z_source"] = "posterior" if use_posterior else "prior"
             line["context_transitions"] = len(context)
             line["posterior"] = {"z": [loc.cpu().tolist(), var.sqrt().cpu().tolist()]}
