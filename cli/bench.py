@@ -14,7 +14,8 @@ from ghp_pyro.cli.common import ENV_HELP, PRESET_CHOICE, threads_option, user_er
 COUNT = click.IntRange(min=1)
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(short_help="Benchmarks of the hot paths, measured in one process.",
+             context_settings={"help_option_names": ["-h", "--help"]})
 def bench() -> None:
     """Benchmarks, measured in one process (timings interleaved with their baselines)."""
 
@@ -36,7 +37,7 @@ def _check_device(device: str) -> None:
                                f"valid: {valid}")
 
 
-@bench.command()
+@bench.command(short_help="Full CEM / TS-infinity planning steps against a baseline.")
 @click.option("--obs-dim", type=COUNT, default=4, show_default=True, help="Observation size.")
 @click.option("--act-dim", type=COUNT, default=1, show_default=True, help="Action size.")
 @click.option("--latent-dim", type=click.IntRange(min=0),
@@ -118,7 +119,7 @@ def planner(
     )
 
 
-@bench.command()
+@bench.command(short_help="One SVI step against a hand-written torch step.")
 @click.option("--env", default="crippled-leg-direction-ant", show_default=True,
               help=ENV_HELP + " Its structured model is timed.")
 @click.option("--hidden", default="256,256,256", show_default=True,
@@ -156,7 +157,7 @@ def svi(env: str, hidden: str, ensemble: int, batch_size: int, repeats: int,
     click.echo(f"pair ratio      {result['pair_ratio']:8.3f}  (median of back-to-back pairs)")
 
 
-@bench.command()
+@bench.command(short_help="Bytes and seconds of saving a fit's replay buffer.")
 @click.option("--episodes", type=COUNT, default=372, show_default=True,
               help="Episodes of the synthetic run (default: the paper's Ant budget).")
 @click.option("--steps", type=COUNT, default=1000, show_default=True,
@@ -187,7 +188,7 @@ def storage(episodes: int, steps: int, obs_dim: int, act_dim: int, directory: st
                f"{a['concatenate']:.2f} s (concatenating)")
 
 
-@bench.command("fit")
+@bench.command("fit", short_help="One round of a fit, by its parts.")
 @click.option("--env", default="cartpole-swingup", show_default=True,
               help=ENV_HELP + " The round's.")
 @click.option("--structure", default="structured", show_default=True,
@@ -230,7 +231,7 @@ def fit_round(env: str, structure: str, preset_name: str, seed: int, as_json: bo
                f"{r['roofline_fraction']:.2f}")
 
 
-@bench.command("mbrl")
+@bench.command("mbrl", short_help="Our planner against mbrl-lib's PETS planner.")
 @click.option("--repeats", type=COUNT, default=3, show_default=True,
               help="Timed rounds (one step of each), after a warm-up.")
 @click.option("--propagation", type=click.Choice(["fixed_model", "random_model"]),

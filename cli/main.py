@@ -44,7 +44,7 @@ def main() -> None:
     """
 
 
-@main.command()
+@main.command(short_help="List the task families, their factors and their splits.")
 @click.option("--env", "env_name", default=None, help=ENV_HELP + " Default: all.")
 @click.option("--split-seed", type=click.IntRange(min=0), default=0, show_default=True,
               help="Seed of the task splits.")
@@ -93,7 +93,7 @@ def _latest_run(run_dir: str | None) -> Path:
     return latest.resolve()
 
 
-@main.command()
+@main.command(short_help="Train a GHP-MDP on a family's training tasks (Algorithm 1).")
 @click.option("--env", "env_name", default=None,
               help=ENV_HELP + " Default: the --config file's env, else cartpole-swingup.")
 @click.option("--structure", default=None, help=STRUCTURE_HELP + " Default: structured.")
@@ -108,6 +108,10 @@ def _latest_run(run_dir: str | None) -> Path:
               help="Where nets train and plan (default cpu).")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
               help="YAML file overriding any value of the preset (see `ghp-pyro config`).")
+@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
+              help="Override one setting of the preset (and of --config), e.g. --set "
+                   "loop.rounds=2 --set model.dynamics_hidden=[64,64]; repeatable, checked "
+                   "as a YAML file's values are.")
 @click.option("--resume", is_flag=True,
               help="Continue the run in --run-dir from its last completed round.")
 @click.option("--tensorboard", is_flag=True, help="Also write TensorBoard scalars.")
@@ -115,7 +119,7 @@ def _latest_run(run_dir: str | None) -> Path:
               help=THREADS_HELP + " Recorded in the run's config.yaml; --resume reuses it "
                    "unless given.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, resume,
+def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, sets, resume,
         tensorboard, threads, quiet):
     """Train a GHP-MDP on the training tasks of a family (the paper's Algorithm 1).
 
@@ -126,7 +130,7 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
     on --resume.
     """
     from ghp_pyro import loop
-    from ghp_pyro.config import check_structure_name, resolve
+    from ghp_pyro.config import check_structure_name, parse_sets, resolve
     from ghp_pyro.run_dir import default_run_dir
 
     with user_errors():
@@ -138,6 +142,8 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
                     env_name, preset_name, None, structure=structure, seed=seed)))
             given = {"structure": structure, "seed": seed, "device": device,
                      "preset": preset_name}
+            if sets:
+                fail("--resume continues a run with its own config.yaml; drop --set")
             cfg = loop.resume_config(run_dir, given, get_family(env_name) if env_name else None,
                                      config_file)
             check_cuda(cfg.device)
@@ -146,7 +152,7 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
                            "round was saved): starting it over", err=True)
                 resume = False
         else:
-            cfg = resolve(env_name, preset_name, config_file,
+            cfg = resolve(env_name, preset_name, config_file, parse_sets(sets),
                           structure=structure, seed=seed, device=device)
             if cfg.structure.endswith(".py"):  # from the flag or the file: loads from anywhere
                 path = str(Path(cfg.structure).expanduser().resolve())
@@ -179,7 +185,7 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, re
                f"last round: return {train['return']}{oracle_part(train['oracle_fraction'])}")
 
 
-@main.command()
+@main.command(short_help="Adapt to unseen tasks by inference alone, nets frozen.")
 @click.option("--run-dir", default=None,
               help="A fit's (or pearl's) run directory (default: runs/latest).")
 @click.option("--task", "split", default="holdout", show_default=True,
@@ -247,7 +253,7 @@ def adapt(run_dir, split, episodes, device, quiet, switches, on_change, detector
                    f"{s['false_detections']} false ({s['on_change']})")
 
 
-@main.command()
+@main.command(short_help="Weak and strong generalization: adapt on weak and holdout.")
 @click.option("--run-dir", default=None,
               help="A fit's (or pearl's) run directory (default: runs/latest).")
 @click.option("--episodes", type=click.IntRange(min=1), default=None,
@@ -274,22 +280,27 @@ def evaluate(run_dir, episodes, device, quiet):
                    f"{frac:>14}")
 
 
-@main.command(name="config")
+@main.command(name="config", short_help="Print the resolved configuration as YAML.")
 @click.option("--env", "env_name", default=None,
               help=ENV_HELP + " Default: the --config file's env, else cartpole-swingup.")
 @click.option("--preset", "preset_name", default=None, type=PRESET_CHOICE,
               help="Default: the --config file's preset, else cpu.")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
               help="A YAML file of overrides to apply.")
-def config_cmd(env_name, preset_name, config_file):
+@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
+              help="Override one setting of the preset (and of --config), e.g. --set "
+                   "loop.rounds=2 --set model.dynamics_hidden=[64,64]; repeatable, checked "
+                   "as a YAML file's values are.")
+def config_cmd(env_name, preset_name, config_file, sets):
     """Print the resolved configuration as YAML (a starting point for --config)."""
-    from ghp_pyro.config import resolve
+    from ghp_pyro.config import parse_sets, resolve
 
     with user_errors():
-        click.echo(resolve(env_name, preset_name, config_file).to_yaml(), nl=False)
+        click.echo(resolve(env_name, preset_name, config_file, parse_sets(sets)).to_yaml(),
+                   nl=False)
 
 
-@main.command()
+@main.command(short_help="Draw learning, adaptation and posterior plots of runs.")
 @click.argument("run_dirs", nargs=-1, required=True, type=click.Path(file_okay=False))
 @click.option("--out", default=None, help="Where to write the PNGs (default: the first run).")
 @click.option("--sites", default=None,

@@ -44,7 +44,8 @@ def _iteration_postfix(line: dict) -> str:
     return f"return {line['return']:.2f}{extra}"
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(short_help="Train PEARL, the model-free baseline, on a family's tasks.",
+               context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--env", "env_name", default=None, help=f"{ENV_HELP} Default: {DEFAULT_ENV}.")
 @click.option("--preset", "preset_name", default=None,
               help="smoke: seconds (tests); cpu: the cartpole family on a 2-core CPU in about "

@@ -17,7 +17,8 @@ from ghp_pyro.config import STRUCTURE_NAMES
 STRUCTURES = ",".join(STRUCTURE_NAMES)
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(short_help="Fit and evaluate every structure with every seed, in parallel.",
+               context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--env", "env_name", default=None,
               help=ENV_HELP + " Default: the --config file's env, else cartpole-swingup.")
 @click.option("--structures", default=STRUCTURES, show_default=True,

@@ -29,6 +29,7 @@ def _setting(name: str, help: str) -> Callable:
 
 
 @click.command(
+    short_help="The didactic example: infer the cartpole's hidden parameters.",
     context_settings={"help_option_names": ["-h", "--help"]},
     help="Infer the cartpole's hidden parameters (action scale, pole length, goal) from the "
     "known dynamics and reward, and control by CEM under the posterior; the goal moves in "

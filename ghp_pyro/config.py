@@ -312,20 +312,51 @@ def preset(env: str = DEFAULT_ENV, name: str = "cpu", **top: Any) -> Config:
     return dataclasses.replace(cfg, env=family.name, preset=name, **top)
 
 
+def parse_sets(texts: tuple[str, ...] | list[str]) -> dict[str, Any]:
+    """``--set KEY=VALUE`` settings as the nested mapping a YAML file would hold: ``KEY`` a
+    dotted path (``loop.rounds``), ``VALUE`` read as YAML (``2``, ``[64, 64]``, ``true``).
+
+    :raises ConfigError: for a setting not of that form, in one line.
+    """
+    out: dict[str, Any] = {}
+    for text in texts:
+        key, sep, raw = text.partition("=")
+        path = key.strip().split(".")
+        if not sep or not all(path):
+            raise ConfigError(f"--set {text!r}: expected KEY=VALUE, e.g. loop.rounds=2")
+        try:
+            value = yaml.safe_load(raw) if raw.strip() else raw
+        except yaml.YAMLError:
+            value = raw  # as text, as a YAML file's unquoted string
+        node = out
+        for part in path[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {text!r}: {part} is set to a value above")
+        node[path[-1]] = value
+    return out
+
+
 def resolve(
     env: str | None = None,
     preset_name: str | None = None,
     config_file: str | Path | None = None,
+    sets: dict[str, Any] | None = None,
     **top: Any,
 ) -> Config:
-    """Preset, then the YAML file's values, then the given top-level options.
+    """Preset, then the YAML file's values, then the ``--set`` ones (:func:`parse_sets`),
+    then the given top-level options.
 
     The family and the preset come from the arguments, else from the file's ``env`` and
     ``preset`` keys, else ``cartpole-swingup`` and ``cpu``: the preset's values must be those
     of the family and preset the config says it has. An argument that contradicts the file is
-    a :class:`ConfigError`.
+    a :class:`ConfigError`; a ``--set`` key is checked as a file's is.
     """
+    for key in ("env", "preset"):
+        if key in (sets or {}):
+            raise ConfigError(f"--set {key}: the {key} has its own option, --{key}")
     data = read_yaml(config_file) if config_file is not None else {}
+    data = merge(data, sets or {})
     env = _agree("env", env, data.get("env"), config_file, canon=lambda n: get_family(n).name)
     preset_name = _agree("preset", preset_name, data.get("preset"), config_file)
     cfg = preset(env or DEFAULT_ENV, preset_name or "cpu")

@@ -13,6 +13,35 @@ def test_help_lists_commands():
     for command in ("fit", "adapt", "evaluate", "plot", "config", "tasks", "bench", "pearl",
                     "sweep", "toy"):
         assert f"  {command} " in result.output, command
+    for group in ([], ["bench"]):  # each command's summary whole, never cut with "..."
+        listing = CliRunner().invoke(main, [*group, "--help"]).output.split("Commands:")[1]
+        assert "..." not in listing, listing
+
+
+def test_set_overrides_one_setting_and_a_bad_key_is_one_line(tmp_path):
+    run = tmp_path / "run"
+    r = CliRunner().invoke(main, ["fit", "--preset", "smoke", "--set", "loop.rounds=1",
+                                  "--set", "model.dynamics_hidden=[8, 8]", "--run-dir",
+                                  str(run), "--quiet"])
+    assert r.exit_code == 0, r.output
+    import yaml
+
+    saved = yaml.safe_load((run / "config.yaml").read_text())
+    assert saved["loop"]["rounds"] == 1 and saved["model"]["dynamics_hidden"] == [8, 8]
+    lines = (run / "metrics.jsonl").read_text().splitlines()
+    assert {json.loads(x)["phase"] for x in lines} == {"random", "train"}
+    assert len(lines) == 2 * 10  # one random pass and one round of the 10 training tasks
+    for sets, words in ((["loop.bogus=1"], "unknown key(s) bogus in config.loop"),
+                        (["rounds"], "expected KEY=VALUE"),
+                        (["env=direction-ant"], "its own option, --env")):
+        bad = tmp_path / "bad"
+        r = CliRunner().invoke(main, ["fit", "--preset", "smoke", "--run-dir", str(bad),
+                                      *[x for s in sets for x in ("--set", s)]])
+        assert r.exit_code == 2 and words in r.output, r.output
+        assert len(r.output.strip().splitlines()) == 1 and not bad.exists()
+    r = CliRunner().invoke(main, ["fit", "--resume", "--run-dir", str(run), "--set",
+                                  "loop.rounds=2"])
+    assert r.exit_code == 2 and "drop --set" in r.output, r.output
 
 
 def test_tasks_json_lists_three_families():
