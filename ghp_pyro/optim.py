@@ -161,12 +161,14 @@ class TaskRowsAdam(MultiTensorAdam):
     def __call__(self, params: Iterable[torch.Tensor], *args: Any, **kwargs: Any) -> None:
         params = [p for p in params if p.grad is not None]
         moving = {id(p): self._moving(p) for p in params}
-        counts = sorted({int(c) for p in params for c in self._counts(p)[moving[id(p)]]})
+        # each row's count before this step: a row steps once, in the pass of its own count
+        before = {id(p): self._counts(p).clone() for p in params}
+        counts = sorted({int(c) for p in params for c in before[id(p)][moving[id(p)]]})
         for count in counts:  # (one pass where every moving row has the same history)
-            chosen = [p for p in params if (self._counts(p)[moving[id(p)]] == count).any()]
+            chosen = [p for p in params if (before[id(p)][moving[id(p)]] == count).any()]
             kept = {}
             for p in chosen:
-                keep = ~moving[id(p)] | (self._counts(p) != count)
+                keep = ~moving[id(p)] | (before[id(p)] != count)
                 kept[id(p)] = (keep, self._snapshot(p, keep))
                 state = self._adam.state.get(p) if self._adam is not None else None
                 if state and "step" in state:

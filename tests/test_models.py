@@ -380,3 +380,39 @@ def test_the_cusum_detector_stays_quiet_without_a_change_and_names_the_changed_f
     assert max(max(s[f] for f in ("gain", "goal")) for s in detector.scores[:6]) < 20.0
     look, suspect, began = alarms[0]
     assert (look, suspect) == (6, "goal") and 40 <= began <= 60, (alarms, detector.scores)
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_task_rows_adam_steps_each_row_as_its_own_adam(monkeypatch, fused):
+    """Rows of different histories (one task absent for a step, another reset) in one
+    parameter, beside a parameter shared by the tasks: each row moves exactly as a torch Adam
+    of its own row alone, once per step."""
+    from ghp_pyro import optim
+    from ghp_pyro.optim import TaskRowsAdam
+
+    monkeypatch.setattr(optim, "_has_fused_adam", lambda p: fused)
+    pyro.clear_param_store()
+    rows = pyro.param("rows", torch.arange(6.0).reshape(3, 2).double())
+    shared = pyro.param("shared", torch.ones(2).double())
+    adam = TaskRowsAdam({"lr": 0.1}, {rows.unconstrained(): 0})
+    alone = [torch.nn.Parameter(rows.detach()[i].clone()) for i in range(3)]
+    adams = [torch.optim.Adam([p], lr=0.1) for p in alone]
+    grad = torch.tensor([[1.0, -2.0], [0.5, 3.0], [-1.0, 0.25]]).double()
+    # task 0 alone, then all, then 0 and 1 (counts 3, 2, 1), then row 1 reset, then all
+    for step, active in enumerate([{0}, {0, 1, 2}, {0, 1}, "reset 1", {0, 1, 2}, {0, 1, 2}]):
+        if active == "reset 1":
+            adam.reset_rows([rows.unconstrained()], 1)
+            adams[1] = torch.optim.Adam([alone[1]], lr=0.1)
+            continue
+        adam.active = active
+        for p in (rows.unconstrained(), shared.unconstrained()):
+            p.grad = grad * (step + 1) if p is rows.unconstrained() else torch.ones(2).double()
+        adam([rows.unconstrained(), shared.unconstrained()])
+        for i in active:
+            alone[i].grad = grad[i] * (step + 1)
+            adams[i].step()
+        for i in range(3):
+            torch.testing.assert_close(rows.detach()[i], alone[i].detach(), rtol=1e-12,
+                                       atol=1e-12)
+    assert [adam.row_state(rows.unconstrained(), i)["step"] for i in range(3)] == [5, 2, 3]
+    assert adam.row_state(shared.unconstrained(), 0)["step"] == 5
