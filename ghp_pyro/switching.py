@@ -49,7 +49,6 @@ from ghp_pyro.scores import fraction, rounded
 from ghp_pyro.structure import Structure
 
 NETS = {"dynamics": "delta", "reward": "reward"}  # each net's observed site
-DEFAULT_THRESHOLD = AdaptConfig.change_threshold
 #: Each detector's default threshold: standard errors (``nll``), nats (``cusum``).
 DEFAULT_THRESHOLDS = {"nll": AdaptConfig.change_threshold, "cusum": AdaptConfig.cusum_threshold}
 #: The latent draws of each look of the ``cusum`` detector.
