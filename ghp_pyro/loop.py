@@ -105,8 +105,7 @@ def interrupted_before_first_round(run_dir: str | os.PathLike) -> bool:
     evaluation (a fit killed before its first checkpoint)."""
     path = Path(run_dir)
     return ((path / "config.yaml").exists() and (path / "metrics.jsonl").exists()
-            and not any((path / n).exists() for n in ("checkpoint.pt", "summary.json",
-                                                      "evaluation.json")))
+            and not any((path / n).exists() for n in RUN_FILES if n != "metrics.jsonl"))
 
 
 def check_new_run_dir(run_dir: str | os.PathLike) -> None:
