@@ -228,7 +228,7 @@ def adapt(run_dir, split, episodes, device, quiet, switches, on_change, detector
     summary.json in the run directory; with --switch or --on-change,
     adapt/<split>_<schedule>/, with posterior_trace.png (the switch marked).
     """
-    from ghp_pyro.plots import plot_switch_traces
+    from ghp_pyro.latent_plots import about_run, plot_switch_traces
     from ghp_pyro.saved_runs import load_run
     from ghp_pyro.switching import schedule_for
 
@@ -240,7 +240,7 @@ def adapt(run_dir, split, episodes, device, quiet, switches, on_change, detector
         if "schedule" in summary:  # the posterior's way through each switched episode
             out = run.adaptation_dir(split, schedule)
             plot_switch_traces(run.rd.read_metrics(out / "metrics.jsonl"), run.cfg.adapt.every,
-                               out / "posterior_trace.png")
+                               out / "posterior_trace.png", about=f"{about_run(run)}, {split}")
     click.echo(f"{split}: return {summary['return']}, first episode "
                f"{summary['first_episode_return']}{oracle_part(summary['oracle_fraction'])}")
     if "schedule" in summary:

@@ -1,7 +1,10 @@
-"""Plots of runs: learning curves, adaptation curves and latent posteriors (PNG).
+"""Plots of runs: learning curves, adaptation curves, latent posteriors and the claims (PNG).
 
 Curves follow the paper's figures: return against total environment steps on a log axis,
-the mean over seeds and tasks with a 95% bootstrap interval, one line per structure.
+the mean over seeds and tasks with a 95% bootstrap interval, one line per structure, in its
+colour (:mod:`ghp_pyro.palette`). Each ``*_figure`` function returns its matplotlib figure
+unsaved (a title naming the family, preset and seeds; labelled axes; the legend outside the
+axes); :func:`plot_runs` and ``plot_*`` write them.
 """
 
 from __future__ import annotations
@@ -13,17 +16,20 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import matplotlib
+import numpy as np
+from matplotlib.lines import Line2D
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from ghp_pyro import claims  # noqa: E402
-from ghp_pyro.claims import bootstrap_interval  # noqa: E402
-from ghp_pyro.config import read_yaml  # noqa: E402
-from ghp_pyro.envs.families import DEFAULT_ENV  # noqa: E402
-from ghp_pyro.run_dir import RunDir, RunError, structure_of  # noqa: E402
+from ghp_pyro import claims, palette
+from ghp_pyro.claims import bootstrap_interval
+from ghp_pyro.config import read_yaml
+from ghp_pyro.envs.families import DEFAULT_ENV
+from ghp_pyro.latent_plots import (  # noqa: F401  (plot_switch_traces: the README's import)
+    plot_switch_traces,
+    posterior_sites,
+    posteriors_figure,
+    switch_traces_figure,
+)
+from ghp_pyro.run_dir import RunDir, RunError, structure_of
 
 
 def learning_curves(runs: list[RunDir]) -> dict[str, list[tuple[float, float, float, float]]]:
@@ -107,22 +113,15 @@ def plot_runs(inputs: PlotInputs, posterior_run: Any = None, sites: list[str] | 
     :param sites: the latent sites drawn in ``posteriors.png`` (default: all).
     """
     runs, out, tested = inputs.runs, inputs.out, inputs.tested
-    several = tested is not None
-    posterior = posterior_run
-    chosen = posterior_sites(posterior, sites)  # an unknown site, before anything is written
+    chosen = posterior_sites(posterior_run, sites)  # an unknown site, before anything is written
     out.mkdir(parents=True, exist_ok=True)
-    written = [_plot_learning(runs, out / "learning_curves.png")]
-    adapt_png = _plot_adaptation(runs, out / "adaptation.png")
-    if adapt_png:
-        written.append(adapt_png)
-    post_png = _plot_posteriors(posterior, chosen, out / "posteriors.png")
-    if post_png:
-        written.append(post_png)
-    if several:
-        (out / "claims.json").write_text(json.dumps(tested, indent=2))
-        (out / "claims.md").write_text(claims.markdown(tested))
-        written += [plot_claims(tested, out / "claims.png"), out / "claims.json",
-                    out / "claims.md"]
+    written = []
+    for name, fig in run_figures(inputs, posterior_run, chosen).items():
+        written.append(palette.save(fig, out / name))
+        if name == "claims.png":
+            (out / "claims.json").write_text(json.dumps(tested, indent=2))
+            (out / "claims.md").write_text(claims.markdown(tested))
+            written += [out / "claims.json", out / "claims.md"]
     ratios = sample_efficiency(runs)
     if ratios:
         path = out / "sample_efficiency.json"
@@ -211,18 +210,56 @@ def sample_efficiency(runs: list[RunDir]) -> list[dict]:
     return out
 
 
-def _plot_learning(runs: list[RunDir], path: Path) -> Path:
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for structure, points in sorted(learning_curves(runs).items()):
-        x, m, lo, hi = map(np.array, zip(*points))
-        ax.plot(x, m, marker="o", ms=3, label=structure)
-        ax.fill_between(x, lo, hi, alpha=0.25)
-    ax.set_xscale("log")
-    ax.set_xlabel("total environment steps")
+def about_runs(runs: list[RunDir]) -> str:
+    """The title's words for the runs: their family, preset(s) and seeds."""
+    configs = [read_yaml(rd.config) for rd in runs]
+    envs = sorted({c.get("env", DEFAULT_ENV) for c in configs})
+    return palette.describe(", ".join(envs), [c.get("preset") for c in configs],
+                            [c["seed"] for c in configs])
+
+
+def _seeds_label(runs: list[RunDir]) -> Callable[[str], str]:
+    """A structure's legend entry: its name and its number of seeds."""
+    counts: dict[str, int] = defaultdict(int)
+    for rd in runs:
+        counts[structure_of(rd)] += 1
+    return lambda structure: f"{palette.label(structure)} ({counts[structure]})"
+
+
+def run_figures(inputs: PlotInputs, posterior_run: Any = None, posterior: dict | None = None
+                ) -> dict[str, Any]:
+    """The figures :func:`plot_runs` writes, unsaved, by their file names: the learning
+    curves, the adaptation curves (where a run has adapted), the posteriors (of
+    ``posterior_run``'s sites ``posterior``, from :func:`posterior_sites`) and, with runs
+    of several structures, the claims."""
+    runs, about = inputs.runs, about_runs(inputs.runs)
+    figures = {"learning_curves.png": learning_figure(runs, about),
+               "adaptation.png": adaptation_figure(runs, about),
+               "posteriors.png": posteriors_figure(posterior_run, posterior or {})}
+    if inputs.tested is not None:
+        figures["claims.png"] = claims_figure(inputs.tested, about)
+    return {name: fig for name, fig in figures.items() if fig is not None}
+
+
+def learning_figure(runs: list[RunDir], about: str | None = None):
+    """Return against total environment steps (log axis), a line and band per structure."""
+    name = _seeds_label(runs)
+    fig, axes = palette.figure(1, 1, figsize=(7.6, 4.4))
+    ax = axes[0, 0]
+    curves = learning_curves(runs)
+    for structure in palette.method_order(curves):
+        x, m, lo, hi = map(np.array, zip(*curves[structure]))
+        colour = palette.method_colour(structure)
+        ax.plot(x, m, marker="o", ms=3, color=colour, label=name(structure))
+        ax.fill_between(x, lo, hi, color=colour, alpha=0.2, lw=0)
+    palette.steps_axis(ax)
+    ax.set_xlabel("total environment steps (all training tasks)")
     ax.set_ylabel("episode return (training tasks)")
-    ax.set_title("Learning curves (mean, 95% bootstrap CI over (seed, task) pairs)", fontsize=10)
-    ax.legend()
-    return _save(fig, path)
+    ax.grid(alpha=0.3)
+    fig.suptitle(f"Learning curves: {about or about_runs(runs)}\n({palette.PAIRS_CI})",
+                 fontsize=10)
+    palette.legend(fig, title="structure (seeds)")
+    return fig
 
 
 def _adapt_metrics_paths(rd: RunDir) -> list[Path]:
@@ -239,7 +276,9 @@ def _adapt_metrics(rd: RunDir) -> dict[str, list[dict]]:
     return out
 
 
-def _plot_adaptation(runs: list[RunDir], path: Path) -> Path | None:
+def adaptation_figure(runs: list[RunDir], about: str | None = None):
+    """Return per test episode, a panel per adaptation (split); ``None`` where no run has
+    adapted."""
     by_split: dict[str, dict[str, dict[int, list]]] = defaultdict(
         lambda: defaultdict(lambda: defaultdict(list)))
     for rd in runs:
@@ -249,210 +288,107 @@ def _plot_adaptation(runs: list[RunDir], path: Path) -> Path | None:
                 by_split[split][structure][m["episode"]].append(m["return"])
     if not by_split:
         return None
-    fig, axes = plt.subplots(1, len(by_split), figsize=(5 * len(by_split), 3.6), squeeze=False)
+    name = _seeds_label(runs)
+    fig, axes = palette.figure(1, len(by_split), figsize=(4.6 * len(by_split) + 2, 3.9))
     for ax, (split, per_structure) in zip(axes[0], sorted(by_split.items())):
-        for i, (structure, episodes) in enumerate(sorted(per_structure.items())):
+        order = palette.method_order(per_structure)
+        for i, structure in enumerate(order):
+            episodes = per_structure[structure]
             xs = sorted(episodes)
             stats = np.array([bootstrap_interval(episodes[e]) for e in xs])
-            x = np.array(xs) + 1 + 0.06 * (i - (len(per_structure) - 1) / 2)  # side by side
+            x = np.array(xs) + 1 + 0.06 * (i - (len(order) - 1) / 2)  # side by side
+            colour = palette.method_colour(structure)
             # Error bars as well as a band: one test episode per task gives no band.
             ax.errorbar(x, stats[:, 0], yerr=[stats[:, 0] - stats[:, 1], stats[:, 2] - stats[:, 0]],
-                        marker="o", capsize=3, label=structure)
-            ax.fill_between(x, stats[:, 1], stats[:, 2], alpha=0.15)
-        ax.set_xticks(range(1, 1 + max(len(e) for e in per_structure.values())))
+                        marker="o", capsize=3, color=colour, label=name(structure))
+            ax.fill_between(x, stats[:, 1], stats[:, 2], color=colour, alpha=0.15, lw=0)
+        episodes_drawn = max(len(e) for e in per_structure.values())
+        ax.set_xticks(range(1, 1 + episodes_drawn))
+        ax.set_xlim(0.5, episodes_drawn + 0.5)
         # evaluate writes adapt/eval_<split>, adapt writes adapt/<split>: say which panel is which
         source = "evaluate" if split.startswith("eval_") else "adapt"
-        ax.set_title(f"test episodes, {split.removeprefix('eval_')} split ({source})\n(mean, "
-                     "95% bootstrap CI over (seed, task) pairs)", fontsize=9)
+        ax.set_title(f"{split.removeprefix('eval_')} split ({source})", fontsize=9)
         ax.set_xlabel("test episode")
-        ax.set_ylabel("return")
-        ax.legend()
-    return _save(fig, path)
+        ax.set_ylabel("episode return")
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"Test episodes: {about or about_runs(runs)}\n({palette.PAIRS_CI})",
+                 fontsize=10)
+    palette.legend(fig, title="structure (seeds)")
+    return fig
 
 
-def posterior_sites(run, sites: list[str] | None = None) -> dict:
-    """The trained posterior of the first latent model's sites to plot (``sites``: those,
-    by name; default: all), ``{site: (loc, scale)}``; an unknown name is a :class:`RunError`
-    naming the valid ones."""
-    if run is None:
-        if sites:
-            raise RunError("--sites: none of the runs has a latent model")
-        return {}
-    structure = run.learner.structures[0]
-    posterior = structure.posterior() if structure.has_latents else {}
-    if sites:
-        unknown = [s for s in sites if s not in posterior]
-        if unknown:
-            raise RunError(f"--sites: no latent site {', '.join(map(repr, unknown))} in "
-                           f"{run.rd.path}; valid: {', '.join(posterior) or '(none)'}")
-        posterior = {s: posterior[s] for s in sites}
-    return posterior
+#: The claims figure's columns: (metric, claim, title).
+CLAIM_PANELS = (
+    ("train_mean", "transfer", "transfer: training tasks,\nmean over rounds"),
+    ("weak_first", "weak", "weak generalization:\nfirst episode, unseen combinations"),
+    ("holdout_first", "strong", "strong generalization:\nfirst episode, held-out value"))
 
 
-def _site_rows(run, site: str, rows: int) -> tuple[list[str], list[int]]:
-    """Labels of a plated site's rows, and the rows the training tasks saw: a built-in
-    ``z_<factor>`` or ``z_task`` site is labelled by its factor's values or task indices,
-    any other by row index."""
-    structure = run.learner.structures[0]
-    factor = site.removeprefix("z_")
-    if factor == "task" and rows == len(structure.tasks):
-        return [str(i) for i in range(rows)], list(range(rows))
-    if factor in {f.name for f in run.family.factors}:
-        values = run.family.factor(factor).all_values
-        if rows == len(values):
-            return [str(v) for v in values], _seen_contexts(run, factor)
-    return [str(i) for i in range(rows)], list(range(rows))
-
-
-def _save(fig, path: Path) -> Path:
-    """Lay out, write and close a figure; its path."""
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
-
-
-LINE_STYLES = ("-", "--", ":", "-.")
-
-
-def site_colour(k: int) -> tuple:
-    """The colour of latent site ``k``: the 10-colour cycle, then 20 more distinct ones."""
-    return plt.get_cmap("tab10")(k) if k < 10 else plt.get_cmap("tab20b")((k - 10) % 20)
-
-
-def _plot_posteriors(run, posterior: dict, path: Path) -> Path | None:
-    """The first latent model's trained latents (``posterior``, from :func:`posterior_sites`),
-    one panel per site, and its test latents over adaptation (``run``: the loaded run).
-
-    A plated site shows one point per value (mean +- std, dims 0 and 1, or dim 0 against the
-    row for a 1-dim latent); a global site (outside every plate) one point.
-    """
-    if run is None or not posterior:
-        return None
-    rd = run.rd
-    traces = [m for metrics in _adapt_metrics(rd).values() for m in metrics
-              if m.get("posterior_trace")]
-    cols = len(posterior) + (1 if traces else 0)
-    fig, axes = plt.subplots(1, cols, figsize=(4.2 * cols, 4), squeeze=False)
-    for ax, (site, (loc, scale)) in zip(axes[0], posterior.items()):
-        if loc.dim() <= 1:  # a global site
-            loc, scale = loc.reshape(1, -1), scale.reshape(1, -1)
-            labels, seen = ["global"], [0]
-        else:
-            loc, scale = loc.reshape(-1, loc.shape[-1]), scale.reshape(-1, scale.shape[-1])
-            labels, seen = _site_rows(run, site, len(loc))
-        two = loc.shape[-1] >= 2
-        for i in seen:
-            x, y = loc[i, 0], loc[i, 1] if two else float(i)
-            ax.errorbar(x, y, xerr=scale[i, 0], yerr=scale[i, 1] if two else None, fmt="o",
-                        capsize=2)
-            ax.annotate(labels[i], (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points")
-        kind = "global, " if labels == ["global"] else ""
-        ax.set_title(f"{site}: mean +- std, {kind}" + ("dims 0-1" if two else "dim 0"),
-                     fontsize=9)
-        ax.set_xlabel("z[0]")
-        ax.set_ylabel("z[1]" if two else "value")
-    if traces:
-        ax = axes[0][-1]
-        trace = traces[0]
-        # a colour per site and a line style per dimension: sites x dims lines would
-        # outrun a 10-colour cycle, and two sites would share a colour
-        for k, site in enumerate(trace["posterior_trace"][0]):
-            values = np.array([step[site] for step in trace["posterior_trace"]])
-            values = values.reshape(len(values), -1)
-            for d in range(values.shape[1]):
-                ax.plot(np.arange(1, len(values) + 1), values[:, d], color=site_colour(k),
-                        ls=LINE_STYLES[d % len(LINE_STYLES)], label=f"{site}[{d}]")
-        ax.set_title(f"test latent over adaptation\n{trace['task']}", fontsize=9)
-        ax.set_xlabel("adaptation round")
-        ax.set_ylabel("posterior mean")
-        ax.legend(fontsize=6)
-    return _save(fig, path)
-
-
-def _seen_contexts(run, factor: str) -> list[int]:
-    tasks = run.learner.structures[0].tasks
-    if factor == "task":
-        return list(range(len(tasks)))
-    f = run.family.factor(factor)
-    return sorted({f.index(t[factor]) for t in tasks})
-
-
-def plot_claims(claims: dict, path: Path) -> Path:
+def claims_figure(claims: dict, about: str = ""):
     """The claims at a glance, in oracle fractions where there are any (``claims`` from
     :func:`ghp_pyro.claims.report`).
 
     Top row, one panel per claim's metric: each structure's mean and 95% interval over
-    (seed, task) pairs. Bottom row, one panel per claim: each comparison's paired difference
-    ``a - b`` with its interval over pairs (thick) and over whole seeds (thin), coloured by
-    the verdict over seeds (green holds, grey inconclusive, red reversed).
+    (seed, task) pairs, in its colour. Bottom row, one panel per claim: each comparison's
+    paired difference ``a - b`` with its interval over pairs (thick) and over whole seeds
+    (thin), coloured by the verdict over seeds (the key below the panels).
     """
     key = "oracle_fraction" if "oracle_fraction" in claims else "return"
     part = claims[key]
-    table = part["table"]
-    panels = [("train_mean", "transfer", "transfer: training tasks,\nmean over rounds"),
-              ("weak_first", "weak", "weak generalization:\nfirst episode, unseen combinations"),
-              ("holdout_first", "strong", "strong generalization:\nfirst episode, held-out value")]
-    everyone = sorted({s for per in table.values() for s, v in per.items() if v["n"]})
-    fig, axes = plt.subplots(2, len(panels), figsize=(4.2 * len(panels), 6.6), squeeze=False,
-                             gridspec_kw={"height_ratios": [1.1, 1]})
-    for ax, (metric, _, title) in zip(axes[0], panels):
+    table, metric_name = part["table"], key.replace("_", " ")
+    fig, axes = palette.figure(2, len(CLAIM_PANELS), figsize=(4.4 * len(CLAIM_PANELS), 7.4),
+                               gridspec_kw={"height_ratios": [1.1, 1]})
+    for ax, (metric, _, title) in zip(axes[0], CLAIM_PANELS):
         per = {s: v for s, v in table[metric].items() if v["n"]}
-        names = list(per)
+        names = palette.method_order(per)
         means = np.array([per[s]["mean"] for s in names])
         err = np.array([[per[s]["mean"] - per[s]["lo"] for s in names],
                         [per[s]["hi"] - per[s]["mean"] for s in names]])
         ax.bar(range(len(names)), means, yerr=err if names else None, capsize=4,
-               color=[f"C{everyone.index(s)}" for s in names])  # one colour per structure
-        ax.set_xticks(range(len(names)), names, rotation=20)
+               color=[palette.method_colour(s) for s in names])
+        ax.set_xticks(range(len(names)), [palette.label(s) for s in names], rotation=20)
         ax.set_title(title, fontsize=9)
-        ax.set_ylabel(key.replace("_", " "))
-    colour = {"holds": "tab:green", "reversed": "tab:red"}
-    for ax, (_, claim, _) in zip(axes[1], panels):
-        rows = [c for c in part["comparisons"] if c["claim"] == claim and c["n"]]
-        for y, c in enumerate(rows):
-            col = colour.get(c["seed_verdict"], "tab:gray")
-            if c["seeds"] >= 2:
-                ax.plot([c["seed_lo"], c["seed_hi"]], [y, y], color=col, lw=1.2)
-            ax.plot([c["lo"], c["hi"]], [y, y], color=col, lw=5, alpha=0.6,
-                    solid_capstyle="butt")
-            ax.plot(c["mean"], y, "o", color="black", ms=4)
-        ax.axvline(0.0, color="black", lw=0.8)
-        ax.set_yticks(range(len(rows)), [f"{c['a']} - {c['b']}" for c in rows], fontsize=8)
-        ax.set_ylim(-0.6, max(len(rows), 1) - 0.4)
-        ax.invert_yaxis()
-        ax.set_xlabel(f"paired difference ({key.replace('_', ' ')})", fontsize=8)
-        ax.set_title(f"{claim}: thick over pairs, thin over seeds", fontsize=9)
-    fig.suptitle("Top: mean and 95% bootstrap interval over (seed, task) pairs. Bottom: the "
-                 "claims' paired differences, coloured by the verdict over seeds", fontsize=9)
-    return _save(fig, path)
+        ax.set_xlabel("structure", fontsize=8)
+        ax.set_ylabel(f"{metric_name} ({palette.PAIRS_CI.split(',')[0]})", fontsize=8)
+    for ax, (_, claim, _) in zip(axes[1], CLAIM_PANELS):
+        _comparison_panel(ax, [c for c in part["comparisons"] if c["claim"] == claim and c["n"]],
+                          claim, metric_name)
+    fig.suptitle(f"The paper's claims: {about}\ntop: mean and 95% bootstrap CI over (seed, "
+                 "task) pairs; bottom: paired differences, coloured by the verdict over seeds"
+                 if about else "The paper's claims", fontsize=10)
+    palette.legend(fig, _verdict_key(), where="below", ncols=3)
+    return fig
 
 
-def plot_switch_traces(lines: list[dict], every: int, path: Path) -> Path | None:
-    """The test latents' posterior means over the steps of each episode with a switch, one
-    panel per task (at most six): the switch as a vertical line, detected changes as dotted
-    ones (a reset shows as a jump back to the prior)."""
-    from ghp_pyro.switching import switch_step
+def _comparison_panel(ax, rows: list[dict], claim: str, metric_name: str) -> None:
+    for y, c in enumerate(rows):
+        col = palette.VERDICTS.get(c["seed_verdict"], palette.VERDICTS["inconclusive"])
+        if c["seeds"] >= 2:
+            ax.plot([c["seed_lo"], c["seed_hi"]], [y, y], color=col, lw=1.2, zorder=3)
+        ax.plot([c["lo"], c["hi"]], [y, y], color=col, lw=5, alpha=0.75, solid_capstyle="butt")
+        ax.plot(c["mean"], y, "o", color=palette.BLACK, ms=4, zorder=4)
+    ax.axvline(0.0, color=palette.REFERENCE, lw=0.8)
+    ax.set_yticks(range(len(rows)), [f"{palette.label(c['a'])} - {palette.label(c['b'])}"
+                                     for c in rows], fontsize=8)
+    ax.set_ylim(-0.6, max(len(rows), 1) - 0.4)
+    ax.invert_yaxis()
+    ax.set_xlabel(f"paired difference a - b ({metric_name})", fontsize=8)
+    ax.set_ylabel("comparison a - b", fontsize=8)
+    ax.set_title(f"{claim}: thick over pairs, thin over seeds", fontsize=9)
 
-    switched = [m for m in lines if m.get("switch") and m.get("posterior_trace")][:6]
-    if not switched:
-        return None
-    fig, axes = plt.subplots(1, len(switched), figsize=(4.6 * len(switched), 3.8),
-                             squeeze=False)
-    for ax, m in zip(axes[0], switched):
-        trace = m["posterior_trace"]
-        steps = np.arange(1, len(trace) + 1) * every
-        for k, site in enumerate(trace[0]):  # a colour per site, a line per dimension
-            values = np.array([t[site] for t in trace]).reshape(len(trace), -1)
-            for d in range(values.shape[1]):
-                ax.plot(steps, values[:, d], color=site_colour(k), lw=1.2,
-                        label=site if d == 0 else None)
-        ax.axvline(switch_step(m), color="k", lw=1.5, label=f"switch: {m['switch']}")
-        for det in m.get("detections", []):
-            ax.axvline(det["step"], color="r", ls=":", lw=1.2)
-        ax.set_title(f"{m['task']}\nepisode {m['episode'] + 1}, on_change {m['on_change']}",
-                     fontsize=8)
-        ax.set_xlabel("step (red dotted: change detected)")
-        ax.set_ylabel("posterior mean")
-        ax.legend(fontsize=6)
-    return _save(fig, path)
+
+def _verdict_key() -> list:
+    """The claims figure's key: the verdicts' colours, the two intervals and the mean."""
+    verdicts = [Line2D([], [], color=c, lw=5, alpha=0.75, label=f"verdict over seeds: {v}")
+                for v, c in palette.VERDICTS.items()]
+    return verdicts + [
+        Line2D([], [], color=palette.GREY, lw=5, alpha=0.75,
+               label="thick: 95% bootstrap CI over (seed, task) pairs"),
+        Line2D([], [], color=palette.GREY, lw=1.2, label="thin: 95% t-interval over seeds"),
+        Line2D([], [], color=palette.BLACK, ls="none", marker="o", ms=4,
+               label="mean paired difference")]
+
+
+def plot_claims(claims: dict, path: Path, about: str = "") -> Path:
+    """Write :func:`claims_figure` to ``path``."""
+    return palette.save(claims_figure(claims, about), path)

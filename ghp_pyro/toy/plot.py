@@ -13,11 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
+from ghp_pyro import palette
 from ghp_pyro.toy.inference import FACTORS
 
-__all__ = ["plot_toy", "write_outputs"]
+__all__ = ["plot_toy", "toy_figure", "write_outputs"]
 
-_COLORS = {"eta_a": "tab:blue", "eta_l": "tab:orange", "eta_x": "tab:green"}
 _LABELS = {"eta_a": r"$\eta_a$ action scale", "eta_l": r"$\eta_l$ pole length (m)",
            "eta_x": r"$\eta_x$ goal x (m)"}
 
@@ -36,56 +36,71 @@ def write_outputs(result: dict, out: Path) -> tuple[Path, Path]:
 
 
 def plot_toy(result: dict, path: Path) -> Path:
+    """Write :func:`toy_figure` to ``path``."""
+    return palette.save(toy_figure(result), path, dpi=100)
+
+
+def toy_figure(result: dict):
     """Figure 2's layout: a column per task; top, distance to the goal per episode; bottom,
-    posterior mean +- one std (solid, band) and the true value (dashed), episode 0 the prior."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    each hidden parameter's posterior mean +- one std (a line and band in the factor's
+    colour) and its true value over it (a dashed step line with open diamonds, so that the
+    goal's jump shows where the mean follows it), episode 0 the prior."""
     tasks = result["tasks"]
-    move = result["config"].get("move_episode", 0)
-    fig, axes = plt.subplots(2, len(tasks), figsize=(5.0 * len(tasks), 6.4), sharex=True,
-                             squeeze=False)
+    cfg = result["config"]
+    move = cfg.get("move_episode", 0)
+    fig, axes = palette.figure(2, len(tasks), figsize=(5.0 * len(tasks), 7.2))
     d_max = max(r["distance"] for t in tasks for r in t["episodes"] if r["distance"] is not None)
+    colours = palette.site_colours(FACTORS)
     for col, task in enumerate(tasks):
         rows = task["episodes"]
         top, bottom = axes[0, col], axes[1, col]
-        eps = [r["episode"] for r in rows if r["distance"] is not None]
-        dist_ = [r["distance"] for r in rows if r["distance"] is not None]
-        top.plot(eps, dist_, "o-", color="k")
-        for e, d in zip(eps, dist_):
-            top.annotate(f"{d:.2f}", (e, d), textcoords="offset points", xytext=(0, 6),
-                         ha="center", fontsize=8)
-        top.set_ylim(0, 1.1 * d_max)
-        top.set_title(f"pole length {task['pole_length']} m")
-        top.set_ylabel("mean tip-to-goal distance (m)" if col == 0 else "")
-        top.annotate("random", (eps[0], dist_[0]), textcoords="offset points", xytext=(8, -4),
-                     fontsize=8)
+        _distances(top, rows, d_max)
+        top.set_title(f"pole length {task['pole_length']} m", fontsize=10)
         episodes = [r["episode"] for r in rows]
         for name in FACTORS:
             mean = np.array([r[name]["mean"] for r in rows])
             std = np.array([r[name]["std"] for r in rows])
             true = np.array([r[name]["true"] for r in rows])
-            c = _COLORS[name]
-            bottom.plot(episodes, mean, "o-", color=c, label=_LABELS[name], ms=4)
-            bottom.fill_between(episodes, mean - std, mean + std, color=c, alpha=0.25, lw=0)
-            bottom.plot(episodes, true, "--", color=c, lw=1.2)
+            c = colours[name]
+            bottom.plot(episodes, mean, "o-", color=c, label=f"{_LABELS[name]}: mean", ms=4,
+                        zorder=2)
+            bottom.fill_between(episodes, mean - std, mean + std, color=c, alpha=0.2, lw=0)
+            bottom.plot(episodes, true, "--", drawstyle="steps-mid", color=c, lw=1.6,
+                        marker="D", ms=7, mfc="none", mew=1.4, zorder=3,
+                        label=f"{_LABELS[name]}: true value")
         bottom.set_xlabel("episode (0: prior)")
-        bottom.set_ylabel("posterior mean $\\pm$ std" if col == 0 else "")
+        bottom.set_ylabel("hidden parameter's value")
         moved = 0 < move <= max(episodes)
         for ax in (top, bottom):
             ax.grid(alpha=0.3)
             if moved:
-                ax.axvline(move - 0.5, color="grey", lw=0.8, ls=":")
+                ax.axvline(move - 0.5, color=palette.SWITCH, lw=0.8, ls=":")
         if moved:
-            top.text(move - 0.45, 1.02 * d_max, "goal moves", fontsize=8, color="grey")
-        bottom.set_xticks(episodes)
-    axes[1, 0].legend(fontsize=8, loc="lower right")
-    fig.suptitle("Didactic example: inferring the hidden parameters (dashed: true values)",
-                 fontsize=11)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+            top.text(move - 0.55, 0.98, "goal moves", fontsize=8, color=palette.SWITCH,
+                     rotation=90, ha="right", va="top", transform=top.get_xaxis_transform())
+        for ax in (top, bottom):
+            ax.set_xticks(episodes)
+            ax.set_xlim(min(episodes) - 0.3, max(episodes) + 0.3)
+        top.set_xlabel("episode")
+    palette.legend(fig, where="below", ncols=3)
+    budget = (f"{cfg.get('episodes', len(tasks[0]['episodes']) - 1)} episodes of "
+              f"{cfg.get('steps', '?')} steps, {cfg.get('svi_steps', '?')} SVI steps")
+    fig.suptitle("Didactic example (cartpole swing-up, known model): inferring the hidden "
+                 "parameters\n" + palette.describe(None, (), [cfg.get("seed", 0)], budget)
+                 + "; posterior mean +- one std, the true values dashed with open diamonds",
+                 fontsize=10)
+    return fig
+
+
+def _distances(ax, rows: list[dict], d_max: float) -> None:
+    """A task's mean tip-to-goal distance per episode, each point labelled."""
+    eps = [r["episode"] for r in rows if r["distance"] is not None]
+    dist_ = [r["distance"] for r in rows if r["distance"] is not None]
+    ax.plot(eps, dist_, "o-", color=palette.BLACK)
+    for e, d in zip(eps, dist_):
+        ax.annotate(f"{d:.2f}", (e, d), textcoords="offset points", xytext=(0, 6),
+                    ha="center", fontsize=8)
+    ax.set_ylim(0, 1.1 * d_max)
+    ax.set_ylabel("mean tip-to-goal distance (m)")
+    ax.annotate("random", (eps[0], dist_[0]), textcoords="offset points", xytext=(8, -4),
+                fontsize=8)

@@ -19,7 +19,9 @@ import json
 import re
 from pathlib import Path
 
+from ghp_pyro import palette
 from ghp_pyro.claims import bootstrap_interval, seed_interval, verdict
+from ghp_pyro.files import load_yaml
 
 DEFAULT = 5.0
 # the claims tested on first test episodes: (a, b) is "a - b holds"
@@ -75,7 +77,7 @@ def main(root: Path, seeds: set[int] | None = None, plot: Path | None = None) ->
               f"| [{r['seed_lo']:+.3f}, {r['seed_hi']:+.3f}] {r['seed_verdict']} "
               f"| {r['pairs']} / {r['seeds']} |")
     if plot is not None:
-        plot_claim_rows(rows, plot)
+        plot_claim_rows(rows, plot, about_runs(root, seeds))
         print(f"\nwrote {plot}")
 
 
@@ -100,40 +102,50 @@ def claim_rows(values: dict) -> list[dict]:
     return rows
 
 
-def plot_claim_rows(rows: list[dict], path: Path) -> None:
+def plot_claim_rows(rows: list[dict], path: Path, about: str = "") -> None:
     """One panel per split: each comparison's paired difference at each multiplier, its
     interval over pairs (thick) and over seeds (thin), coloured by the verdict over seeds
-    (the same drawing as ``claims.png``)."""
-    import matplotlib
+    (the same drawing and key as ``claims.png``)."""
+    from matplotlib.lines import Line2D
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    colour = {"holds": "tab:green", "reversed": "tab:red"}
     splits = ("weak", "holdout")
     height = max(sum(r["split"] == s for r in rows) for s in splits)
-    fig, axes = plt.subplots(1, 2, figsize=(10, 0.32 * height + 1.6), sharey=False)
-    for ax, split in zip(axes, splits):
+    fig, axes = palette.figure(1, 2, figsize=(11, 0.32 * height + 2.6))
+    for ax, split in zip(axes[0], splits):
         mine = [r for r in rows if r["split"] == split]
         for y, r in enumerate(mine):
-            col = colour.get(r["seed_verdict"], "tab:gray")
-            ax.plot([r["seed_lo"], r["seed_hi"]], [y, y], color=col, lw=1.2)
-            ax.plot([r["lo"], r["hi"]], [y, y], color=col, lw=5, alpha=0.6,
+            col = palette.VERDICTS.get(r["seed_verdict"], palette.VERDICTS["inconclusive"])
+            ax.plot([r["seed_lo"], r["seed_hi"]], [y, y], color=col, lw=1.2, zorder=3)
+            ax.plot([r["lo"], r["hi"]], [y, y], color=col, lw=5, alpha=0.75,
                     solid_capstyle="butt")
-            ax.plot(r["mean"], y, "o", color="black", ms=4)
-        ax.axvline(0.0, color="black", lw=0.8)
+            ax.plot(r["mean"], y, "o", color=palette.BLACK, ms=4, zorder=4)
+        ax.axvline(0.0, color=palette.REFERENCE, lw=0.8)
         ax.set_yticks(range(len(mine)), [f"{r['a']} - {r['b']}, x{r['mult']:g} "
                                          f"({r['seeds']} seeds)" for r in mine], fontsize=8)
         ax.set_ylim(-0.6, len(mine) - 0.4)
         ax.invert_yaxis()
-        ax.set_xlabel("paired difference, first-episode oracle fraction", fontsize=8)
+        ax.set_xlabel("paired difference a - b, first-episode oracle fraction", fontsize=8)
+        ax.set_ylabel("comparison a - b, lr multiplier", fontsize=8)
         ax.set_title(f"{split} split", fontsize=9)
-    fig.suptitle("First test episode at each adaptation step size (lr multiplier): 95% intervals "
-                 "over (seed, task) pairs (thick) and over seeds (thin), green where the latter "
-                 "holds", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    key = [Line2D([], [], color=c, lw=5, alpha=0.75, label=f"verdict over seeds: {v}")
+           for v, c in palette.VERDICTS.items()]
+    key += [Line2D([], [], color=palette.GREY, lw=5, alpha=0.75,
+                   label="thick: 95% bootstrap CI over (seed, task) pairs"),
+            Line2D([], [], color=palette.GREY, lw=1.2, label="thin: 95% t-interval over seeds"),
+            Line2D([], [], color=palette.BLACK, ls="none", marker="o", ms=4,
+                   label="mean paired difference")]
+    palette.legend(fig, key, where="below", ncols=3)
+    fig.suptitle("First test episode at each adaptation step size (lr multiplier)"
+                 + (f": {about}" if about else ""), fontsize=9)
+    palette.save(fig, path, dpi=120)
+
+
+def about_runs(root: Path, seeds: set[int] | None) -> str:
+    """The title's words for the runs under ``root``: family, preset, seeds."""
+    configs = [load_yaml((d / "config.yaml").read_text()) for d in sorted(root.glob("*_seed*_m*"))]
+    configs = [c for c in configs if seeds is None or c["seed"] in seeds]
+    return palette.describe(", ".join(sorted({c["env"] for c in configs})),
+                            [c.get("preset") for c in configs], [c["seed"] for c in configs])
 
 
 def _seed_range(text: str) -> set[int]:

@@ -19,7 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ghp_pyro import palette
 from ghp_pyro.claims import bootstrap_interval, seed_interval, verdict
+from ghp_pyro.files import load_yaml
 
 Values = dict[tuple[int, str], float]
 
@@ -88,34 +90,38 @@ def main(root: Path) -> None:
 
 
 def plot(root: Path, out: Path) -> None:
-    """Mean oracle fraction per test episode with 95% bootstrap intervals over pairs."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    """Mean oracle fraction per test episode with 95% bootstrap intervals over pairs: a
+    structure's colour, a line style per multiplier."""
     values = episodes(root)
     runs = sorted({k[:3] for k in values})
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), sharey=True)
-    for ax, split in zip(axes, ("weak", "holdout")):
+    mults = sorted({m for _, _, m in runs})
+    fig, axes = palette.figure(1, 2, figsize=(11.5, 4.0), sharey=True)
+    for ax, split in zip(axes[0], ("weak", "holdout")):
         for structure, s, mult in runs:
             if s != split:
                 continue
             cells = [values[k] for k in sorted(values) if k[:3] == (structure, s, mult)]
             stats = np.array([bootstrap_interval(list(c.values())) for c in cells])
             x = np.arange(1, len(cells) + 1)
-            label = "Generalist" if structure == "generalist" else f"{structure} {mult:g}x"
-            ax.plot(x, stats[:, 0], marker="o", label=label)
-            ax.fill_between(x, stats[:, 1], stats[:, 2], alpha=0.15)
+            label = "generalist" if structure == "generalist" else f"{structure} {mult:g}x"
+            colour = palette.method_colour(structure)
+            style = palette.DIM_STYLES[mults.index(mult) % len(palette.DIM_STYLES)]
+            ax.plot(x, stats[:, 0], marker="o", color=colour, ls=style, label=label)
+            ax.fill_between(x, stats[:, 1], stats[:, 2], color=colour, alpha=0.12, lw=0)
         ax.set_title(f"{split} split")
         ax.set_xlabel("test episode")
         ax.set_xticks(range(1, 6))
         ax.grid(alpha=0.3)
-    axes[0].set_ylabel("oracle fraction")
-    axes[0].legend()
-    fig.suptitle("Adaptation step size over five test episodes (mean, 95% CI over pairs)")
-    fig.tight_layout()
-    fig.savefig(out, dpi=110)
+    axes[0, 0].set_ylabel("oracle fraction")
+    axes[0, 1].set_ylabel("oracle fraction")
+    palette.legend(fig, title="structure, lr multiplier")
+    configs = [load_yaml((d / "config.yaml").read_text()) for d in sorted(root.glob("*_seed*_m*"))
+               if d.is_dir()]
+    about = palette.describe(", ".join(sorted({c["env"] for c in configs})),
+                             [c.get("preset") for c in configs], [c["seed"] for c in configs])
+    fig.suptitle(f"Adaptation step size over five test episodes: {about}\n"
+                 f"({palette.PAIRS_CI})", fontsize=10)
+    palette.save(fig, out, dpi=110)
 
 
 if __name__ == "__main__":

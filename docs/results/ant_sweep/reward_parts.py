@@ -29,7 +29,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ghp_pyro import palette
 from ghp_pyro.claims import seed_of, t_interval
+from ghp_pyro.files import load_yaml
 from ghp_pyro.run_dir import RunDir, structure_of
 
 PARTS = ("forward", "ctrl", "survive")
@@ -173,44 +175,44 @@ def walking_table(runs) -> list[str]:
     return lines
 
 
-# One colour per built-in structure in every plot, whichever of them a directory holds.
-COLOUR_ORDER = ("generalist", "structured", "joint", "specialist")
-
-
 def plot(runs, path: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    """The return and the speed along the direction per training round: each seed thin, their
+    mean thick, a structure's colour its own in every figure (:mod:`ghp_pyro.palette`)."""
     returns: dict[str, dict[int, np.ndarray]] = defaultdict(dict)
     for structure, seed, rd in runs:
         returns[structure][seed] = np.array([np.mean([m["return"] for m in r])
                                              for r in training_rounds(rd)])
     speeds = seed_speeds(runs)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    for k, structure in enumerate(sorted(speeds)):
-        colour = plt.get_cmap("tab10")(COLOUR_ORDER.index(structure) if structure in COLOUR_ORDER
-                                       else len(COLOUR_ORDER) + k)
-        for ax, series in ((axes[0], returns[structure]), (axes[1], speeds[structure])):
+    fig, axes = palette.figure(1, 2, figsize=(12, 4.4))
+    for structure in palette.method_order(speeds):
+        colour = palette.method_colour(structure)
+        for ax, series in ((axes[0, 0], returns[structure]), (axes[0, 1], speeds[structure])):
             for y in series.values():
                 ax.plot(np.arange(1, len(y) + 1), y, color=colour, alpha=0.3, lw=0.8)
             length = min(len(y) for y in series.values())
             mean = np.mean([y[:length] for y in series.values()], axis=0)
             ax.plot(np.arange(1, length + 1), mean, color=colour, lw=2,
-                    label=f"{structure} ({len(series)} seed{'s' if len(series) > 1 else ''})")
-    axes[1].axhline(WALKING_SPEED, color="k", ls="--", lw=1, label=f"walking, {WALKING_SPEED} m/s")
-    axes[1].axhline(random_speed(runs), color="k", ls=":", lw=1, label="random episodes")
-    axes[1].axhline(0, color="grey", lw=0.5)
-    axes[0].set(xlabel="training round", ylabel="return per episode (mean over tasks)",
-                title="return")
-    axes[1].set(xlabel="training round", ylabel="speed along the direction (m/s)",
-                title="forward progress (forward part / steps)")
-    axes[1].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+                    label=f"{palette.label(structure)} ({len(series)} "
+                          f"seed{'s' if len(series) > 1 else ''})")
+    speed_ax = axes[0, 1]
+    speed_ax.axhline(WALKING_SPEED, color=palette.REFERENCE, ls="--", lw=1,
+                     label=f"walking, {WALKING_SPEED} m/s")
+    speed_ax.axhline(random_speed(runs), color=palette.RANDOM, ls=":", lw=1.5,
+                     label="random episodes")
+    speed_ax.axhline(0, color=palette.REFERENCE, lw=0.5)
+    axes[0, 0].set(xlabel="training round", ylabel="return per episode (mean over tasks)",
+                   title="return")
+    speed_ax.set(xlabel="training round", ylabel="speed along the direction (m/s)",
+                 title="forward progress (forward part / steps)")
+    for ax in axes[0]:
+        ax.grid(alpha=0.3)
+    palette.legend(fig)
+    configs = [load_yaml(rd.config.read_text()) for _, _, rd in runs]
+    about = palette.describe(", ".join(sorted({c.get("env", "?") for c in configs})),
+                             [c.get("preset") for c in configs], [seed for _, seed, _ in runs])
+    fig.suptitle(f"Reward parts per training round: {about}\n(each seed thin, the mean over "
+                 "seeds thick)", fontsize=10)
+    return palette.save(fig, path, dpi=110)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -29,22 +29,16 @@ import json
 from collections import defaultdict
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from ghp_pyro import claims  # noqa: E402
-from ghp_pyro.config import Config, resolve  # noqa: E402
-from ghp_pyro.run_dir import RunDir, structure_of  # noqa: E402
+from ghp_pyro import claims, palette
+from ghp_pyro.config import Config, resolve
+from ghp_pyro.run_dir import RunDir, structure_of
 
 HERE = Path(__file__).parent
 SEEDS = 10  # the protocol's seeds per structure: 0 to 9
 CONFIG = HERE / "protocol.yaml"
 STRUCTURES = ("joint", "structured", "generalist", "specialist")
-COLOURS = {"joint": "tab:blue", "structured": "tab:red", "generalist": "tab:green",
-           "specialist": "tab:purple", "pearl": "tab:orange", "pearl-wide": "tab:brown"}
 PEARL_KINDS = ("pearl", "pearl-wide")
 #: PEARL's episodes that show what it has learned: z from the posterior (prior-z ones explore).
 PEARL_LEARNED = ("posterior", "posterior_rl")
@@ -221,12 +215,13 @@ def verdict_markdown(tests: list[dict], pairs: list[tuple[float, float]], metric
     return "\n".join(out) + "\n"
 
 
-def _spread(ax, x, y: np.ndarray, colour, style: str, label: str, marker: str = "") -> None:
+def _spread(ax, x, y: np.ndarray, colour, style: str, label: str | None,
+            marker: str = "") -> None:
     """The mean over seeds (rows of ``y``) with the 95% t-interval over seeds as a band, or
     with each seed as a thin line while there are fewer than 3 (a t-interval on 1 degree of
     freedom spans the axis many times)."""
     stats = np.array([interval_cells(list(y[:, c])) for c in range(y.shape[1])])
-    ax.plot(x, stats[:, 0], style + marker, color=colour, ms=3, label=label)
+    ax.plot(x, stats[:, 0], style + marker, color=colour, ms=3, label=label or "_")
     if len(y) < 3:
         for row in y:
             ax.plot(x, row, style, color=colour, lw=0.7, alpha=0.45)
@@ -237,39 +232,37 @@ def _spread(ax, x, y: np.ndarray, colour, style: str, label: str, marker: str = 
 def plot_curves(by_structure: dict[str, list[RunDir]], path: Path, title: str,
                 dashed: dict[str, list[RunDir]] | None = None) -> Path:
     """Training oracle fraction per round against steps (log), then each split's episodes."""
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2), gridspec_kw={"width_ratios": [2, 1, 1]})
+    fig, axes = palette.figure(1, 3, figsize=(16, 4.4), gridspec_kw={"width_ratios": [2, 1, 1]})
+    axes = axes[0]
     for style, groups in (("-", by_structure), ("--", dashed or {})):
-        for structure, rds in groups.items():
-            colour = COLOURS[structure]
-            label = structure if style == "-" else f"{structure}, true reward"
+        for structure in palette.method_order(groups):
+            rds = groups[structure]
+            colour = palette.method_colour(structure)
+            label = palette.label(structure) + (", true reward" if style == "--" else "")
+            label += f" ({len(rds)})"
             x, y = round_curves(rds)
-            _spread(axes[0], x, y, colour, style, f"{label} ({len(rds)})")
+            _spread(axes[0], x, y, colour, style, label)
             if style == "--":
                 continue
             # the Specialist meets a test task with an untrained model: in no comparison
-            test_label = "specialist (from scratch)" if structure == "specialist" else structure
             for ax, split in zip(axes[1:], SPLITS):
                 y = np.array([per_seed_test(rd, split) for rd in rds])
-                _spread(ax, np.arange(1, y.shape[1] + 1), y, colour, style, test_label, "o")
-    axes[0].set_xscale("log")
+                _spread(ax, np.arange(1, y.shape[1] + 1), y, colour, style, None, "o")
+    palette.steps_axis(axes[0])
     axes[0].set_xlabel("environment steps (all training tasks)")
     axes[0].set_ylabel("oracle fraction, training tasks")
-    axes[0].legend(fontsize=8, title="structure (seeds)", title_fontsize=8)
     for ax, split in zip(axes[1:], SPLITS):
         ax.set_xlabel("test episode")
-        ax.set_title(SPLITS[split], fontsize=9)
-    axes[1].set_ylabel("oracle fraction")
-    if not dashed:
-        axes[2].legend(fontsize=8)
+        ax.set_ylabel("oracle fraction")
+        ax.set_title(f"{SPLITS[split]}\n(the Specialist learns from scratch)", fontsize=9)
+    axes[0].set_title("training tasks", fontsize=9)
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.set_ylim(-0.1, 1.05)  # the oracle fraction's range; wide bands are cut at it
-    fig.suptitle(f"{title} (mean over seeds; 95% t-interval over seeds, or each seed thin "
-                 "while there are fewer than 3)", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    palette.legend(fig, title="structure (seeds)")
+    fig.suptitle(f"{title}\n({palette.SEEDS_CI}, or each seed thin while there are fewer "
+                 "than 3)", fontsize=10)
+    return palette.save(fig, path, dpi=110)
 
 
 def grouped_any(runs: list[Path], kinds: tuple[str, ...]) -> dict[str, list[RunDir]]:
@@ -476,32 +469,35 @@ def plot_pearl(models: dict[str, list[RunDir]], pearls: dict[str, list[RunDir]],
     """Training oracle fraction against steps (log): the protocol's structures per round,
     PEARL's rolling curve (over its level's episodes) per seed (thin) and its mean over seeds
     (thick)."""
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    for structure, rds in models.items():
+    fig, axes = palette.figure(1, 1, figsize=(9.5, 4.8))
+    ax = axes[0, 0]
+    for structure in palette.method_order(models):
+        rds = models[structure]
         x, y = round_curves(rds)
-        ax.plot(x, y.mean(axis=0), "-o", ms=3, color=COLOURS[structure],
-                label=f"{structure} ({len(rds)})")
+        ax.plot(x, y.mean(axis=0), "-o", ms=3, color=palette.method_colour(structure),
+                label=f"{palette.label(structure)} ({len(rds)})")
     for kind, rds in pearls.items():
         curves = [pearl_curve(rd, LAST_EPISODES) for rd in rds]  # smoother to the eye
+        colour = palette.method_colour(kind)
         for x, y in curves:
-            ax.plot(x, y, color=COLOURS[kind], lw=0.6, alpha=0.5)
+            ax.plot(x, y, color=colour, lw=0.6, alpha=0.5)
         n = min(len(y) for _, y in curves)
         ax.plot(np.mean([x[:n] for x, _ in curves], axis=0),
-                np.mean([y[:n] for _, y in curves], axis=0), color=COLOURS[kind], lw=2,
-                label=f"{kind} ({len(rds)})")
-    ax.axhline(eff["target_oracle_fraction"], color="grey", ls=":", lw=1,
+                np.mean([y[:n] for _, y in curves], axis=0), color=colour, lw=2,
+                label=f"{palette.label(kind)} ({len(rds)})")
+    ax.axhline(eff["target_oracle_fraction"], color=palette.REFERENCE, ls=":", lw=1,
                label="structured, last round (the target)")
-    ax.set_xscale("log")
+    palette.steps_axis(ax)
     ax.set_xlabel("environment steps (all training tasks)")
     ax.set_ylabel("oracle fraction, training tasks")
-    ax.set_title(f"PEARL (rolling mean of {LAST_EPISODES} posterior-z episodes; thin: each "
-                 "seed) beside the protocol's structures (mean over seeds)", fontsize=9)
-    ax.legend(fontsize=8, title="method (seeds)", title_fontsize=8)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    palette.legend(fig, title="method (seeds)")
+    seeds = {claims.seed_of(rd) for rds in {**models, **pearls}.values() for rd in rds}
+    fig.suptitle(f"PEARL and PEARL-N beside the protocol's structures: "
+                 f"{palette.describe('cartpole-swingup', ['cpu'], seeds)}\n(structures: mean "
+                 f"over seeds; PEARL: rolling mean of {LAST_EPISODES} posterior-z episodes, "
+                 "each seed thin, the mean over seeds thick)", fontsize=9)
+    return palette.save(fig, path, dpi=110)
 
 
 def main(runs_root: Path, true_root: Path, out: Path, pearl_root: Path | None = None) -> None:
@@ -527,7 +523,8 @@ def main(runs_root: Path, true_root: Path, out: Path, pearl_root: Path | None = 
         {"seeds": seeds, "decided": decided(seeds), "seeds_required": list(range(SEEDS)),
          "comparisons": tests}, indent=1, default=float) + "\n")
     plot_curves(groups, out / "learning_curves.png",
-                f"cartpole-swingup, protocol budget, seeds {', '.join(map(str, seeds))}")
+                "The protocol: " + palette.describe("cartpole-swingup", ["cpu"], seeds,
+                                                    "the protocol's budget"))
     print(md)
     true_runs = finished(true_root) if true_root.is_dir() else []
     if true_runs:
@@ -537,7 +534,9 @@ def main(runs_root: Path, true_root: Path, out: Path, pearl_root: Path | None = 
         tr_seeds = {claims.seed_of(rd) for rds in true_groups.values() for rd in rds}
         plot_curves({s: [rd for rd in rds if claims.seed_of(rd) in tr_seeds]
                      for s, rds in groups.items() if s in true_groups},
-                    out / "true_reward.png", "learned (solid) and true (dashed) reward",
+                    out / "true_reward.png", "Learned (solid) and true (dashed) reward: "
+                    + palette.describe("cartpole-swingup", ["cpu"], tr_seeds,
+                                      "the protocol's budget"),
                     dashed=true_groups)
         print(tr)
     pearl_runs = finished(pearl_root) if pearl_root and pearl_root.is_dir() else []
