@@ -216,7 +216,8 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, se
               help="The detector's threshold, with --switch or --on-change: nll, the standard "
                    "errors by which a net's latest window must be explained worse (default: "
                    "adapt.change_threshold, 5); cusum, the nats a factor's cumulative log "
-                   "Bayes factor must pass (default: adapt.cusum_threshold, 4.6).")
+                   "Bayes factor must pass (default: adapt.cusum_threshold, 500; it looks from "
+                   "a task's adapt.cusum_from_episode, 2).")
 def adapt(run_dir, split, episodes, device, quiet, switches, on_change, detector,
           change_threshold):
     """Test-time inference on unseen tasks, with the nets frozen (the paper's protocol).

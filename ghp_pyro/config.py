@@ -100,8 +100,16 @@ class AdaptConfig:
         when its mean predictive NLL exceeds that of the transitions since the last change by
         this many standard errors.
     :param cusum_threshold: ``cusum``: an alarm when a factor's cumulative log Bayes factor
-        passes this many nats (log 100: posterior odds of 100 to 1 for a change, at even
-        prior odds).
+        (less the drift) passes this many nats. The defaults of the threshold, the drift and
+        the first episode were chosen on the training tasks of two ``cpu`` fits of the
+        cartpole family, for at most 5% of episodes without a change to alarm
+        (``docs/results/detector/``); another family or budget calibrates its own.
+    :param cusum_drift: ``cusum``: nats per transition taken off each look's log Bayes factor
+        before it is summed (Page's reference value): the evidence for a change that a
+        window shows without one, as the latents absorb what the nets get wrong.
+    :param cusum_from_episode: ``cusum``: the episode of a test task (from 1) from which the
+        detector looks; in the first, the posterior is still leaving the prior, and every
+        window is evidence against it.
     """
 
     every: int = 10
@@ -114,10 +122,14 @@ class AdaptConfig:
     on_change: str = "continue"
     detector: str = "nll"
     change_threshold: float = 5.0
-    cusum_threshold: float = 4.6
+    cusum_threshold: float = 500.0
+    cusum_drift: float = 0.0
+    cusum_from_episode: int = 2
 
     def __post_init__(self) -> None:
-        validation.at_least(self, 1, "every", "iterations", "episodes", "eval_episodes")
+        validation.at_least(self, 1, "every", "iterations", "episodes", "eval_episodes",
+                            "cusum_from_episode")
+        validation.within(self, "cusum_drift", 0, math.inf, "[0, inf)")
         validation.positive(self, "lr_multiplier", "change_threshold", "cusum_threshold")
         validation.number(self, "done_penalty")
         validation.one_of(self, "on_change", ON_CHANGE)

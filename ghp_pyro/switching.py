@@ -35,24 +35,29 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import torch
 
 from ghp_pyro.buffer import Context, ReplayBuffer
+from ghp_pyro.change_detectors import (  # noqa: F401  (re-exported)
+    DETECTOR_SAMPLES,
+    NETS,
+    BayesFactorDetector,
+    ChangeDetector,
+    slice_buffer,
+    suspects,
+)
 from ghp_pyro.config import DETECTORS, ON_CHANGE, AdaptConfig, ConfigError
 from ghp_pyro.envs.families import Task, TaskFamily
-from ghp_pyro.inference import log_bayes_factors, transition_nll
 from ghp_pyro.scores import fraction, rounded
 from ghp_pyro.structure import Structure
 
-NETS = {"dynamics": "delta", "reward": "reward"}  # each net's observed site
 #: Each detector's default threshold: standard errors (``nll``), nats (``cusum``).
 DEFAULT_THRESHOLDS = {"nll": AdaptConfig.change_threshold, "cusum": AdaptConfig.cusum_threshold}
-#: The latent draws of each look of the ``cusum`` detector.
-DETECTOR_SAMPLES = 20
+#: The ``cusum`` detector's defaults: its drift (nats per transition) and first episode.
+DEFAULT_DRIFT, DEFAULT_FROM_EPISODE = AdaptConfig.cusum_drift, AdaptConfig.cusum_from_episode
 
 
 @dataclass(frozen=True)
@@ -130,6 +135,8 @@ class Schedule:
         factor's cumulative log Bayes factor passes this many nats. Default: the detector's
         (:data:`DEFAULT_THRESHOLDS`).
     :param window: ``nll``'s transitions per window (default: the adaptation interval).
+    :param drift: ``cusum``'s nats per transition taken off each look's log Bayes factor.
+    :param from_episode: ``cusum`` looks from this episode of a task on (from 1).
     """
 
     switches: tuple[Switch, ...] = ()
@@ -137,6 +144,8 @@ class Schedule:
     threshold: float | None = None
     window: int | None = None
     detector: str = "nll"
+    drift: float = DEFAULT_DRIFT
+    from_episode: int = DEFAULT_FROM_EPISODE
 
     def __post_init__(self) -> None:
         if self.on_change not in ON_CHANGE:
@@ -149,6 +158,11 @@ class Schedule:
             object.__setattr__(self, "threshold", DEFAULT_THRESHOLDS[self.detector])
         if not self.threshold > 0:
             raise ConfigError(f"change_threshold must be > 0, got {self.threshold!r}")
+        if not self.drift >= 0:
+            raise ConfigError(f"cusum_drift must be >= 0, got {self.drift!r}")
+        if not (isinstance(self.from_episode, int) and self.from_episode >= 1):
+            raise ConfigError(f"cusum_from_episode must be an episode from 1, got "
+                              f"{self.from_episode!r}")
 
     @property
     def is_plain(self) -> bool:
@@ -166,6 +180,10 @@ class Schedule:
             parts.append(self.detector)
         if self.threshold != DEFAULT_THRESHOLDS[self.detector]:
             parts.append(f"threshold-{self.threshold:g}")
+        if self.detector == "cusum" and self.drift != DEFAULT_DRIFT:
+            parts.append(f"drift-{self.drift:g}")
+        if self.detector == "cusum" and self.from_episode != DEFAULT_FROM_EPISODE:
+            parts.append(f"from-{self.from_episode}")
         return "_".join(parts)
 
     def switch_in(self, episode: int) -> Switch | None:
@@ -184,90 +202,6 @@ def factor_sites(structure: Structure) -> dict[str, list[str]]:
     return out
 
 
-def suspects(family: TaskFamily, degraded: set[str]) -> list[str]:
-    """The factors whose latents feed exactly the nets in ``degraded`` (the agent's factors
-    feed the dynamics net)."""
-    def nets(factor) -> set[str]:
-        return {"dynamics" if a in ("dynamics", "agent") else a for a in factor.affects}
-
-    return [f.name for f in family.factors if nets(f) == set(degraded)]
-
-
-@dataclass
-class ChangeDetector:
-    """Per test task, whether the latest window of transitions is explained worse than the
-    transitions before it, since the last change, by each net (see :class:`Schedule`)."""
-
-    structure: Structure
-    context: Context
-    threshold: float
-    window: int
-    since: int = 0
-    scores: list[dict] = field(default_factory=list)
-
-    def degraded(self, data: ReplayBuffer) -> set[str]:
-        """The nets whose latest ``window`` transitions of ``data`` degraded."""
-        n = len(data)
-        if n - self.since < 3 * self.window:  # two windows of baseline at least
-            return set()
-        out, score = set(), {"transitions": n}
-        for net, site in NETS.items():
-            nll = transition_nll(self.structure, data, self.context, sites=(site,))
-            base, latest = nll[self.since: n - self.window], nll[n - self.window:]
-            error = base.std() / math.sqrt(self.window) + 1e-6
-            z = float((latest.mean() - base.mean()) / error)
-            score[net] = round(z, 2)
-            if z > self.threshold:
-                out.add(net)
-        self.scores.append(score)
-        return out
-
-
-class BayesFactorDetector:
-    """Per test task, a CUSUM of the log Bayes factor of each hypothesis (a factor's latents
-    drawn afresh from their prior) on the transitions not yet adapted on, against the
-    current guide (see the module docstring).
-
-    :param structure: the structure whose test guide is adapted.
-    :param context: the task's test context.
-    :param hypotheses: name -> the latent sites it redraws (a factor's, or every site).
-    :param threshold: the alarm's level, in nats.
-    :param seed: the seed of the detector's own draws.
-    """
-
-    def __init__(self, structure: Structure, context: Context,
-                 hypotheses: dict[str, list[str]], threshold: float, seed: int) -> None:
-        self.structure, self.context, self.hypotheses = structure, context, hypotheses
-        self.threshold = threshold
-        self.generator = torch.Generator().manual_seed(seed)
-        self.sums = dict.fromkeys(hypotheses, 0.0)
-        self.left_zero = dict.fromkeys(hypotheses, 0)  # where each sum last left zero
-        self.seen = 0  # transitions scored, each once
-        self.scores: list[dict] = []
-
-    def look(self, data: ReplayBuffer) -> tuple[str, int] | None:
-        """Score the transitions of ``data`` not yet scored; on an alarm, the suspected
-        hypothesis and where its change began (a transition index), the sums back at 0."""
-        n = len(data)
-        if n <= self.seen:
-            return None
-        window = slice_buffer(data, self.seen)
-        factors = log_bayes_factors(self.structure, window, self.context, self.hypotheses,
-                                    DETECTOR_SAMPLES, self.generator)
-        for h, lbf in factors.items():
-            if self.sums[h] == 0.0:
-                self.left_zero[h] = self.seen
-            self.sums[h] = max(0.0, self.sums[h] + lbf)
-        self.seen = n
-        self.scores.append({"transitions": n, **{h: round(v, 2) for h, v in self.sums.items()}})
-        suspect = max(self.sums, key=self.sums.get)
-        if self.sums[suspect] <= self.threshold:
-            return None
-        began = self.left_zero[suspect]
-        self.sums = dict.fromkeys(self.hypotheses, 0.0)
-        return suspect, began
-
-
 def recovery_steps(rewards: list[float], switch_step: int, window: int = 10,
                    level: float = 0.9) -> int | None:
     """Steps after ``switch_step`` until the per-step reward is back to the agent's own level
@@ -283,11 +217,6 @@ def recovery_steps(rewards: list[float], switch_step: int, window: int = 10,
         if r[switch_step + k: switch_step + k + window].mean() >= target:
             return k
     return None
-
-
-def slice_buffer(data: ReplayBuffer, start: int) -> ReplayBuffer:
-    """The transitions of ``data`` from ``start`` on, as a buffer of their own."""
-    return ReplayBuffer(data.family, data.tasks, *data.columns(len(data), start).values())
 
 
 class ChangeHandling:
@@ -329,7 +258,8 @@ class ChangeHandling:
                           self.structure.test_guide.prototype_trace.iter_stochastic_nodes()]
             hypotheses = dict(self.sites) or {"all": every_site}  # (one latent per task)
             self.detectors = [BayesFactorDetector(self.structure, c, hypotheses,
-                                                  schedule.threshold, seed)
+                                                  schedule.threshold, seed, schedule.drift,
+                                                  schedule.from_episode - 1)
                               for c, seed in zip(contexts, seeds)]
         else:
             self.detectors = [ChangeDetector(self.structure, c, schedule.threshold, self.window)
@@ -345,7 +275,7 @@ class ChangeHandling:
         for i, data in so_far.items():
             detector = self.detectors[i]
             scored = len(detector.scores) if detector is not None else 0
-            found = self._detect(detector, data)
+            found = self._detect(detector, data, episode)
             if detector is not None and len(detector.scores) > scored:
                 detector.scores[-1].update(episode=episode, step=step)
             if found is not None:
@@ -358,12 +288,12 @@ class ChangeHandling:
             out[i] = slice_buffer(data, self.data_from[i]) if self.data_from[i] else data
         return out
 
-    def _detect(self, detector: Any, data: ReplayBuffer
+    def _detect(self, detector: Any, data: ReplayBuffer, episode: int
                 ) -> tuple[list[str], int, dict] | None:
         """A change in ``data``: the suspected factors, where the change began (a transition
         index) and what the detection line records; ``None``: no change."""
         if isinstance(detector, BayesFactorDetector):
-            alarm = detector.look(data)
+            alarm = detector.look(data, episode)
             if alarm is None:
                 return None
             suspect, began = alarm
@@ -432,6 +362,8 @@ def summarize_schedule(schedule: Schedule, lines: list[dict]) -> dict:
     out: dict[str, Any] = {"switches": [str(s) for s in schedule.switches],
                            "on_change": schedule.on_change, "detector": schedule.detector,
                            "threshold": schedule.threshold,
+                           **({"drift": schedule.drift, "from_episode": schedule.from_episode}
+                              if schedule.detector == "cusum" else {}),
                            "window": schedule.window, "switched_episodes": len(switched)}
     if switched:
         def remaining(m: dict) -> int:
@@ -471,6 +403,8 @@ def schedule_for(cfg: Any, family: TaskFamily, switches: tuple[str, ...] = (),
         switches=tuple(parse_switch(t, family, steps) for t in texts),
         on_change=on_change or getattr(adapt, "on_change", "continue"),
         threshold=threshold, detector=detector,
+        drift=getattr(adapt, "cusum_drift", DEFAULT_DRIFT),
+        from_episode=getattr(adapt, "cusum_from_episode", DEFAULT_FROM_EPISODE),
     )
     for flag, value in given.items():
         if value is not None and schedule.is_plain:  # a plain test detects nothing

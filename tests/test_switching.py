@@ -255,13 +255,75 @@ def test_the_cusum_detector_runs_end_to_end_and_names_its_factor(smoke_run):
     assert summary["schedule"]["detector"] == "cusum"
     lines = read_jsonl(out / "metrics.jsonl")
     factors = {f.name for f in CARTPOLE.factors}
+    from ghp_pyro.switching import DEFAULT_FROM_EPISODE
+
     for m in lines:
-        # every look scored, a CUSUM per factor, never below 0
-        assert m["change_scores"] and all(set(s) == {"step", *factors} for s in
-                                          m["change_scores"])
+        # every look from the detector's first episode on scored, a CUSUM per factor, never
+        # below 0; none before
+        armed = m["episode"] + 1 >= DEFAULT_FROM_EPISODE
+        assert bool(m["change_scores"]) == armed
+        assert all(set(s) == {"step", *factors} for s in m["change_scores"])
         assert all(s[f] >= 0 for s in m["change_scores"] for f in factors)
         for d in m["detections"]:  # each alarm names the factor whose latent it reset
             assert d["factor"] in factors and d["reset"] == [f"z_{d['factor']}"]
     assert (out / "posterior_trace.png").exists()
     r = invoke("adapt", "--run-dir", smoke_run, "--detector", "cusum", "--quiet")
     assert r.exit_code == 2 and "--detector sets how a change is detected" in r.output
+
+
+def test_the_cusum_takes_off_its_drift_per_transition_and_looks_from_its_episode(monkeypatch):
+    """Page's recursion on scripted log Bayes factors: each look adds its factor less the drift
+    times the transitions it scores, never below 0; an alarm past the threshold names the
+    largest sum, dated where it last left 0, and sets the sums back; the looks of episodes
+    before ``from_episode`` score nothing, and their transitions are never scored later."""
+    from ghp_pyro import change_detectors
+    from ghp_pyro.buffer import ReplayBuffer
+    from ghp_pyro.change_detectors import BayesFactorDetector
+
+    scripted = iter([{"goal": 25.0, "pole": 5.0}, {"goal": 30.0, "pole": -30.0},
+                     {"goal": 5.0, "pole": 0.0}, {"goal": 50.0, "pole": 0.0}])
+    windows = []
+
+    def fake(structure, window, context, hypotheses, samples, generator):
+        windows.append(len(window))
+        return next(scripted)
+
+    monkeypatch.setattr(change_detectors, "log_bayes_factors", fake)
+    task = CARTPOLE.split("train")[0]
+    data = ReplayBuffer(CARTPOLE, [task])
+
+    def grow(n):
+        data.add(task, np.zeros((n, 5)), np.zeros((n, 1)), np.zeros((n, 5)), np.zeros(n))
+
+    detector = BayesFactorDetector(None, None, {"goal": [], "pole": []}, threshold=40.0,
+                                   seed=0, drift=1.0, from_episode=1)
+    grow(10)
+    assert detector.look(data, episode=0) is None and detector.scores == []  # not yet armed
+    grow(10)
+    assert detector.look(data, episode=1) is None  # goal 25 - 10, pole 5 - 10 -> 0
+    assert detector.scores[-1] == {"transitions": 20, "goal": 15.0, "pole": 0.0}
+    grow(5)
+    assert detector.look(data, episode=1) is None  # goal 15 + 30 - 5 = 40: not past 40
+    assert detector.scores[-1]["goal"] == 40.0 and detector.scores[-1]["pole"] == 0.0
+    grow(5)
+    assert detector.look(data, episode=1) is None  # goal 40 + 5 - 5 = 40: still not
+    grow(10)
+    assert detector.look(data, episode=1) == ("goal", 10)  # 40 + 50 - 10 = 80: since 10
+    assert windows == [10, 5, 5, 10]  # the first episode's 10 never scored
+    assert detector.sums == {"goal": 0.0, "pole": 0.0}
+
+
+def test_a_cusum_schedule_names_its_drift_and_first_episode_where_not_the_default():
+    s = parse_switch("2@50:goal_x=1.0", CARTPOLE, 100)
+    from ghp_pyro.switching import DEFAULT_DRIFT, DEFAULT_FROM_EPISODE
+
+    plain = Schedule((s,), "factor", detector="cusum")
+    assert "drift" not in plain.name() and "from-" not in plain.name()
+    other = Schedule((s,), "factor", detector="cusum", drift=DEFAULT_DRIFT + 0.5,
+                     from_episode=DEFAULT_FROM_EPISODE + 1)
+    assert other.name().endswith(f"_drift-{DEFAULT_DRIFT + 0.5:g}_from-"
+                                 f"{DEFAULT_FROM_EPISODE + 1}")
+    with pytest.raises(ConfigError, match="cusum_drift must be >= 0"):
+        Schedule((s,), "factor", detector="cusum", drift=-1.0)
+    with pytest.raises(ConfigError, match="cusum_from_episode must be an episode from 1"):
+        Schedule((s,), "factor", detector="cusum", from_episode=0)

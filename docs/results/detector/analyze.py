@@ -1,0 +1,279 @@
+"""The ``cusum`` change detector: its threshold, false alarms and goal switches on cartpole.
+
+    python docs/results/detector/analyze.py RUNS --calibration 0 1 --evaluation 2 3 4 5 6
+    python docs/results/detector/analyze.py RUNS --calibration 0 1 --threshold-only
+
+``RUNS/seed<N>`` are structured fits at the ``cpu`` preset (``run.sh`` makes them and every
+adaptation read here). The rule, fixed before the runs:
+
+- **Calibration** (the training tasks of the ``--calibration`` seeds, fresh test latents,
+  alarms off, so that every look's sum is recorded): 3 episodes without a change, and 2 with
+  the goal moved to x = 0 at step 50 of the second. The detector looks from the second
+  episode (:data:`FROM_EPISODE`: in the first, the posterior is still leaving the prior and
+  every window is evidence against it, hundreds of nats a look). For each drift of
+  :data:`DRIFTS` and threshold of :data:`GRID` the CUSUM with resets is recomputed exactly
+  from the recorded sums (:func:`simulate`); the pair chosen is, among those alarming in at
+  most 5% of the episodes without a change (half the rate the detector must meet, for the
+  margin new tasks and seeds need), the one detecting most switches within 20 steps with
+  the goal suspected.
+- **False alarms** (the validation tasks of the ``--evaluation`` seeds, 5 episodes each,
+  nothing changed, ``--on-change factor`` with the chosen drift and threshold as the
+  package's defaults): the fraction of episodes
+  with at least one alarm, its 95% Wilson interval over episodes, and the per-seed rates (the
+  ``nll`` detector at its default beside it, where it was run).
+- **Goal switches** (the weak and holdout splits of the ``--evaluation`` seeds, the goal
+  switched at step 50 of the second episode, ``--on-change factor``): per detector, the
+  switched episodes in which the first alarm after the switch comes within 20 steps, and in
+  which it suspects the goal; steps to recover (an episode that never recovers counts its
+  remaining steps) and the return after the switch as a fraction of the oracle's on the same
+  switched schedule, as means over seeds with 95% t-intervals over seeds, and ``cusum - nll``
+  paired per seed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from ghp_pyro.claims import t_interval
+from ghp_pyro.envs.families import get_family
+from ghp_pyro.switching import DEFAULT_DRIFT, DEFAULT_THRESHOLDS, suspects
+
+GRID = (5, 10, 20, 30, 50, 75, 100, 150, 200, 300, 500, 750, 1000, 2000, 5000)
+SHOWN = (20, 50, 100, 200, 500, 1000)  # the thresholds the table shows
+DRIFTS = (0, 1, 2, 5, 10, 20, 50)
+FROM_EPISODE = 2
+CALIBRATION_RATE = 0.05
+WITHIN = 20  # steps from the switch to the alarm
+SWITCHED_FACTOR = "goal_x"
+FAMILY = get_family("cartpole-swingup")
+
+
+def lines(directory: Path) -> list[dict]:
+    """An adaptation directory's episodes (only a finished one's: it has a summary.json)."""
+    if not (directory / "summary.json").exists():
+        raise SystemExit(f"{directory}: no summary.json (an adaptation not finished)")
+    return [json.loads(t) for t in (directory / "metrics.jsonl").read_text().splitlines()]
+
+
+def looks_of(task_lines: list[dict], every: int = 10) -> list[list[tuple[int, int, dict]]]:
+    """Per episode of one task (alarms off, no drift), each look's (step, transitions scored,
+    factor -> log Bayes factor, or ``None`` where the sum was clipped at 0): a sum above 0 is
+    the last one plus the look's factor; a first look also scores what the episode before
+    left after its last look."""
+    out, last, left = [], None, 0
+    for m in sorted(task_lines, key=lambda m: m["episode"]):
+        episode = []
+        for look in m["change_scores"]:
+            sums = {k: v for k, v in look.items() if k != "step"}
+            last = last or dict.fromkeys(sums, 0.0)
+            factors = {k: sums[k] - last[k] if sums[k] > 0 else None for k in sums}
+            episode.append((look["step"], every + left if not episode else every, factors))
+            last = sums
+        left = m["steps"] % every
+        out.append(episode)
+    return out
+
+
+def simulate(episodes: list[list[tuple[int, int, dict]]], drift: float, threshold: float,
+             from_episode: int) -> list[list[tuple[int, str]]]:
+    """The alarms (step, suspect) of each episode of the CUSUM with ``drift`` and
+    ``threshold`` looking from ``from_episode`` (from 1), its sums back at 0 after an alarm:
+    exact from the looks of :func:`looks_of` (a sum that was clipped is clipped here too:
+    this sum is never above that one)."""
+    sums, out = None, []
+    for e, episode in enumerate(episodes, start=1):
+        alarms = []
+        for step, n, factors in episode:
+            if e < from_episode:
+                continue
+            sums = sums or dict.fromkeys(factors, 0.0)
+            for k, f in factors.items():
+                sums[k] = 0.0 if f is None else max(0.0, sums[k] + f - drift * n)
+            suspect = max(sums, key=sums.get)
+            if sums[suspect] > threshold:
+                alarms.append((step, suspect))
+                sums = dict.fromkeys(sums, 0.0)
+        out.append(alarms)
+    return out
+
+
+def per_task(directory: Path) -> list[list[dict]]:
+    by_task = defaultdict(list)
+    for m in lines(directory):
+        by_task[m["task"]].append(m)
+    return list(by_task.values())
+
+
+def wilson(hits: int, n: int) -> tuple[float, float]:
+    """95% Wilson score interval of a binomial proportion."""
+    z = 1.959964
+    p = hits / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def calibrate(runs: Path, seeds: list[int]) -> tuple[tuple[float, float], list[str]]:
+    """The drift and threshold: among the pairs of the grids whose alarms come in at most
+    :data:`CALIBRATION_RATE` of the episodes without a change (from the second on), the one
+    that detects most goal switches within 20 steps with the goal suspected (ties: the smaller
+    drift, then the smaller threshold)."""
+    null = [looks_of(t) for s in seeds for t in per_task(
+        runs / f"seed{s}" / "adapt" / "train_factor_cusum_threshold-1e+09")]
+    name = "train_switch-2@50-goal_x-0.0_continue_cusum_threshold-1e+09"
+    switched = [(looks_of(t), t) for s in seeds
+                for t in per_task(runs / f"seed{s}" / "adapt" / name)
+                if t[-1]["switch"]]  # not those whose goal already was 0
+    rows, best = [], None
+    for drift in DRIFTS:
+        for threshold in GRID:
+            alarmed = [bool(a) for task in null
+                       for a in simulate(task, drift, threshold, FROM_EPISODE)[FROM_EPISODE - 1:]]
+            hits = 0
+            for episodes, _ in switched:
+                late = [a for a in simulate(episodes, drift, threshold, FROM_EPISODE)[-1]
+                        if a[0] > 50]
+                hits += bool(late) and late[0][0] <= 50 + WITHIN and late[0][1] == SWITCHED_FACTOR
+            rate, power = float(np.mean(alarmed)), hits / max(1, len(switched))
+            rows.append((drift, threshold, rate, power, len(alarmed)))
+            if rate <= CALIBRATION_RATE and (best is None or power > best[3]):
+                best = rows[-1]
+    out = [f"Calibration on the training tasks of seeds {', '.join(map(str, seeds))}: "
+           f"{rows[0][4]} episodes without a change (episodes {FROM_EPISODE}-3 of each task; the "
+           f"detector looks from episode {FROM_EPISODE}), and {len(switched)} episodes whose goal "
+           "moves to x = 0 at step 50 of the second episode; alarms off in the runs, the CUSUM "
+           "recomputed exactly for each drift and threshold.", "",
+           "| drift (nats per transition) | threshold (nats) | episodes without a change "
+           "that alarm | goal switches detected within 20 steps, goal suspected |",
+           "|---:|---:|---:|---:|"]
+    out += [f"| {d:g} | {h:g} | {r:.3f} | {pw:.2f} |" for d, h, r, pw, _ in rows
+            if h in SHOWN or (d, h) == best[:2]]
+    out += ["", f"**Chosen: drift {best[0]:g} nats per transition, threshold {best[1]:g} nats** "
+            f"(at most {CALIBRATION_RATE:.0%} of the episodes without a change alarm; of those "
+            "pairs, the one that detects most switches)."]
+    return best[:2], out
+
+
+def false_alarms(runs: Path, seeds: list[int], dirs: dict[str, str]) -> list[str]:
+    out = ["| detector | episodes | with an alarm | fraction [95% Wilson] | per seed |",
+           "|---|---:|---:|---|---|"]
+    for name, sub in dirs.items():
+        per_seed = {}
+        for s in seeds:
+            episodes = lines(runs / f"seed{s}" / "adapt" / sub)
+            per_seed[s] = (sum(bool(m["detections"]) for m in episodes), len(episodes))
+        hits = sum(h for h, _ in per_seed.values())
+        n = sum(k for _, k in per_seed.values())
+        lo, hi = wilson(hits, n)
+        out.append(f"| {name} | {n} | {hits} | {hits / n:.3f} [{lo:.3f}, {hi:.3f}] | "
+                   + ", ".join(f"{h}/{k}" for h, k in per_seed.values()) + " |")
+    return out
+
+
+def first_alarm(line: dict, step: int) -> dict | None:
+    after = [d for d in line["detections"] if d["step"] > step]
+    return after[0] if after else None
+
+
+def suspected(detection: dict) -> list[str]:
+    if "factor" in detection:
+        return [detection["factor"]]
+    return suspects(FAMILY, set(detection["nets"]))
+
+
+def remaining(line: dict, step: int) -> int:
+    return line["recovery_steps"] if line["recovery_steps"] is not None else line["steps"] - step
+
+
+def switches(runs: Path, seeds: list[int], split: str, dirs: dict[str, list[str]]
+             ) -> list[str]:
+    """One split's goal switches under each detector (``dirs``: detector -> its
+    adaptation directories, one per switch)."""
+    out = ["| detector | switched episodes | alarm within 20 steps | goal suspected | "
+           "alarms before the switch (episodes) | recovery steps [95% t, seeds] | "
+           "oracle fraction after the switch [95% t, seeds] |",
+           "|---|---:|---:|---:|---:|---|---|"]
+    per_seed = defaultdict(dict)
+    for name, subs in dirs.items():
+        switched, within, right, early = 0, 0, 0, 0
+        by_seed = defaultdict(list)
+        for s in seeds:
+            for sub in subs:
+                for m in lines(runs / f"seed{s}" / "adapt" / sub):
+                    if not m["switch"]:
+                        continue  # the first episode, or a switch to the task's own goal
+                    step = int(m["switch"].split("@")[-1].split(":")[0])
+                    switched += 1
+                    early += any(d["step"] <= step for d in m["detections"])
+                    alarm = first_alarm(m, step)
+                    if alarm is not None and alarm["step"] - step <= WITHIN:
+                        within += 1
+                        right += suspected(alarm) == [SWITCHED_FACTOR]
+                    by_seed[s].append((remaining(m, step), m["oracle_fraction_after_switch"]))
+        means = {s: np.mean(v, axis=0) for s, v in by_seed.items()}
+        for s, v in means.items():
+            per_seed[s][name] = v
+        rec = t_interval([v[0] for v in means.values()])
+        frac = t_interval([v[1] for v in means.values()])
+        out.append(f"| {name} | {switched} | {within / switched:.2f} | {right / switched:.2f} | "
+                   f"{early} | {rec[0]:.1f} [{rec[1]:.1f}, {rec[2]:.1f}] | "
+                   f"{frac[0]:.3f} [{frac[1]:.3f}, {frac[2]:.3f}] |")
+    paired = [v["cusum"] - v["nll"] for v in per_seed.values() if {"cusum", "nll"} <= set(v)]
+    if paired:
+        rec = t_interval([d[0] for d in paired])
+        frac = t_interval([d[1] for d in paired])
+        out.append("")
+        out.append(f"cusum - nll, paired over {len(paired)} seeds: recovery steps "
+                   f"{rec[0]:+.1f} [{rec[1]:+.1f}, {rec[2]:+.1f}], oracle fraction after the "
+                   f"switch {frac[0]:+.3f} [{frac[1]:+.3f}, {frac[2]:+.3f}] (95% t).")
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", type=Path)
+    parser.add_argument("--calibration", type=int, nargs="+", required=True)
+    parser.add_argument("--evaluation", type=int, nargs="+", default=[])
+    parser.add_argument("--threshold-only", action="store_true",
+                        help="print the calibrated threshold alone (for run.sh)")
+    args = parser.parse_args()
+    (drift, threshold), text = calibrate(args.runs, args.calibration)
+    if args.threshold_only:
+        print(f"{drift:g} {threshold:g}")
+        return
+    if (drift, threshold) != (DEFAULT_DRIFT, DEFAULT_THRESHOLDS["cusum"]):
+        raise SystemExit(f"the calibrated drift {drift:g} and threshold {threshold:g} are not "
+                         "the package's defaults, which the evaluation's runs used")
+    cusum = "factor_cusum"  # the defaults: the calibrated drift and threshold
+    text += ["", f"False alarms on the validation tasks (seeds "
+             f"{', '.join(map(str, args.evaluation))}, nothing changed):",
+             ""]
+    dirs = {"cusum": f"validation_{cusum}", "nll": "validation_factor"}
+    text += false_alarms(args.runs, args.evaluation, {  # nll where it was run for every seed
+        d: sub for d, sub in dirs.items() if d == "cusum" or all(
+            (args.runs / f"seed{s}" / "adapt" / sub / "summary.json").exists()
+            for s in args.evaluation)})
+    goals = {"weak": ("0.0", "-1.0"), "holdout": ("-1.0",)}
+    for split, values in goals.items():
+        values = tuple(v for v in values if all(  # the switches run for every seed
+            (args.runs / f"seed{s}" / "adapt" / f"{split}_switch-2@50-goal_x-{v}_{d}"
+             / "summary.json").exists() for s in args.evaluation for d in (cusum, "factor")))
+        if not values:
+            continue
+        text += ["", f"Goal switches on the {split} split (step 50 of the second episode, to "
+                 f"goal_x {' and '.join(values)}; seeds {', '.join(map(str, args.evaluation))}):",
+                 ""]
+        text += switches(args.runs, args.evaluation, split, {
+            "cusum": [f"{split}_switch-2@50-goal_x-{v}_{cusum}" for v in values],
+            "nll": [f"{split}_switch-2@50-goal_x-{v}_factor" for v in values]})
+    print("\n".join(text))
+
+
+if __name__ == "__main__":
+    main()
