@@ -88,13 +88,11 @@ def run(out: Path) -> None:
 
 
 REPORTS = {
-    "protocol": ["docs/results/protocol/report.py"],
-    "direction_ant": ["docs/results/ant_sweep/reward_parts.py",
-                      "docs/results/ant_walk/direction_ant", "--plot"],
-    "crippled_leg": ["docs/results/ant_sweep/reward_parts.py",
-                     "docs/results/ant_walk/crippled_leg", "--plot"],
-    "crippled_leg_30": ["docs/results/ant_sweep/reward_parts.py",
-                        "docs/results/ant_walk/crippled_leg_30", "--plot"],
+    "protocol": ["scripts/protocol_report.py"],
+    "direction_ant": ["scripts/reward_parts.py", "docs/results/ant_walk/direction_ant", "--plot"],
+    "crippled_leg": ["scripts/reward_parts.py", "docs/results/ant_walk/crippled_leg", "--plot"],
+    "crippled_leg_30": ["scripts/reward_parts.py", "docs/results/ant_walk/crippled_leg_30",
+                        "--plot"],
     "adapt_lr": ["docs/results/adapt_lr/table.py"],
     "adapt_lr_full": ["docs/results/adapt_lr_full/table.py"],
 }

@@ -329,7 +329,7 @@ def test_ant_termination_agrees_with_env() -> None:
 
 
 def _reward_parts_script(args: list[str]) -> subprocess.CompletedProcess:
-    script = Path(__file__).parents[1] / "docs" / "results" / "ant_sweep" / "reward_parts.py"
+    script = Path(__file__).parents[1] / "scripts" / "reward_parts.py"
     return subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True,
                           timeout=120)
 

@@ -172,3 +172,55 @@ def test_a_family_is_looked_up_by_name_only_where_a_name_is_read():
                     and node.func.id == "get_family"):
                 callers.add(str(path.relative_to(ROOT)))
     assert callers <= NAME_READERS, sorted(callers - NAME_READERS)
+
+
+def _private_uses(path: Path, root: Path = ROOT) -> list[str]:
+    """Each private name of the package ``path`` reaches, ``file:line: what`` in line order:
+    one imported (``from ghp_pyro.x import _y``, ``import ghp_pyro._x``) or read as an
+    attribute of what it imported from the package (``claims._y``, ``ghp_pyro.claims._y``,
+    ``RunDir._y``)."""
+    tree, found, bound = ast.parse(path.read_text()), [], set()
+
+    def private(name: str) -> bool:
+        return name.startswith("_") and not name.startswith("__")
+
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                if a.name.split(".")[0] == "ghp_pyro":
+                    bound.add(a.asname or "ghp_pyro")
+                    if any(private(part) for part in a.name.split(".")):
+                        found.append(f"{path.relative_to(root)}:{node.lineno}: import {a.name}")
+        elif (isinstance(node, ast.ImportFrom) and node.level == 0
+              and (node.module or "").split(".")[0] == "ghp_pyro"):
+            for a in node.names:
+                bound.add(a.asname or a.name)
+                if private(a.name) or any(private(p) for p in node.module.split(".")):
+                    found.append(f"{path.relative_to(root)}:{node.lineno}: from {node.module} "
+                                 f"import {a.name}")
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute) and private(node.attr):
+            base = node.value
+            while isinstance(base, ast.Attribute):
+                base = base.value
+            if isinstance(base, ast.Name) and base.id in bound:
+                found.append(f"{path.relative_to(root)}:{node.lineno}: {ast.unparse(node)}")
+    return sorted(found, key=lambda f: int(f.split(":")[1]))
+
+
+def test_the_scripts_use_only_the_packages_public_names():
+    """``scripts/`` (the scripts the tests run) reaches the package through its public names."""
+    scripts = sorted((ROOT / "scripts").glob("*.py"))
+    assert len(scripts) >= 3
+    found = [f for path in scripts for f in _private_uses(path)]
+    assert not found, "private names of the package used by scripts/:\n" + "\n".join(found)
+
+
+def test_the_private_name_scan_sees_each_way_of_reaching_one(tmp_path):
+    source = tmp_path / "bad.py"
+    source.write_text("from ghp_pyro.claims import _holm, seed_of\nimport ghp_pyro._x\n"
+                      "from ghp_pyro import claims as c\nimport ghp_pyro.palette\n"
+                      "c._y(1)\nghp_pyro.palette._z\nseed_of._w\nother._v\nc.__doc__\n"
+                      "def _mine(): pass\n_mine()\n")
+    found = _private_uses(source, tmp_path)
+    assert [f.split(":")[1] for f in found] == ["1", "2", "5", "6", "7"], found

@@ -276,7 +276,8 @@ def test_the_protocol_report_refuses_runs_that_are_not_the_protocols(tmp_path):
     import importlib.util
 
     here = Path(__file__).parents[1] / "docs" / "results" / "protocol"
-    spec = importlib.util.spec_from_file_location("protocol_report", here / "report.py")
+    script = Path(__file__).parents[1] / "scripts" / "protocol_report.py"
+    spec = importlib.util.spec_from_file_location("protocol_report", script)
     report = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(report)
     runs = []

@@ -179,10 +179,10 @@ def test_sigkill_at_any_episode_then_resume_continues_exactly(tmp_path, at_line)
     kill_and_resume(tmp_path, at_line)
 
 
-EXTEND = Path(__file__).resolve().parents[1] / "docs" / "results" / "ant_walk" / "extend.sh"
+EXTEND = Path(__file__).resolve().parents[1] / "scripts" / "extend_fit.sh"
 
 
-def test_extend_sh_continues_a_finished_fit_as_the_longer_fit_would(tmp_path, smoke_run):
+def test_extend_fit_sh_continues_a_finished_fit_as_the_longer_fit_would(tmp_path, smoke_run):
     # #29's extended crippled-leg runs rest on this: rounds added to a finished fit are the
     # rounds a longer fit of the same seed plays.
     longer = tmp_path / "longer.yaml"

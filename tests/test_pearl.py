@@ -277,7 +277,7 @@ def test_cli_smoke_run_then_evaluate_then_the_protocol_report(tmp_path):
     # The protocol's report puts the run beside the committed protocol runs.
     out = tmp_path / "report"
     out.mkdir()
-    script = Path(__file__).parents[1] / "docs" / "results" / "protocol" / "report.py"
+    script = Path(__file__).parents[1] / "scripts" / "protocol_report.py"
 
     spec = importlib.util.spec_from_file_location("protocol_report", script)
     protocol_report = importlib.util.module_from_spec(spec)

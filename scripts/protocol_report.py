@@ -1,10 +1,11 @@
 """The protocol's report (docs/PROTOCOL.md), rebuilt from the committed per-run files.
 
-    python docs/results/protocol/report.py
+    python scripts/protocol_report.py [--runs DIR] [--true-reward-runs DIR] [--pearl-runs DIR]
+                                      [--out DIR]
 
-Reads the finished runs (a ``summary.json`` and both evaluations) under
-``docs/results/protocol/runs`` and, where there are any, the true-reward runs under
-``docs/results/protocol/true_reward_runs``. Writes into ``docs/results/protocol/``:
+With no options (the committed report), reads the finished runs (a ``summary.json`` and both
+evaluations) under ``docs/results/protocol/runs`` and, where there are any, the true-reward
+runs under ``docs/results/protocol/true_reward_runs``. Writes into ``docs/results/protocol/``:
 
 - ``verdicts.md`` and ``verdicts.json``: the 8 comparisons decided by the protocol's rule
   (per-seed paired differences, their t-interval, the paired t-test, Holm's correction), the
@@ -19,7 +20,12 @@ Reads the finished runs (a ``summary.json`` and both evaluations) under
   (``docs/results/protocol/pearl_runs``, config ``pearl.yaml``) beside the protocol's
   structures, and the sample-efficiency ratio.
 
-Until every seed of the protocol has finished, the tables say how many have.
+Each option replaces one of those folders (``--out``: where the files are written); a missing
+``--true-reward-runs`` or ``--pearl-runs`` folder holds no runs. Until every seed of the
+protocol has finished, the tables say how many have. Exits with a message where no seed has
+finished all four structures, or where the runs are not the protocol's
+(:func:`protocol_problems`). ``cli(argv)`` is the same command, for a caller in Python;
+:func:`main` takes the folders themselves.
 """
 
 from __future__ import annotations
@@ -35,9 +41,10 @@ from ghp_pyro import claims, palette
 from ghp_pyro.config import Config, resolve
 from ghp_pyro.run_dir import RunDir, structure_of
 
-HERE = Path(__file__).parent
+#: the protocol's study folder: its config, its committed runs and its report's files
+STUDY = Path(__file__).resolve().parents[1] / "docs" / "results" / "protocol"
 SEEDS = 10  # the protocol's seeds per structure: 0 to 9
-CONFIG = HERE / "protocol.yaml"
+CONFIG = STUDY / "protocol.yaml"
 STRUCTURES = ("joint", "structured", "generalist", "specialist")
 PEARL_KINDS = ("pearl", "pearl-wide")
 #: PEARL's episodes that show what it has learned: z from the posterior (prior-z ones explore).
@@ -501,6 +508,8 @@ def plot_pearl(models: dict[str, list[RunDir]], pearls: dict[str, list[RunDir]],
 
 
 def main(runs_root: Path, true_root: Path, out: Path, pearl_root: Path | None = None) -> None:
+    """Write the report's files into ``out`` from the protocol's runs under ``runs_root`` and,
+    where those folders hold finished runs, the true-reward and PEARL runs; print its tables."""
     runs = complete_seeds(finished(runs_root))
     if not runs:
         raise SystemExit("no seed of the protocol has finished all four structures yet")
@@ -544,11 +553,22 @@ def main(runs_root: Path, true_root: Path, out: Path, pearl_root: Path | None = 
         print(pearl_report(runs, pearl_runs, out))
 
 
-if __name__ == "__main__":
+def cli(argv: list[str] | None = None) -> None:
+    """The command line: ``argv`` as after ``python scripts/protocol_report.py`` (default: the
+    process's arguments)."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--runs", type=Path, default=HERE / "runs")
-    p.add_argument("--true-reward-runs", type=Path, default=HERE / "true_reward_runs")
-    p.add_argument("--pearl-runs", type=Path, default=HERE / "pearl_runs")
-    p.add_argument("--out", type=Path, default=HERE)
-    a = p.parse_args()
+    p.add_argument("--runs", type=Path, default=STUDY / "runs", metavar="DIR",
+                   help="the protocol's runs (default: docs/results/protocol/runs)")
+    p.add_argument("--true-reward-runs", type=Path, default=STUDY / "true_reward_runs",
+                   metavar="DIR", help="the true-reward runs (default: "
+                   "docs/results/protocol/true_reward_runs)")
+    p.add_argument("--pearl-runs", type=Path, default=STUDY / "pearl_runs", metavar="DIR",
+                   help="issue #28's PEARL runs (default: docs/results/protocol/pearl_runs)")
+    p.add_argument("--out", type=Path, default=STUDY, metavar="DIR",
+                   help="where the report's files are written (default: docs/results/protocol)")
+    a = p.parse_args(argv)
     main(a.runs, a.true_reward_runs, a.out, a.pearl_runs)
+
+
+if __name__ == "__main__":
+    cli()

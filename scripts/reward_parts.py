@@ -3,11 +3,14 @@ reports (``reward_parts`` in every metrics line): velocity along the task's dire
 (``forward``), control cost (``ctrl``) and healthy bonus (``survive``), mean over (seed, task)
 pairs, per structure; then whether the ant walks, with seeds as the units.
 
-    python docs/results/ant_sweep/reward_parts.py [ROOT] [--plot] [--out PNG]
+    python scripts/reward_parts.py [ROOT] [--plot] [--out PNG]
 
 Prints two markdown tables and, with ``--plot``, writes ``ROOT/reward_parts.png`` (the return
-and the speed along the direction per training round, each seed thin, their mean thick). Reads
-only the committed per-run files (ROOT defaults to ``docs/results/ant_sweep``); seconds.
+and the speed along the direction per training round, each seed thin, their mean thick), or
+``PNG`` with ``--out``. Reads only the committed per-run files (ROOT: a folder of evaluated
+``*_seed*`` run directories, by default ``docs/results/ant_sweep`` from the working
+directory); seconds. Exits with a one-line message where ROOT has no evaluated run or a run
+has no ``reward_parts``. ``main(argv)`` is the same command, for a caller in Python.
 
 *Speed* is the episodes' ``forward`` parts divided by their steps: the torso's mean velocity
 along the task's direction in m/s, per step, so that an episode that ends in a fall after a few
@@ -47,6 +50,8 @@ def speed(episodes: list[dict]) -> float:
 
 
 def read_runs(root: Path) -> list[tuple[str, int, RunDir]]:
+    """(structure, seed, run) of each evaluated run under ``root``; one not evaluated yet is
+    named on stderr and skipped."""
     runs = []
     for run in sorted(p for p in root.glob("*_seed*") if p.is_dir()):
         if not (run / "evaluation.json").exists():
@@ -71,6 +76,7 @@ def training_rounds(rd: RunDir) -> list[list[dict]]:
 
 
 def first_test_episodes(rd: RunDir, split: str) -> list[dict]:
+    """Each task's first test episode of ``split`` (none where the run has no such split)."""
     path = rd.path / "adapt" / f"eval_{split}" / "metrics.jsonl"
     first: dict[str, dict] = {}
     for m in rd.read_metrics(path) if path.exists() else []:
@@ -79,6 +85,7 @@ def first_test_episodes(rd: RunDir, split: str) -> list[dict]:
 
 
 def parts_table(runs) -> list[str]:
+    """The markdown lines of the first table: each return split into its parts, per round."""
     # (structure, row label) -> part -> values over (seed, task) pairs
     values: dict[tuple[str, str], dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     for structure, _, rd in runs:
@@ -135,6 +142,7 @@ def random_speed(runs) -> float:
 
 
 def walking_table(runs) -> list[str]:
+    """The markdown lines of the second table: speeds, trend and verdict per structure."""
     flailing = random_speed(runs)
     # A family with a weak split (crippled-leg-direction-ant) gets a column for it too.
     splits = [split for split in ("weak", "holdout")
@@ -216,10 +224,15 @@ def plot(runs, path: Path) -> Path:
 
 
 def main(argv: list[str] | None = None) -> None:
+    """The command line: ``argv`` as after ``python scripts/reward_parts.py`` (default: the
+    process's arguments)."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("root", nargs="?", type=Path, default=Path("docs/results/ant_sweep"))
+    parser.add_argument("root", nargs="?", type=Path, default=Path("docs/results/ant_sweep"),
+                        metavar="ROOT", help="a folder of evaluated *_seed* run directories "
+                        "(default: docs/results/ant_sweep)")
     parser.add_argument("--plot", action="store_true", help="also write ROOT/reward_parts.png")
-    parser.add_argument("--out", type=Path, help="where --plot writes (default: in ROOT)")
+    parser.add_argument("--out", type=Path, metavar="PNG",
+                        help="where --plot writes (default: ROOT/reward_parts.png)")
     args = parser.parse_args(argv)
     runs = read_runs(args.root)
     print("\n".join(parts_table(runs)) + "\n")
