@@ -218,8 +218,16 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, se
                    "adapt.change_threshold, 5); cusum, the nats a factor's cumulative log "
                    "Bayes factor must pass (default: adapt.cusum_threshold, 500; it looks from "
                    "a task's adapt.cusum_from_episode, 2).")
+@click.option("--cusum-drift", type=click.FloatRange(min=0), default=None,
+              help="cusum: nats per transition taken off each look's log Bayes factor "
+                   "before it is summed (Page's reference value; default: adapt.cusum_drift, "
+                   "0).")
+@click.option("--cusum-from-episode", type=click.IntRange(min=1), default=None,
+              help="cusum: the episode of a task (from 1) from which the detector looks "
+                   "(default: adapt.cusum_from_episode, 2: in the first, the posterior is "
+                   "still leaving the prior).")
 def adapt(run_dir, split, episodes, device, quiet, switches, on_change, detector,
-          change_threshold):
+          change_threshold, cusum_drift, cusum_from_episode):
     """Test-time inference on unseen tasks, with the nets frozen (the paper's protocol).
 
     Fresh test-task latents start at the prior; every adapt.every steps, adapt.iterations SVI
@@ -236,7 +244,7 @@ def adapt(run_dir, split, episodes, device, quiet, switches, on_change, detector
     with user_errors(), _unfinished_on_interrupt("adapt"):
         run = load_run(_latest_run(run_dir), device)
         schedule = schedule_for(run.cfg, run.family, switches, on_change, change_threshold,
-                                detector)
+                                detector, cusum_drift, cusum_from_episode)
         summary = run.adapt(split, episodes, progress_bar(quiet), schedule=schedule)
         if "schedule" in summary:  # the posterior's way through each switched episode
             out = run.adaptation_dir(split, schedule)

@@ -387,14 +387,17 @@ def summarize_schedule(schedule: Schedule, lines: list[dict]) -> dict:
 
 def schedule_for(cfg: Any, family: TaskFamily, switches: tuple[str, ...] = (),
                  on_change: str | None = None, threshold: float | None = None,
-                 detector: str | None = None) -> Schedule:
+                 detector: str | None = None, drift: float | None = None,
+                 from_episode: int | None = None) -> Schedule:
     """The :class:`Schedule` of a test: the given switches, handling, detector and its
-    threshold, else the run's config's (``adapt.switches``, ``adapt.on_change``,
-    ``adapt.detector``, ``adapt.change_threshold`` or ``adapt.cusum_threshold``)."""
+    settings, else the run's config's (``adapt.switches``, ``adapt.on_change``,
+    ``adapt.detector``, ``adapt.change_threshold`` or ``adapt.cusum_threshold``,
+    ``adapt.cusum_drift``, ``adapt.cusum_from_episode``)."""
     adapt = getattr(cfg, "adapt", None)
     texts = tuple(switches) or tuple(getattr(adapt, "switches", ()) or ())
     steps = getattr(getattr(cfg, "loop", None), "episode_steps", 10**9)
-    given = {"--change-threshold": threshold, "--detector": detector}
+    given = {"--change-threshold": threshold, "--detector": detector, "--cusum-drift": drift,
+             "--cusum-from-episode": from_episode}
     detector = detector or getattr(adapt, "detector", "nll")
     if threshold is None:
         key = "cusum_threshold" if detector == "cusum" else "change_threshold"
@@ -403,12 +406,13 @@ def schedule_for(cfg: Any, family: TaskFamily, switches: tuple[str, ...] = (),
         switches=tuple(parse_switch(t, family, steps) for t in texts),
         on_change=on_change or getattr(adapt, "on_change", "continue"),
         threshold=threshold, detector=detector,
-        drift=getattr(adapt, "cusum_drift", DEFAULT_DRIFT),
-        from_episode=getattr(adapt, "cusum_from_episode", DEFAULT_FROM_EPISODE),
+        drift=getattr(adapt, "cusum_drift", DEFAULT_DRIFT) if drift is None else drift,
+        from_episode=(getattr(adapt, "cusum_from_episode", DEFAULT_FROM_EPISODE)
+                      if from_episode is None else from_episode),
     )
     for flag, value in given.items():
         if value is not None and schedule.is_plain:  # a plain test detects nothing
-            what = "when" if flag == "--change-threshold" else "how"
+            what = "how" if flag == "--detector" else "when"
             raise ConfigError(f"{flag} sets {what} a change is detected; it needs a "
                               "--switch or --on-change reset|factor")
     return schedule

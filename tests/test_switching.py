@@ -327,3 +327,15 @@ def test_a_cusum_schedule_names_its_drift_and_first_episode_where_not_the_defaul
         Schedule((s,), "factor", detector="cusum", drift=-1.0)
     with pytest.raises(ConfigError, match="cusum_from_episode must be an episode from 1"):
         Schedule((s,), "factor", detector="cusum", from_episode=0)
+
+
+def test_adapt_takes_the_cusum_drift_and_first_episode_from_the_command_line(smoke_run):
+    r = invoke("adapt", "--run-dir", smoke_run, "--episodes", 2, "--on-change", "factor",
+               "--detector", "cusum", "--cusum-drift", 3, "--cusum-from-episode", 1, "--quiet")
+    assert r.exit_code == 0, r.output
+    out = smoke_run / "adapt" / "holdout_factor_cusum_drift-3_from-1"
+    schedule = json.loads((out / "summary.json").read_text())["schedule"]
+    assert (schedule["drift"], schedule["from_episode"]) == (3.0, 1)
+    assert all(m["change_scores"] for m in read_jsonl(out / "metrics.jsonl"))  # from the first
+    r = invoke("adapt", "--run-dir", smoke_run, "--cusum-drift", 3, "--quiet")
+    assert r.exit_code == 2 and "--cusum-drift sets when a change is detected" in r.output
