@@ -42,10 +42,16 @@ import numpy as np
 
 from ghp_pyro.claims import t_interval
 from ghp_pyro.envs.families import get_family
-from ghp_pyro.switching import DEFAULT_DRIFT, DEFAULT_THRESHOLDS, suspects
+from ghp_pyro.switching import (
+    DEFAULT_DRIFT,
+    DEFAULT_FROM_EPISODE,
+    DEFAULT_THRESHOLDS,
+    suspects,
+)
 
 GRID = (5, 10, 20, 30, 50, 75, 100, 150, 200, 300, 500, 750, 1000, 2000, 5000)
 SHOWN = (20, 50, 100, 200, 500, 1000)  # the thresholds the table shows
+SHOWN_DRIFTS = (0, 5, 20, 50)
 DRIFTS = (0, 1, 2, 5, 10, 20, 50)
 FROM_EPISODE = 2
 CALIBRATION_RATE = 0.05
@@ -119,16 +125,24 @@ def wilson(hits: int, n: int) -> tuple[float, float]:
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+def alarms_off(run: Path, name: str) -> Path:
+    """The adaptation ``name`` with alarms off (``_threshold-1e+09``; ``_from-1`` where the
+    default first episode is not 1)."""
+    found = sorted((run / "adapt").glob(f"{name}_threshold-1e+09*"))
+    if not found:
+        raise SystemExit(f"{run}: no adaptation {name}_threshold-1e+09 (see run.sh)")
+    return found[0]
+
+
 def calibrate(runs: Path, seeds: list[int]) -> tuple[tuple[float, float], list[str]]:
     """The drift and threshold: among the pairs of the grids whose alarms come in at most
     :data:`CALIBRATION_RATE` of the episodes without a change (from the second on), the one
     that detects most goal switches within 20 steps with the goal suspected (ties: the smaller
     drift, then the smaller threshold)."""
     null = [looks_of(t) for s in seeds for t in per_task(
-        runs / f"seed{s}" / "adapt" / "train_factor_cusum_threshold-1e+09")]
-    name = "train_switch-2@50-goal_x-0.0_continue_cusum_threshold-1e+09"
-    switched = [(looks_of(t), t) for s in seeds
-                for t in per_task(runs / f"seed{s}" / "adapt" / name)
+        alarms_off(runs / f"seed{s}", "train_factor_cusum"))]
+    switched = [(looks_of(t), t) for s in seeds for t in per_task(alarms_off(
+        runs / f"seed{s}", "train_switch-2@50-goal_x-0.0_continue_cusum"))
                 if t[-1]["switch"]]  # not those whose goal already was 0
     rows, best = [], None
     for drift in DRIFTS:
@@ -153,7 +167,15 @@ def calibrate(runs: Path, seeds: list[int]) -> tuple[tuple[float, float], list[s
            "that alarm | goal switches detected within 20 steps, goal suspected |",
            "|---:|---:|---:|---:|"]
     out += [f"| {d:g} | {h:g} | {r:.3f} | {pw:.2f} |" for d, h, r, pw, _ in rows
-            if h in SHOWN or (d, h) == best[:2]]
+            if (d in SHOWN_DRIFTS and h in SHOWN) or (d, h) == best[:2]]
+    first = [max((v for look in m["change_scores"] for k, v in look.items() if k != "step"),
+                 default=0.0) for s in seeds
+             for m in lines(alarms_off(runs / f"seed{s}", "train_factor_cusum"))
+             if m["episode"] == 0]
+    out += ["", f"The first episodes, which the detector does not look at: an episode's largest "
+            f"CUSUM (no drift) has median {np.median(first):.0f} nats and ranges from "
+            f"{min(first):.0f} to {max(first):.0f}; {np.mean(np.array(first) > best[1]):.0%} "
+            f"of them pass the chosen threshold."]
     out += ["", f"**Chosen: drift {best[0]:g} nats per transition, threshold {best[1]:g} nats** "
             f"(at most {CALIBRATION_RATE:.0%} of the episodes without a change alarm; of those "
             "pairs, the one that detects most switches)."]
@@ -161,18 +183,25 @@ def calibrate(runs: Path, seeds: list[int]) -> tuple[tuple[float, float], list[s
 
 
 def false_alarms(runs: Path, seeds: list[int], dirs: dict[str, str]) -> list[str]:
-    out = ["| detector | episodes | with an alarm | fraction [95% Wilson] | per seed |",
-           "|---|---:|---:|---|---|"]
+    """Per detector, the episodes it looked at (``cusum``: from its first episode on) and those
+    with an alarm, pooled and per seed."""
+    out = ["| detector | episodes looked at | with an alarm | fraction [95% Wilson, episodes] | "
+           "per seed |", "|---|---:|---:|---|---|"]
     for name, sub in dirs.items():
         per_seed = {}
         for s in seeds:
-            episodes = lines(runs / f"seed{s}" / "adapt" / sub)
+            first = DEFAULT_FROM_EPISODE if name == "cusum" else 1
+            episodes = [m for m in lines(runs / f"seed{s}" / "adapt" / sub)
+                        if m["episode"] + 1 >= first]
             per_seed[s] = (sum(bool(m["detections"]) for m in episodes), len(episodes))
         hits = sum(h for h, _ in per_seed.values())
         n = sum(k for _, k in per_seed.values())
         lo, hi = wilson(hits, n)
+        seeds_mean = t_interval([h / k for h, k in per_seed.values()])
         out.append(f"| {name} | {n} | {hits} | {hits / n:.3f} [{lo:.3f}, {hi:.3f}] | "
-                   + ", ".join(f"{h}/{k}" for h, k in per_seed.values()) + " |")
+                   + ", ".join(f"{h}/{k}" for h, k in per_seed.values())
+                   + f"; mean {seeds_mean[0]:.3f} [{seeds_mean[1]:.3f}, {seeds_mean[2]:.3f}] "
+                   "(95% t, seeds) |")
     return out
 
 
@@ -244,6 +273,21 @@ def main() -> None:
                         help="print the calibrated threshold alone (for run.sh)")
     args = parser.parse_args()
     (drift, threshold), text = calibrate(args.runs, args.calibration)
+    fits = {s: json.loads((args.runs / f"seed{s}" / "summary.json").read_text())
+            for s in args.calibration + args.evaluation}
+    text = ["The fits (structured, `cpu` preset): the training tasks' mean oracle fraction in "
+            "the last round, per seed: " + ", ".join(
+                f"{s}: {f['train']['oracle_fraction']:.3f}" for s, f in fits.items())
+            + f" (commits {', '.join(sorted({f['commit'][:7] for f in fits.values()}))}).",
+            ""] + text
+    main_job = args.runs / "seed0" / "adapt" / "holdout" / "summary.json"
+    if main_job.exists():  # seed 0 with `adapt --task holdout`: the README's main job
+        s = json.loads(main_job.read_text())
+        text[2:2] = [f"The main job (seed 0, then `adapt --task holdout`): last round "
+                     f"{fits[0]['train']['oracle_fraction']:.3f} of the oracle (return "
+                     f"{fits[0]['train']['return']}); holdout return {s['return']}, first "
+                     f"episode {s['first_episode_return']}, oracle fraction "
+                     f"{s['oracle_fraction']:.3f}.", ""]
     if args.threshold_only:
         print(f"{drift:g} {threshold:g}")
         return
@@ -251,25 +295,28 @@ def main() -> None:
         raise SystemExit(f"the calibrated drift {drift:g} and threshold {threshold:g} are not "
                          "the package's defaults, which the evaluation's runs used")
     cusum = "factor_cusum"  # the defaults: the calibrated drift and threshold
-    text += ["", f"False alarms on the validation tasks (seeds "
-             f"{', '.join(map(str, args.evaluation))}, nothing changed):",
-             ""]
     dirs = {"cusum": f"validation_{cusum}", "nll": "validation_factor"}
-    text += false_alarms(args.runs, args.evaluation, {  # nll where it was run for every seed
+    validated = [s for s in args.evaluation
+                 if (args.runs / f"seed{s}" / "adapt" / dirs["cusum"] / "summary.json").exists()]
+    text += ["", f"False alarms on the validation tasks (seeds {', '.join(map(str, validated))}, "
+             "5 episodes per task, nothing changed):", ""]
+    text += false_alarms(args.runs, validated, {  # nll where it was run for those seeds
         d: sub for d, sub in dirs.items() if d == "cusum" or all(
             (args.runs / f"seed{s}" / "adapt" / sub / "summary.json").exists()
-            for s in args.evaluation)})
+            for s in validated)})
     goals = {"weak": ("0.0", "-1.0"), "holdout": ("-1.0",)}
     for split, values in goals.items():
-        values = tuple(v for v in values if all(  # the switches run for every seed
-            (args.runs / f"seed{s}" / "adapt" / f"{split}_switch-2@50-goal_x-{v}_{d}"
-             / "summary.json").exists() for s in args.evaluation for d in (cusum, "factor")))
-        if not values:
+        def done(s: int, v: str, split: str = split) -> bool:  # under both detectors
+            return all((args.runs / f"seed{s}" / "adapt" / f"{split}_switch-2@50-goal_x-{v}_{d}"
+                        / "summary.json").exists() for d in (cusum, "factor"))
+
+        values = tuple(v for v in values if any(done(s, v) for s in args.evaluation))
+        seeds = [s for s in args.evaluation if all(done(s, v) for v in values)]
+        if not values or not seeds:
             continue
         text += ["", f"Goal switches on the {split} split (step 50 of the second episode, to "
-                 f"goal_x {' and '.join(values)}; seeds {', '.join(map(str, args.evaluation))}):",
-                 ""]
-        text += switches(args.runs, args.evaluation, split, {
+                 f"goal_x {' and '.join(values)}; seeds {', '.join(map(str, seeds))}):", ""]
+        text += switches(args.runs, seeds, split, {
             "cusum": [f"{split}_switch-2@50-goal_x-{v}_{cusum}" for v in values],
             "nll": [f"{split}_switch-2@50-goal_x-{v}_factor" for v in values]})
     print("\n".join(text))
