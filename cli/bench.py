@@ -9,32 +9,23 @@ import json
 
 import click
 
-from ghp_pyro.cli.common import ENV_HELP, PRESET_CHOICE, threads_option, user_errors
-
-COUNT = click.IntRange(min=1)
+from ghp_pyro.cli.common import (
+    COUNT,
+    DEVICE,
+    ENV,
+    ENV_HELP,
+    PRESET_CHOICE,
+    SEED,
+    threads_option,
+    user_errors,
+)
+from ghp_pyro.config import STRUCTURE_NAMES
 
 
 @click.group(short_help="Benchmarks of the hot paths, measured in one process.",
              context_settings={"help_option_names": ["-h", "--help"]})
 def bench() -> None:
     """Benchmarks, measured in one process (timings interleaved with their baselines)."""
-
-
-def _check_device(device: str) -> None:
-    import torch
-
-    try:
-        parsed = torch.device(device)
-    except RuntimeError:
-        # torch's own message lists every device type it knows, most of them irrelevant here
-        raise click.UsageError(f"invalid --device {device!r}; valid: cpu, cuda, cuda:N") from None
-    if parsed.type == "cuda" and not torch.cuda.is_available():
-        raise click.UsageError(f"--device {device}: CUDA is not available on this machine")
-    count = torch.cuda.device_count() if parsed.type == "cuda" else 0
-    if parsed.type == "cuda" and (parsed.index or 0) >= count:
-        valid = ", ".join(["cuda"] + [f"cuda:{i}" for i in range(count)])
-        raise click.UsageError(f"--device {device}: this machine has {count} CUDA device(s); "
-                               f"valid: {valid}")
 
 
 @bench.command(short_help="Full CEM / TS-infinity planning steps against a baseline.")
@@ -52,7 +43,8 @@ def _check_device(device: str) -> None:
 @click.option("--iterations", type=COUNT, default=5, show_default=True, help="CEM iterations.")
 @click.option("--repeats", type=COUNT, default=3, show_default=True,
               help="Timed rounds (after a warm-up).")
-@click.option("--device", default="cpu", show_default=True, help="cpu, cuda or cuda:N.")
+@click.option("--device", type=DEVICE, default="cpu", show_default=True,
+              help="cpu, cuda or cuda:N.")
 @threads_option
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def planner(
@@ -74,7 +66,6 @@ def planner(
     implementation and the roofline matmul. Defaults: mbrl-lib's PETS cartpole sizes."""
     if particles % ensemble:
         raise click.UsageError(f"--particles ({particles}) must be a multiple of --ensemble")
-    _check_device(device)
     from ghp_pyro.benchmarks.planner import bench_planner
 
     result = bench_planner(
@@ -120,7 +111,7 @@ def planner(
 
 
 @bench.command(short_help="One SVI step against a hand-written torch step.")
-@click.option("--env", default="crippled-leg-direction-ant", show_default=True,
+@click.option("--env", type=ENV, default="crippled-leg-direction-ant", show_default=True,
               help=ENV_HELP + " Its structured model is timed.")
 @click.option("--hidden", default="256,256,256", show_default=True,
               help="Dynamics hidden sizes, comma separated (the paper's 3x256).")
@@ -141,10 +132,7 @@ def svi(env: str, hidden: str, ensemble: int, batch_size: int, repeats: int,
     if not sizes or min(sizes) < 1:
         raise click.UsageError(f"--hidden {hidden!r}: expected sizes >= 1 like 256,256,256")
     from ghp_pyro.benchmarks.svi import bench_svi
-    from ghp_pyro.envs.families import FAMILIES
 
-    if env not in FAMILIES:
-        raise click.UsageError(f"unknown env {env!r}; valid: {', '.join(FAMILIES)}")
     result = bench_svi(env=env, hidden=sizes, ensemble=ensemble, batch_size=batch_size,
                        repeats=repeats)
     if as_json:
@@ -189,27 +177,19 @@ def storage(episodes: int, steps: int, obs_dim: int, act_dim: int, directory: st
 
 
 @bench.command("fit", short_help="One round of a fit, by its parts.")
-@click.option("--env", default="cartpole-swingup", show_default=True,
+@click.option("--env", type=ENV, default="cartpole-swingup", show_default=True,
               help=ENV_HELP + " The round's.")
-@click.option("--structure", default="structured", show_default=True,
-              help="joint, structured, generalist or specialist.")
+@click.option("--structure", type=click.Choice(STRUCTURE_NAMES), default="structured",
+              show_default=True, help="The structure whose round is timed.")
 @click.option("--preset", "preset_name", type=PRESET_CHOICE, default="cpu", show_default=True,
               help="Sizes of the round.")
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+@click.option("--seed", type=SEED, default=0, show_default=True,
               help="Run seed.")
 @threads_option
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def fit_round(env: str, structure: str, preset_name: str, seed: int, as_json: bool) -> None:
     """One round of a fit: training, then one planned episode of every training task in
     lockstep, with the time of each part, tasks per second and the planner's GFLOP/s."""
-    from ghp_pyro.config import STRUCTURE_NAMES
-    from ghp_pyro.envs.families import FAMILIES
-
-    if env not in FAMILIES:
-        raise click.UsageError(f"unknown env {env!r}; valid: {', '.join(FAMILIES)}")
-    if structure not in STRUCTURE_NAMES:
-        raise click.UsageError(f"unknown structure {structure!r}; valid: "
-                               f"{', '.join(STRUCTURE_NAMES)}")
     from ghp_pyro.benchmarks.fit import bench_fit
 
     click.echo(f"one {preset_name}-preset round of {structure} on {env} ...", err=True)

@@ -25,8 +25,62 @@ USER_ERRORS = (TaskError, ConfigError, CheckpointError, RunError, StructureError
 
 
 #: The options' help and choices, from the library's own lists.
-ENV_HELP = "Task family: " + ", ".join(FAMILIES) + "."
+ENV_HELP = "Task family: " + ", ".join(FAMILIES) + " (or its gym id)."
 PRESET_CHOICE = click.Choice(PRESETS)
+
+
+class FamilyType(click.ParamType):
+    """A task family given by its short name or gym id, passed on as its short name; an
+    unknown one is one line naming the valid families."""
+
+    name = "ENV"
+
+    def convert(self, value, param, ctx) -> str:
+        from ghp_pyro.envs.families import get_family
+
+        try:
+            return get_family(value).name
+        except TaskError as e:
+            self.fail(str(e), param, ctx)
+
+    def shell_complete(self, ctx, param, incomplete):
+        from click.shell_completion import CompletionItem
+
+        return [CompletionItem(name) for name in FAMILIES if name.startswith(incomplete)]
+
+
+class DeviceType(click.ParamType):
+    """A torch device this machine has: ``cpu``, ``cuda`` or ``cuda:N``."""
+
+    name = "DEVICE"
+
+    def convert(self, value, param, ctx) -> str:
+        import torch
+
+        try:
+            parsed = torch.device(value)
+        except RuntimeError:  # torch's own message lists device types irrelevant here
+            self.fail(f"invalid device {value!r}; valid: cpu, cuda, cuda:N", param, ctx)
+        if parsed.type not in ("cpu", "cuda"):
+            self.fail(f"invalid device {value!r}; valid: cpu, cuda, cuda:N", param, ctx)
+        if parsed.type == "cuda" and not torch.cuda.is_available():
+            self.fail(f"{value}: CUDA is not available on this machine; valid: cpu", param, ctx)
+        count = torch.cuda.device_count() if parsed.type == "cuda" else 0
+        if parsed.type == "cuda" and (parsed.index or 0) >= count:
+            valid = ", ".join(["cuda"] + [f"cuda:{i}" for i in range(count)])
+            self.fail(f"{value}: this machine has {count} CUDA device(s); valid: {valid}",
+                      param, ctx)
+        return value
+
+
+ENV = FamilyType()
+DEVICE = DeviceType()
+#: A count of things (episodes, seeds' runs, members): at least one.
+COUNT = click.IntRange(min=1)
+#: A seed: a non-negative integer.
+SEED = click.IntRange(min=0)
+#: A run directory: a directory, or a path that can become one.
+RUN_DIR = click.Path(file_okay=False)
 STRUCTURE_HELP = (", ".join(STRUCTURE_NAMES) + ", or PATH.py defining STRUCTURE = "
                   "YourStructure (a ghp_pyro.structure.Structure subclass).")
 

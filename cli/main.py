@@ -12,8 +12,12 @@ import click
 
 from ghp_pyro.cli.bench import bench
 from ghp_pyro.cli.common import (
+    COUNT,
+    ENV,
     ENV_HELP,
     PRESET_CHOICE,
+    RUN_DIR,
+    SEED,
     STRUCTURE_HELP,
     THREADS_HELP,
     OneLineErrorGroup,
@@ -45,7 +49,7 @@ def main() -> None:
 
 
 @main.command(short_help="List the task families, their factors and their splits.")
-@click.option("--env", "env_name", default=None, help=ENV_HELP + " Default: all.")
+@click.option("--env", "env_name", type=ENV, default=None, help=ENV_HELP + " Default: all.")
 @click.option("--split-seed", type=click.IntRange(min=0), default=0, show_default=True,
               help="Seed of the task splits.")
 @click.option("--json", "as_json", is_flag=True, help="Print JSON (a list of families).")
@@ -94,15 +98,15 @@ def _latest_run(run_dir: str | None) -> Path:
 
 
 @main.command(short_help="Train a GHP-MDP on a family's training tasks (Algorithm 1).")
-@click.option("--env", "env_name", default=None,
+@click.option("--env", "env_name", type=ENV, default=None,
               help=ENV_HELP + " Default: the --config file's env, else cartpole-swingup.")
 @click.option("--structure", default=None, help=STRUCTURE_HELP + " Default: structured.")
 @click.option("--preset", "preset_name", default=None,
               type=PRESET_CHOICE,
               help="smoke: seconds (tests); cpu: laptop scale; paper: the paper's sizes (GPU). "
                    "Default: the --config file's preset, else cpu.")
-@click.option("--seed", type=int, default=None, help="Run seed (default 0).")
-@click.option("--run-dir", default=None,
+@click.option("--seed", type=SEED, default=None, help="Run seed (default 0).")
+@click.option("--run-dir", type=RUN_DIR, default=None,
               help="Run directory (default: runs/<env>_<structure>_seed<seed>).")
 @click.option("--device", type=click.Choice(DEVICES), default=None,
               help="Where nets train and plan (default cpu).")
@@ -186,12 +190,12 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, se
 
 
 @main.command(short_help="Adapt to unseen tasks by inference alone, nets frozen.")
-@click.option("--run-dir", default=None,
+@click.option("--run-dir", type=RUN_DIR, default=None,
               help="A fit's (or pearl's) run directory (default: runs/latest).")
 @click.option("--task", "split", default="holdout", show_default=True,
               help="A split (holdout, weak, train, wide, validation) or one task as "
                    "factor=value,...")
-@click.option("--episodes", type=click.IntRange(min=1), default=None,
+@click.option("--episodes", type=COUNT, default=None,
               help="Episodes per task (default: the config's adapt.episodes).")
 @click.option("--device", type=click.Choice(DEVICES), default=None,
               help="Where to plan and adapt (default: the run's device, e.g. cpu for a "
@@ -263,9 +267,9 @@ def adapt(run_dir, split, episodes, device, quiet, switches, on_change, detector
 
 
 @main.command(short_help="Weak and strong generalization: adapt on weak and holdout.")
-@click.option("--run-dir", default=None,
+@click.option("--run-dir", type=RUN_DIR, default=None,
               help="A fit's (or pearl's) run directory (default: runs/latest).")
-@click.option("--episodes", type=click.IntRange(min=1), default=None,
+@click.option("--episodes", type=COUNT, default=None,
               help="Episodes per task (default: the config's adapt.eval_episodes: 5 for "
                    "cartpole at the cpu preset).")
 @click.option("--device", type=click.Choice(DEVICES), default=None,
@@ -290,7 +294,7 @@ def evaluate(run_dir, episodes, device, quiet):
 
 
 @main.command(name="config", short_help="Print the resolved configuration as YAML.")
-@click.option("--env", "env_name", default=None,
+@click.option("--env", "env_name", type=ENV, default=None,
               help=ENV_HELP + " Default: the --config file's env, else cartpole-swingup.")
 @click.option("--preset", "preset_name", default=None, type=PRESET_CHOICE,
               help="Default: the --config file's preset, else cpu.")
@@ -311,14 +315,19 @@ def config_cmd(env_name, preset_name, config_file, sets):
 
 @main.command(short_help="Draw learning, adaptation and posterior plots of runs.")
 @click.argument("run_dirs", nargs=-1, required=True, type=click.Path(file_okay=False))
-@click.option("--out", default=None, help="Where to write the PNGs (default: the first run).")
+@click.option("--out", type=click.Path(file_okay=False), default=None,
+              help="Where to write the PNGs (default: the first run).")
 @click.option("--sites", default=None,
               help="Latent sites to draw in posteriors.png, comma separated (default: all, "
                    "global ones included).")
 def plot(run_dirs, out, sites):
-    """Learning curves, adaptation curves and latent posteriors of runs, as PNG files.
+    """Learning curves, the models' diagnostics per round, adaptation curves and latent
+    posteriors of runs, as PNG files.
 
     Curves are means with 95% bootstrap intervals over seeds and tasks, one line per structure.
+    model_diagnostics.png: the oracle fraction per round beside the one-step errors of the
+    model that planned each round on its episodes (no training had seen them yet) and its
+    optimism (the return its plans promised over the horizon, minus what the env gave).
     With runs of several structures, also the paper's three claims tested on them (claims.md,
     claims.json, claims.png: paired differences per seed and task with 95% bootstrap
     intervals and a verdict each, and a second interval with whole seeds as the units, a

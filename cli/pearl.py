@@ -19,7 +19,10 @@ from ghp_pyro.baselines.pearl import (
 )
 from ghp_pyro.baselines.pearl import TASK_SETS as PEARL_TASK_SETS
 from ghp_pyro.cli.common import (
+    ENV,
     ENV_HELP,
+    RUN_DIR,
+    SEED,
     announced,
     check_cuda,
     check_dir,
@@ -46,15 +49,16 @@ def _iteration_postfix(line: dict) -> str:
 
 @click.command(short_help="Train PEARL, the model-free baseline, on a family's tasks.",
                context_settings={"help_option_names": ["-h", "--help"]})
-@click.option("--env", "env_name", default=None, help=f"{ENV_HELP} Default: {DEFAULT_ENV}.")
-@click.option("--preset", "preset_name", default=None,
+@click.option("--env", "env_name", type=ENV, default=None,
+              help=f"{ENV_HELP} Default: {DEFAULT_ENV}.")
+@click.option("--preset", "preset_name", type=click.Choice(PRESETS), default=None,
               help="smoke: seconds (tests); cpu: the cartpole family on a 2-core CPU in about "
                    "40 minutes; paper: the original's hyperparameters (GPU scale). "
                    "Default: cpu.")
-@click.option("--tasks", "task_set", default=None,
+@click.option("--tasks", "task_set", type=click.Choice(TASK_SETS), default=None,
               help="train: the family's training tasks (PEARL); wide: the larger 'wide' task "
                    "set, never the weak or holdout tasks (PEARL-N). Default: train.")
-@click.option("--seed", type=int, default=None, help="Run seed (default 0).")
+@click.option("--seed", type=SEED, default=None, help="Run seed (default 0).")
 @click.option("--reward-scale", type=float, default=None,
               help="The reward's multiplier in SAC's Bellman target, which sets the entropy "
                    "trade-off (SAC in its first form has no learned temperature): larger is "
@@ -63,7 +67,7 @@ def _iteration_postfix(line: dict) -> str:
               help="YAML file setting any PEARL config value over the preset's, e.g. "
                    "'encoder_hidden: [200, 200, 200]' or 'iterations: 160' (its env, preset "
                    "and tasks pick the preset when the flags are not given; the flags win).")
-@click.option("--run-dir", default=None,
+@click.option("--run-dir", type=RUN_DIR, default=None,
               help="Run directory (default: runs/<env>_pearl_seed<seed>, or "
                    "runs/<env>_pearl-wide_seed<seed> with --tasks wide).")
 @click.option("--resume", is_flag=True,
@@ -86,12 +90,6 @@ def pearl(env_name: str | None, preset_name: str | None, task_set: str | None,
     posterior of everything collected in the task.
     """
     with user_errors():
-        for value, valid, what in ((preset_name, PRESETS, "preset"),
-                                   (task_set, TASK_SETS, "task set")):
-            if value is not None and value not in valid:
-                fail(f"unknown {what} {value!r}; valid: {', '.join(valid)}")
-        if env_name is not None:
-            env_name = get_family(env_name).name
         cfg, run_dir = _resolve(env_name, preset_name, task_set, seed, reward_scale,
                                 config_file, run_dir, resume)
         check_cuda(cfg.device)

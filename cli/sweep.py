@@ -11,7 +11,15 @@ import sys
 
 import click
 
-from ghp_pyro.cli.common import ENV_HELP, PRESET_CHOICE, check_dir, fail, user_errors
+from ghp_pyro.cli.common import (
+    COUNT,
+    ENV,
+    ENV_HELP,
+    PRESET_CHOICE,
+    check_dir,
+    fail,
+    user_errors,
+)
 from ghp_pyro.config import STRUCTURE_NAMES
 
 STRUCTURES = ",".join(STRUCTURE_NAMES)
@@ -19,7 +27,7 @@ STRUCTURES = ",".join(STRUCTURE_NAMES)
 
 @click.command(short_help="Fit and evaluate every structure with every seed, in parallel.",
                context_settings={"help_option_names": ["-h", "--help"]})
-@click.option("--env", "env_name", default=None,
+@click.option("--env", "env_name", type=ENV, default=None,
               help=ENV_HELP + " Default: the --config file's env, else cartpole-swingup.")
 @click.option("--structures", default=STRUCTURES, show_default=True,
               help="Comma-separated structures: joint, structured, generalist, specialist, "
@@ -40,9 +48,9 @@ STRUCTURES = ",".join(STRUCTURE_NAMES)
               help="An existing Ray cluster (auto, HOST:6379 or ray://HOST:10001); its nodes "
                    "need ghp-pyro installed and --root on a shared filesystem. "
                    "Default: start a local Ray instance.")
-@click.option("--num-cpus", type=int, default=None,
+@click.option("--num-cpus", type=COUNT, default=None,
               help="CPUs of the local Ray instance, i.e. runs at once (default: all cores).")
-@click.option("--threads-per-run", "threads", type=int, default=1, show_default=True,
+@click.option("--threads-per-run", "threads", type=COUNT, default=1, show_default=True,
               help="Torch threads (and Ray CPUs) per run.")
 @click.option("--quiet", is_flag=True,
               help="No progress bar, no line per finished run, no worker output.")
@@ -62,8 +70,6 @@ def sweep(env_name, structures, seeds, preset_name, config_file, root, address, 
     from ghp_pyro import sweep as sw
     from ghp_pyro.sweep_report import finish_sweep, markdown_table
 
-    if num_cpus is not None and num_cpus < 1:
-        fail(f"--num-cpus {num_cpus}: must be at least 1")
     if threads < 1:
         fail(f"--threads-per-run {threads}: must be at least 1")
     if address and num_cpus is not None:

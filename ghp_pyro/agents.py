@@ -57,9 +57,13 @@ class Agent:
         self.planner = planner
         self.contexts = [contexts] if isinstance(contexts, Context) else list(contexts)
         self.fixed_latents = dict(latents) if latents else None
+        #: Per task (index into the contexts), the return over the planning horizon that each
+        #: step's plan was expected to earn since :meth:`reset`, one value per step acted.
+        self.predicted_returns: list[list[float]] = [[] for _ in self.contexts]
 
     def reset(self) -> None:
         self.planner.reset(len(self.contexts))
+        self.predicted_returns = [[] for _ in self.contexts]
 
     def act_tasks(self, obs: np.ndarray, active: list[int]) -> np.ndarray:
         """Actions ``[A, da]`` of the tasks ``active`` (indices into the contexts) from their
@@ -70,7 +74,11 @@ class Agent:
                                                 self.planner.num_latent_samples,
                                                 self.fixed_latents)
         obs_t = torch.as_tensor(np.asarray(obs), dtype=torch.float32, device=self.planner.device)
-        return self.planner.plan_tasks(obs_t, latents, active).cpu().numpy()
+        actions = self.planner.plan_tasks(obs_t, latents, active).cpu().numpy()
+        expected = self.planner.predicted_returns[active].tolist()
+        for i, value in zip(active, expected, strict=True):
+            self.predicted_returns[i].append(value)
+        return actions
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """The action of the first (or only) task."""

@@ -292,6 +292,18 @@ def _log_likelihood(
 ) -> torch.Tensor:
     """Log-likelihood of every transition of ``buffer`` under each member, ``[E, n]`` (see
     :func:`member_nll`)."""
+    trace = _transition_trace(structure, buffer, context, latents)
+    return sum(trace.nodes[site]["fn"].log_prob(trace.nodes[site]["value"]) for site in sites)
+
+
+def _transition_trace(
+    structure: Structure,
+    buffer: ReplayBuffer,
+    context: Context | None,
+    latents: dict[str, torch.Tensor] | str,
+) -> poutine.Trace:
+    """The model's trace on every transition of ``buffer`` under each member, its latents
+    conditioned on ``latents`` (see :func:`member_nll`)."""
     n = len(buffer)
     members = structure.config.ensemble_size
     batch = buffer.to(structure.dynamics.input_loc.device).batch(
@@ -304,10 +316,7 @@ def _log_likelihood(
             test=context is not None and context.is_test).items()}
     else:
         values = dict(latents)
-    trace = poutine.trace(poutine.condition(structure.model, data=values)).get_trace(batch)
-    log_p = sum(trace.nodes[site]["fn"].log_prob(trace.nodes[site]["value"])
-                for site in sites)
-    return log_p
+    return poutine.trace(poutine.condition(structure.model, data=values)).get_trace(batch)
 
 
 @torch.no_grad()
@@ -328,6 +337,27 @@ def member_nll(
         ``("reward",)`` for the reward alone; default both, summed.
     """
     return -_log_likelihood(structure, buffer, context, latents, sites).mean(-1)
+
+
+@torch.no_grad()
+def one_step_errors(structure: Structure, buffer: ReplayBuffer) -> dict[str, float | list]:
+    """How well each net predicts one step of ``buffer`` (each row in its task's training
+    contexts, the latents at the guide's means), averaged over the members and transitions:
+    the diagnostics model-based RL looks at first (mbrl-lib's model evaluation).
+
+    :returns: ``dynamics_nll`` (nats per transition, the state change's whole vector),
+        ``dynamics_mse`` (per state dimension: each member's predicted mean against the true
+        change), ``reward_nll`` and ``reward_mse``.
+    """
+    trace = _transition_trace(structure, buffer, None, "posterior")
+    out: dict[str, float | list] = {}
+    for site, name in (("delta", "dynamics"), ("reward", "reward")):
+        node = trace.nodes[site]
+        out[f"{name}_nll"] = float(-node["fn"].log_prob(node["value"]).mean())
+        squared = (node["fn"].mean - node["value"]) ** 2  # [E, n, ds] or [E, n]
+        mse = squared.mean(dim=(0, 1))
+        out[f"{name}_mse"] = mse.tolist() if mse.ndim else float(mse)
+    return out
 
 
 @torch.no_grad()

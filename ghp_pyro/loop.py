@@ -25,11 +25,12 @@ import torch
 from ghp_pyro.buffer import EpisodeStore, ReplayBuffer
 from ghp_pyro.checkpoint import load_checkpoint, save_checkpoint
 from ghp_pyro.config import Config
+from ghp_pyro.diagnostics import model_optimism, round_diagnostics, rounded_floats
 from ghp_pyro.envs.families import Task, TaskFamily
 from ghp_pyro.episodes import Episode, Progress, env_dims, reseed, run_tasks, seed_for
 from ghp_pyro.faults import crash_point
 from ghp_pyro.files import write_text
-from ghp_pyro.inference import member_nll
+from ghp_pyro.inference import member_nll, one_step_errors
 from ghp_pyro.learners import Learner, check_fit_checkpoint, make_learner
 from ghp_pyro.oracle import episode_line, oracle_returns
 from ghp_pyro.provenance import provenance, versions
@@ -256,9 +257,12 @@ def play_batch(state: FitState, batch: Batch) -> list[Episode]:
 def score_batch(state: FitState, batch: Batch, episodes: list[Episode],
                 clock: Callable[[], float]) -> list[dict]:
     """The batch's ``metrics.jsonl`` lines: each episode against the oracle's from the same
-    start state and, in a round, the one-step error of the model that planned it on its
-    transitions (``clock``: the fit's seconds so far, read once the oracle is known)."""
-    starts = [seed_for(state.cfg, "episode", i) for i in batch.episodes]  # as play_batch's
+    start state and, in a round, the diagnostics of the model that planned it
+    (:mod:`ghp_pyro.diagnostics`: its one-step error on the episode's transitions, which no
+    training has seen yet, and its optimism) (``clock``: the fit's seconds so far, read once
+    the oracle is known)."""
+    cfg = state.cfg
+    starts = [seed_for(cfg, "episode", i) for i in batch.episodes]  # as play_batch's
     oracles = oracle_returns(state.cfg, state.family, state.env, batch.tasks, "train",
                              state.rd.oracle, start_seeds=starts)
     wall = clock()
@@ -271,7 +275,13 @@ def score_batch(state: FitState, batch: Batch, episodes: list[Episode],
             held_out = ReplayBuffer(state.family, structure.tasks)
             episode.add_to(held_out, task)
             nll = member_nll(structure, held_out)
-            line.update(state.last_train, member_nll=[round(float(x), 4) for x in nll])
+            line.update(state.last_train, round=batch.round,
+                        member_nll=[round(float(x), 4) for x in nll])
+            line.update({f"heldout_{k}": rounded_floats(v)
+                         for k, v in one_step_errors(structure, held_out).items()})
+            slot = state.learner.tasks.index(task)
+            line.update(model_optimism(state.agent.predicted_returns[slot], episode.reward,
+                                       cfg.planner.horizon, episode.terminated) or {})
         total_steps = line["total_steps"]
         lines.append(line)
     return lines
@@ -350,7 +360,8 @@ def _summary_writer() -> type:
 
 
 def summarize_fit(cfg: Config, rd: RunDir, total_steps: int, wall: float) -> dict:
-    """``summary.json`` of a fit: the last round's mean return and oracle fraction."""
+    """``summary.json`` of a fit: the last round's mean return and oracle fraction, and the
+    models' diagnostics per round (:func:`~ghp_pyro.diagnostics.round_diagnostics`)."""
     metrics = rd.read_metrics()
     rounds = [m for m in metrics if m["phase"] == "train"]
     tasks = {m["task"] for m in metrics}
@@ -359,4 +370,5 @@ def summarize_fit(cfg: Config, rd: RunDir, total_steps: int, wall: float) -> dic
         "env": cfg.env, "structure": cfg.structure, "seed": cfg.seed, "preset": cfg.preset,
         "total_steps": total_steps, "wall_s": round(wall, 2),
         "threads": torch.get_num_threads(), "versions": versions(), **provenance(),
+        "rounds": round_diagnostics(metrics),
     }, last)

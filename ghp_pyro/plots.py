@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 from matplotlib.lines import Line2D
+from matplotlib.ticker import MaxNLocator
 
 from ghp_pyro import claims, palette
 from ghp_pyro.claims import bootstrap_interval
@@ -229,11 +230,13 @@ def _seeds_label(runs: list[RunDir]) -> Callable[[str], str]:
 def run_figures(inputs: PlotInputs, posterior_run: Any = None, posterior: dict | None = None
                 ) -> dict[str, Any]:
     """The figures :func:`plot_runs` writes, unsaved, by their file names: the learning
-    curves, the adaptation curves (where a run has adapted), the posteriors (of
+    curves, the models' diagnostics per round (where the runs recorded them), the adaptation
+    curves (where a run has adapted), the posteriors (of
     ``posterior_run``'s sites ``posterior``, from :func:`posterior_sites`) and, with runs
     of several structures, the claims."""
     runs, about = inputs.runs, about_runs(inputs.runs)
     figures = {"learning_curves.png": learning_figure(runs, about),
+               "model_diagnostics.png": diagnostics_figure(runs, about),
                "adaptation.png": adaptation_figure(runs, about),
                "posteriors.png": posteriors_figure(posterior_run, posterior or {})}
     if inputs.tested is not None:
@@ -257,6 +260,77 @@ def learning_figure(runs: list[RunDir], about: str | None = None):
     ax.set_ylabel("episode return (training tasks)")
     ax.grid(alpha=0.3)
     fig.suptitle(f"Learning curves: {about or about_runs(runs)}\n({palette.PAIRS_CI})",
+                 fontsize=10)
+    palette.legend(fig, title="structure (seeds)")
+    return fig
+
+
+#: The model diagnostics figure's panels: (metrics key, y label, y scale), after the oracle
+#: fraction; an MSE per state dimension is drawn as its mean over the dimensions.
+DIAGNOSTIC_PANELS = (
+    ("heldout_dynamics_nll", "dynamics NLL, unseen data (nats)", "symlog"),
+    ("heldout_reward_nll", "reward NLL, unseen data (nats)", "symlog"),
+    ("heldout_dynamics_mse", "dynamics MSE, unseen data (mean over dims)", "log"),
+    ("heldout_reward_mse", "reward MSE, unseen data", "log"),
+    ("optimism", "optimism: predicted - realized H-step return", "linear"),
+)
+
+
+def diagnostics_per_round(runs: list[RunDir]) -> dict[str, dict[str, dict[int, list[float]]]]:
+    """Per structure and diagnostic (``oracle_fraction`` and the keys of
+    :data:`DIAGNOSTIC_PANELS`), each round's values over seeds and tasks."""
+    out: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
+    for rd in runs:
+        structure = structure_of(rd)
+        for m in rd.read_metrics():
+            if m.get("phase") != "train" or "round" not in m:
+                continue
+            for key in ("oracle_fraction", *(k for k, _, _ in DIAGNOSTIC_PANELS)):
+                value = m.get(key)
+                if value is not None:
+                    out[structure][key][m["round"]].append(float(np.mean(value)))
+    return out
+
+
+def diagnostics_figure(runs: list[RunDir], about: str | None = None):
+    """What the models learn, per training round (:mod:`ghp_pyro.diagnostics`): the oracle
+    fraction beside the one-step errors on data no training had seen and the planner's
+    optimism, a line and band per structure; ``None`` where no run recorded them."""
+    per = diagnostics_per_round(runs)
+    if not any("optimism" in d or "heldout_dynamics_nll" in d for d in per.values()):
+        return None
+    name = _seeds_label(runs)
+    panels = [("oracle_fraction", "oracle fraction (training tasks)", "linear"),
+              *DIAGNOSTIC_PANELS]
+    fig, axes = palette.figure(2, 3, figsize=(13.5, 7.2))
+    for ax, (key, ylabel, scale) in zip(axes.flat, panels):
+        if not any(key in d for d in per.values()):
+            ax.text(0.5, 0.5, "not recorded (no oracle)" if key == "oracle_fraction"
+                    else "not recorded", ha="center", va="center", transform=ax.transAxes,
+                    fontsize=9, color=palette.REFERENCE)
+        for structure in palette.method_order(per):
+            rounds = per[structure].get(key)
+            if not rounds:
+                continue
+            xs = sorted(rounds)
+            stats = np.array([bootstrap_interval(rounds[r]) for r in xs])
+            x = np.array(xs) + 1
+            colour = palette.method_colour(structure)
+            ax.plot(x, stats[:, 0], marker="o", ms=3, color=colour, label=name(structure))
+            ax.fill_between(x, stats[:, 1], stats[:, 2], color=colour, alpha=0.2, lw=0)
+        if scale == "symlog":
+            ax.set_yscale("symlog", linthresh=1.0)
+        elif scale == "log" and all(v > 0 for d in per.values() for r in d.get(key, {}).values()
+                                    for v in r):
+            ax.set_yscale("log")
+        if key == "optimism":
+            ax.axhline(0.0, color=palette.REFERENCE, lw=1, ls="--", zorder=1)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.set_xlabel("training round")
+        ax.set_ylabel(ylabel, fontsize=8)
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"What the models learn: {about or about_runs(runs)}\n(each round's planned "
+                 f"episodes scored by the model that planned them; {palette.PAIRS_CI})",
                  fontsize=10)
     palette.legend(fig, title="structure (seeds)")
     return fig

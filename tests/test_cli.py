@@ -84,8 +84,13 @@ def test_bad_bench_sizes_are_one_line_exit_2(args, message):
     (["fit", "--preset", "laptop"], "'laptop' is not one of 'smoke', 'cpu', 'paper'", "fit"),
     (["fit", "--no-such-flag"], "No such option '--no-such-flag'", "fit"),
     (["fitt"], "No such command 'fitt'. Did you mean 'fit'?", ""),
-    (["bench", "planner", "--device", "tpu"], "invalid --device 'tpu'; valid: cpu, cuda, cuda:N",
+    (["bench", "planner", "--device", "tpu"], "invalid device 'tpu'; valid: cpu, cuda, cuda:N",
      "bench planner"),
+    (["bench", "fit", "--structure", "flat"], "'flat' is not one of 'joint', 'structured'",
+     "bench fit"),
+    (["pearl", "--tasks", "weak"], "'weak' is not one of 'train', 'wide'", "pearl"),
+    (["sweep", "--threads-per-run", "0"], "0 is not in the range x>=1", "sweep"),
+    (["adapt", "--run-dir", __file__], "is a file", "adapt"),
 ])
 def test_click_usage_errors_are_one_line_naming_the_command(args, message, command):
     result = CliRunner().invoke(main, args, prog_name="ghp-pyro")
@@ -118,7 +123,7 @@ def test_bench_on_a_cuda_device_the_machine_lacks_is_one_line(monkeypatch):
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
     result = CliRunner().invoke(main, ["bench", "planner", "--device", "cuda:7"])
     assert result.exit_code == 2 and len(result.output.strip().splitlines()) == 1, result.output
-    message = "--device cuda:7: this machine has 1 CUDA device(s); valid: cuda, cuda:0"
+    message = "'--device': cuda:7: this machine has 1 CUDA device(s); valid: cuda, cuda:0"
     assert message in result.output, result.output
 
 

@@ -322,13 +322,14 @@ def test_cli_bad_inputs_are_one_line_exit_2(tmp_path):
     assert r.exit_code == 0 and "Rakelly" in r.output and "--tasks" in r.output
     for args, message in [
         (["--env", "hopper"], "unknown env 'hopper'; valid: cartpole-swingup"),
-        (["--tasks", "weak"], "unknown task set 'weak'; valid: train, wide"),
-        (["--preset", "huge"], "unknown preset 'huge'; valid: smoke, cpu, paper"),
+        (["--tasks", "weak"], "'weak' is not one of 'train', 'wide'"),
+        (["--preset", "huge"], "'huge' is not one of 'smoke', 'cpu', 'paper'"),
         (["--resume", "--run-dir", str(tmp_path / "nowhere")], "holds no run to resume"),
-        (["--seed", "-1", "--run-dir", str(tmp_path / "neg")], "seed must be an integer >= 0"),
+        (["--seed", "-1", "--run-dir", str(tmp_path / "neg")], "-1 is not in the range x>=0"),
+        (["--run-dir", __file__], "is a file"),
         (["--reward-scale", "0", "--run-dir", str(tmp_path / "neg")], "reward_scale must be"),
     ]:
-        r = CliRunner().invoke(pearl, args)
+        r = CliRunner().invoke(main, ["pearl", *args])  # as the command line runs it
         assert r.exit_code == 2, (args, r.output)
         assert message in r.output, (args, r.output)
         assert len(r.output.strip().splitlines()) == 1 and "Traceback" not in r.output

@@ -90,8 +90,8 @@ def figures(adapted, tmp_path_factory) -> dict:
             _as(adapted, root, "pearl-wide", 0, 2.0), _as(adapted, root, "structured", 1, 0.5)]
     run = load_posterior_run([adapted])
     drawn = run_figures(check_plot_inputs(dirs), run, posterior_sites(run))
-    assert set(drawn) == {"learning_curves.png", "adaptation.png", "posteriors.png",
-                          "claims.png"}
+    assert set(drawn) == {"learning_curves.png", "model_diagnostics.png", "adaptation.png",
+                          "posteriors.png", "claims.png"}
     return drawn
 
 
@@ -162,8 +162,8 @@ def test_the_check_finds_a_legend_over_the_data():
         check_figure(fig)
 
 
-@pytest.mark.parametrize("name", ["learning_curves.png", "adaptation.png", "posteriors.png",
-                                  "claims.png"])
+@pytest.mark.parametrize("name", ["learning_curves.png", "model_diagnostics.png",
+                                  "adaptation.png", "posteriors.png", "claims.png"])
 def test_the_plot_commands_figures_are_readable(figures, name):
     fig = figures[name]
     check_figure(fig)
@@ -171,7 +171,7 @@ def test_the_plot_commands_figures_are_readable(figures, name):
     if name != "posteriors.png":  # the runs' seeds (two), and the PEARL-N copy by its name
         assert "2 seeds (0, 1)" in fig._suptitle.get_text()
         assert "PEARL-N" in " ".join(t.get_text() for t in fig.findobj(Text))
-    if name in ("learning_curves.png", "adaptation.png"):
+    if name in ("learning_curves.png", "model_diagnostics.png", "adaptation.png"):
         assert "95% bootstrap CI" in fig._suptitle.get_text()
         colours = {label: line.get_color() for ax in fig.axes
                    for label, line in _labelled(ax)}

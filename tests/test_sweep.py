@@ -12,7 +12,7 @@ from click.testing import CliRunner
 
 from ghp_pyro import loop
 from ghp_pyro.adaptation import FittedRun
-from ghp_pyro.cli.sweep import sweep
+from ghp_pyro.cli.main import main
 from ghp_pyro.config import resolve
 from ghp_pyro.envs.families import get_family
 from ghp_pyro.episodes import Progress
@@ -28,7 +28,7 @@ ARGS = ["--env", ENV, "--preset", "smoke", "--structures", "joint,generalist", "
 
 
 def invoke(*args, catch=False):
-    return CliRunner().invoke(sweep, [str(a) for a in args], catch_exceptions=catch)
+    return CliRunner().invoke(main, ["sweep", *map(str, args)], catch_exceptions=catch)
 
 
 def run_dir(root, structure, seed):
@@ -236,7 +236,7 @@ def test_bad_inputs_are_one_line_exit_2(swept, tmp_path):
         (("--seeds", "0-x", "--root", fresh), "bad seeds '0-x'"),
         (("--seeds", "1,1", "--root", fresh), "name a seed twice"),
         (("--env", "hopper", "--root", fresh), "unknown env 'hopper'"),
-        (("--num-cpus", "0", "--root", fresh), "--num-cpus 0"),
+        (("--num-cpus", "0", "--root", fresh), "'--num-cpus': 0 is not in the range x>=1"),
         (("--preset", "cpu", "--structures", "joint", "--seeds", "0", "--root", root),
          "holds a run of another config (preset is 'smoke' there, 'cpu' here)"),
     ]:

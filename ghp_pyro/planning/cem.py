@@ -32,6 +32,7 @@ The planner knows nothing about Pyro: latent samples arrive as plain tensors.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -167,6 +168,10 @@ class CEMPlanner:
             raise ValueError(f"particles ({p}) must be a multiple of the ensemble size ({e})")
         self._previous_plans: Tensor | None = None  # [task slots, H, da] or None
         self._planned = torch.zeros(0, dtype=torch.bool)  # slots that have a previous plan
+        #: Per task slot, the return over the horizon that the last planning step expected
+        #: of its plan: the mean of the last CEM iteration's elites' returns (what the model
+        #: promises; :func:`ghp_pyro.diagnostics.model_optimism` sets it against the env's).
+        self.predicted_returns = torch.zeros(0, dtype=dtype)
 
     @property
     def action_dim(self) -> int:
@@ -184,6 +189,8 @@ class CEMPlanner:
         self._previous_plans = torch.zeros(num_tasks, self.config.horizon, self.action_dim,
                                            dtype=self.dtype, device=self.device)
         self._planned = torch.zeros(num_tasks, dtype=torch.bool, device=self.device)
+        self.predicted_returns = torch.full((num_tasks,), math.nan, dtype=self.dtype,
+                                            device=self.device)
 
     def copy_warm_starts(self, source: Sequence[int], target: Sequence[int]) -> None:
         """Give task slots ``target`` the warm starts of ``source`` (a task that changes
@@ -226,9 +233,12 @@ class CEMPlanner:
             plans = torch.zeros(size, self.config.horizon, self.action_dim, dtype=self.dtype,
                                 device=self.device)
             planned = torch.zeros(size, dtype=torch.bool, device=self.device)
+            predicted = torch.full((size,), math.nan, dtype=self.dtype, device=self.device)
             if self._previous_plans is not None:
                 plans[:slots], planned[:slots] = self._previous_plans, self._planned
+                predicted[:slots] = self.predicted_returns
             self._previous_plans, self._planned = plans, planned
+            self.predicted_returns = predicted
         return tasks
 
     # Latents ------------------------------------------------------------------------------
@@ -397,6 +407,7 @@ class CEMPlanner:
             elites = candidates.gather(
                 1, best[:, :, None, None].expand(-1, -1, *candidates.shape[2:]))
             mean, std = self.refit(mean, std, elites)
+        self.predicted_returns[slots] = returns.gather(1, best).mean(1)
         self._previous_plans[slots] = mean
         self._planned[slots] = True
         return mean[:, 0]

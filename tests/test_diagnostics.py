@@ -1,0 +1,120 @@
+"""The models' diagnostics of a fit: one-step errors on data no training has seen, and the
+planner's optimism, on real fits, real planners and the cartpole's true model."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from ghp_pyro import loop
+from ghp_pyro.agents import planner_config
+from ghp_pyro.config import resolve
+from ghp_pyro.diagnostics import EPISODE_KEYS, ROUND_KEYS, model_optimism, round_diagnostics
+from ghp_pyro.envs.families import get_family
+from ghp_pyro.episodes import reseed, run_episode
+from ghp_pyro.learners import SharedLearner
+from ghp_pyro.planning import CEMPlanner, FunctionModel
+
+
+def test_optimism_compares_each_steps_promise_with_the_next_h_rewards():
+    rewards = [1.0, 2.0, 3.0, 4.0, 5.0]
+    # a time limit: only steps with 2 steps ahead are scored (0-3), realized 3, 5, 7, 9
+    out = model_optimism([4.0, 5.0, 8.0, 9.0, 100.0], rewards, horizon=2, terminated=False)
+    assert out == {"predicted_return_h": 6.5, "realized_return_h": 6.0, "optimism": 0.5}
+    # terminated: nothing comes after the end, so the last step is scored too (realized 5)
+    out = model_optimism([4.0, 5.0, 8.0, 9.0, 5.0], rewards, horizon=2, terminated=True)
+    assert out["realized_return_h"] == pytest.approx(29 / 5) and out["optimism"] == 0.4
+    # a non-finite promise (every candidate blew up) is left out, not averaged in
+    out = model_optimism([float("nan"), 5.0, 7.0, 9.0, 0.0], rewards, horizon=2,
+                         terminated=False)
+    assert out["predicted_return_h"] == 7.0 and out["optimism"] == 0.0
+    assert model_optimism([1.0], [1.0], horizon=3, terminated=False) is None
+    with pytest.raises(ValueError, match="2 predictions for 1 steps"):
+        model_optimism([1.0, 2.0], [1.0], horizon=1, terminated=False)
+
+
+def _true_model_episode(plan_task, act_task, steps=30):
+    """One episode on ``act_task``'s env, planned on ``plan_task``'s true model (the
+    oracle's planner): its optimism."""
+    cfg = resolve("cartpole-swingup", "cpu", None)
+    family = get_family(cfg.env)
+    env = family.make_env(act_task)
+    pcfg = planner_config(cfg, "train", particles=1)
+    planner = CEMPlanner(FunctionModel(*family.known_models([plan_task], env), num_tasks=1),
+                         torch.as_tensor(env.action_space.low),
+                         torch.as_tensor(env.action_space.high), pcfg,
+                         termination_fn=family.termination)
+    reseed(0)
+    planner.reset(1)
+    promised = []
+
+    def policy(obs):
+        action = planner.plan(torch.as_tensor(obs, dtype=torch.float32))
+        promised.append(float(planner.predicted_returns[0]))
+        return action.numpy()
+
+    episode = run_episode(env, family, act_task, policy, steps, seed=0)
+    return model_optimism(promised, episode.reward, pcfg.horizon, episode.terminated)
+
+
+def test_a_planner_on_the_true_model_is_not_optimistic_and_on_a_wrong_one_is():
+    family = get_family("cartpole-swingup")
+    task = family.split("train", 0)[3]
+    exact = _true_model_episode(task, task)
+    assert exact["realized_return_h"] > 1.0  # the pole is up and earning
+    assert abs(exact["optimism"]) < 0.05 * exact["realized_return_h"], exact
+    # planning for a goal 2 m away from the one the env rewards: the model promises what the
+    # env does not pay
+    goal = task["goal_x"]
+    wrong_goal = family.task(**{**task.as_dict(), "goal_x": -goal if goal else 1.0})
+    wrong = _true_model_episode(wrong_goal, task)
+    assert wrong["optimism"] > 0.5 * wrong["predicted_return_h"] > 0, wrong
+
+
+def test_a_rounds_heldout_error_is_on_data_no_training_has_seen(tmp_path, monkeypatch):
+    """Each planned episode is scored by the model that planned it before any training round
+    has had its transitions; the next round trains on them."""
+    trained_on: dict[int, torch.Tensor] = {}
+    scored: list[torch.Tensor] = []
+    train, errors = SharedLearner.train, loop.one_step_errors
+
+    def spy_train(self, buffer, round_index):
+        trained_on[round_index] = torch.cat([buffer.obs, buffer.act], -1).clone()
+        return train(self, buffer, round_index)
+
+    def spy_errors(structure, buffer):
+        scored.append(torch.cat([buffer.obs, buffer.act], -1).clone())
+        return errors(structure, buffer)
+
+    monkeypatch.setattr(SharedLearner, "train", spy_train)
+    monkeypatch.setattr(loop, "one_step_errors", spy_errors)
+    cfg = resolve("cartpole-swingup", "smoke", None, {"loop": {"rounds": 2}})
+    summary = loop.fit(cfg, get_family(cfg.env), tmp_path / "run")
+    lines = [m for m in map(json.loads, (tmp_path / "run" / "metrics.jsonl").read_text()
+                            .splitlines()) if m["phase"] == "train"]
+    assert len(scored) == len(lines) == 2 * len(cfg_tasks(cfg))
+
+    def seen(rows, data):
+        return (rows[:, None, :] == data[None, :, :]).all(-1).any(-1)
+
+    for line, rows in zip(lines, scored):
+        r = line["round"]
+        assert not seen(rows, trained_on[r]).any()  # the model that planned it never had it
+        if r + 1 in trained_on:
+            assert seen(rows, trained_on[r + 1]).all()  # the next round trains on it
+        assert set(EPISODE_KEYS) <= set(line), set(EPISODE_KEYS) - set(line)
+        assert len(line["heldout_dynamics_mse"]) == rows.shape[1] - 1  # per state dimension
+        assert line["optimism"] == pytest.approx(
+            line["predicted_return_h"] - line["realized_return_h"], abs=2e-4)
+    # summary.json: each round's means over its tasks
+    assert [row["round"] for row in summary["rounds"]] == [0, 1]
+    assert summary["rounds"] == round_diagnostics(lines)
+    first = [m for m in lines if m["round"] == 0]
+    assert summary["rounds"][0]["heldout_dynamics_nll"] == pytest.approx(
+        np.mean([m["heldout_dynamics_nll"] for m in first]), abs=1e-4)
+    assert set(ROUND_KEYS) <= set(summary["rounds"][0])
+
+
+def cfg_tasks(cfg):
+    return get_family(cfg.env).split("train", cfg.split_seed)
