@@ -79,8 +79,8 @@ DEVICE = DeviceType()
 COUNT = click.IntRange(min=1)
 #: A seed: a non-negative integer.
 SEED = click.IntRange(min=0)
-#: A run directory: a directory, or a path that can become one.
-RUN_DIR = click.Path(file_okay=False)
+#: A run directory (a path, completed as one; the commands check it, naming what it holds).
+RUN_DIR = click.Path()
 STRUCTURE_HELP = (", ".join(STRUCTURE_NAMES) + ", or PATH.py defining STRUCTURE = "
                   "YourStructure (a ghp_pyro.structure.Structure subclass).")
 

@@ -315,7 +315,7 @@ def config_cmd(env_name, preset_name, config_file, sets):
 
 @main.command(short_help="Draw learning, adaptation and posterior plots of runs.")
 @click.argument("run_dirs", nargs=-1, required=True, type=click.Path(file_okay=False))
-@click.option("--out", type=click.Path(file_okay=False), default=None,
+@click.option("--out", type=click.Path(), default=None,
               help="Where to write the PNGs (default: the first run).")
 @click.option("--sites", default=None,
               help="Latent sites to draw in posteriors.png, comma separated (default: all, "

@@ -12,6 +12,9 @@ import ghp_pyro  # noqa: F401  (registers the envs)
 
 # The machine-wide oracle cache of the tests is their own, never the user's.
 os.environ["GHP_PYRO_CACHE"] = tempfile.mkdtemp(prefix="ghp-pyro-test-cache-")
+# Torch's threads per test: two in one process, one per worker where pytest-xdist runs two
+# (threads competing for the same cores slow every step many times over).
+TEST_THREADS = 1 if os.environ.get("PYTEST_XDIST_WORKER") else 2
 
 
 @pytest.fixture(autouse=True)
@@ -21,7 +24,7 @@ def fresh_pyro(tmp_path_factory, monkeypatch):
     monkeypatch.setenv("GHP_PYRO_CACHE", str(tmp_path_factory.mktemp("cache")))
     pyro.clear_param_store()
     pyro.set_rng_seed(0)
-    torch.set_num_threads(2)
+    torch.set_num_threads(TEST_THREADS)
     yield
     pyro.clear_param_store()
 
@@ -31,7 +34,7 @@ def _smoke_fit(tmp_path_factory) -> Path:
     """``ghp-pyro fit --preset smoke`` (the structured model on cartpole, seed 0), once."""
     from ghp_pyro.cli.main import main
 
-    torch.set_num_threads(2)  # as every test runs
+    torch.set_num_threads(TEST_THREADS)  # as every test runs
     run = tmp_path_factory.mktemp("shared") / "run"
     result = CliRunner().invoke(main, ["fit", "--preset", "smoke", "--run-dir", str(run),
                                        "--quiet"], catch_exceptions=False)

@@ -90,7 +90,6 @@ def test_bad_bench_sizes_are_one_line_exit_2(args, message):
      "bench fit"),
     (["pearl", "--tasks", "weak"], "'weak' is not one of 'train', 'wide'", "pearl"),
     (["sweep", "--threads-per-run", "0"], "0 is not in the range x>=1", "sweep"),
-    (["adapt", "--run-dir", __file__], "is a file", "adapt"),
 ])
 def test_click_usage_errors_are_one_line_naming_the_command(args, message, command):
     result = CliRunner().invoke(main, args, prog_name="ghp-pyro")

@@ -56,10 +56,11 @@ def test_smoke_fit_adapt_evaluate_plot(tmp_path, env, structure):
         path.write_text(readme_structure(structure))
         structure = str(path)
     run = tmp_path / "run"
+    torch.set_num_threads(2)  # what --threads 1 must change
     r = invoke("fit", "--env", env, "--structure", structure, "--preset", "smoke",
                "--run-dir", run, "--threads", 1, "--quiet")
     assert r.exit_code == 0, r.output
-    assert torch.get_num_threads() == 1  # conftest set 2
+    assert torch.get_num_threads() == 1
     cfg = resolve(env, "smoke")
     tasks = get_family(env).split("train")
     metrics = read_jsonl(run / "metrics.jsonl")
