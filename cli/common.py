@@ -25,13 +25,15 @@ USER_ERRORS = (TaskError, ConfigError, CheckpointError, RunError, StructureError
 
 
 #: The options' help and choices, from the library's own lists.
-ENV_HELP = "Task family: " + ", ".join(FAMILIES) + " (or its gym id)."
+ENV_HELP = ("Task family: " + ", ".join(FAMILIES) + " (or its gym id), an installed one "
+            "(`ghp-pyro tasks`), or PATH.py defining FAMILY (PATH.py:NAME for another name).")
 PRESET_CHOICE = click.Choice(PRESETS)
 
 
 class FamilyType(click.ParamType):
-    """A task family given by its short name or gym id, passed on as its short name; an
-    unknown one is one line naming the valid families."""
+    """A task family given by its short name, gym id, installed name or file, passed on as
+    what a run's config holds (:attr:`~ghp_pyro.envs.families.TaskFamily.key`: the name, or
+    the file's absolute path); an unknown or bad one is one line naming the problem."""
 
     name = "ENV"
 
@@ -39,7 +41,7 @@ class FamilyType(click.ParamType):
         from ghp_pyro.envs.families import get_family
 
         try:
-            return get_family(value).name
+            return get_family(value).key
         except TaskError as e:
             self.fail(str(e), param, ctx)
 

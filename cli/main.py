@@ -35,7 +35,8 @@ from ghp_pyro.cli.pearl import pearl
 from ghp_pyro.cli.sweep import sweep
 from ghp_pyro.cli.toy import toy
 from ghp_pyro.config import DETECTORS, DEVICES, ON_CHANGE
-from ghp_pyro.envs.families import FAMILIES, get_family
+from ghp_pyro.envs.families import get_family
+from ghp_pyro.envs.user_families import all_families
 
 
 @click.group(cls=OneLineErrorGroup, context_settings={"help_option_names": ["-h", "--help"]})
@@ -56,13 +57,13 @@ def main() -> None:
 def tasks(env_name: str | None, split_seed: int, as_json: bool) -> None:
     """List task families, their factors of variation and their splits."""
     with user_errors():
-        families = [get_family(env_name)] if env_name else list(FAMILIES.values())
+        families = [get_family(env_name)] if env_name else all_families()
     described = [f.describe(split_seed) for f in families]
     if as_json:
         click.echo(json.dumps(described, indent=2))
         return
     for d in described:
-        click.echo(f"{d['name']}  ({d['gym_id']})")
+        click.echo(f"{d['name']}  ({d['gym_id'] or d['source'] or 'made by its make_task_env'})")
         for f in d["factors"]:
             held = f"  holdout: {', '.join(map(str, f['holdout']))}" if f["holdout"] else ""
             wide = (f"  wide only: {', '.join(map(str, f['wide_extra']))}"
@@ -135,7 +136,7 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, se
     """
     from ghp_pyro import loop
     from ghp_pyro.config import check_structure_name, parse_sets, resolve
-    from ghp_pyro.run_dir import default_run_dir
+    from ghp_pyro.run_dir import RunDir, default_run_dir, run_family
 
     with user_errors():
         if structure:
@@ -150,6 +151,7 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, se
                 fail("--resume continues a run with its own config.yaml; drop --set")
             cfg = loop.resume_config(run_dir, given, get_family(env_name) if env_name else None,
                                      config_file)
+            family = run_family(RunDir(run_dir), cfg.env)  # a family file's copy in the run
             check_cuda(cfg.device)
             if loop.interrupted_before_first_round(run_dir):
                 click.echo(f"{run_dir} holds no checkpoint (interrupted before its first "
@@ -165,7 +167,8 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, se
             from ghp_pyro.learners import check_builds
 
             # a structure that cannot be built: one line, nothing written
-            check_builds(cfg, get_family(cfg.env))
+            family = get_family(cfg.env)
+            check_builds(cfg, family)
             run_dir = run_dir or str(default_run_dir(cfg))
             check_dir(run_dir, "--run-dir")
             if loop.interrupted_before_first_round(run_dir):
@@ -179,7 +182,7 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, se
         banner = (f"fit {cfg.structure} on {cfg.env} ({cfg.preset} preset, seed {cfg.seed}, "
                   f"{cfg.threads} thread{'s' if cfg.threads > 1 else ''}) -> {run_dir}")
         try:
-            summary = loop.fit(cfg, get_family(cfg.env), run_dir, resume=resume,
+            summary = loop.fit(cfg, family, run_dir, resume=resume,
                                progress=announced(progress_bar(quiet), banner),
                                tensorboard=tensorboard)
         except KeyboardInterrupt:

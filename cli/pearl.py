@@ -154,7 +154,7 @@ def _fresh_config(env_name: str | None, preset_name: str | None, task_set: str |
                                (picks["tasks"], TASK_SETS, "task set")):
         if value is not None and value not in valid:
             fail(f"unknown {what} {value!r} in {config_file}; valid: {', '.join(valid)}")
-    preset = pearl_preset(get_family(picks["env"] or DEFAULT_ENV).name, picks["preset"] or "cpu",
+    preset = pearl_preset(get_family(picks["env"] or DEFAULT_ENV).key, picks["preset"] or "cpu",
                           picks["tasks"] or "train")
     flags = {k: v for k, v in (("seed", seed), ("reward_scale", reward_scale)) if v is not None}
     return PearlConfig.from_dict({**preset.to_dict(), **values, **flags})

@@ -29,3 +29,6 @@ def _register() -> None:
 
 
 _register()
+
+# get_family's way to a user's family files and the families packages install
+import ghp_pyro.envs.user_families  # noqa: E402, F401

@@ -23,7 +23,7 @@ from ghp_pyro.agents import Agent, make_agent
 from ghp_pyro.buffer import Context, ReplayBuffer
 from ghp_pyro.checkpoint import CheckpointError, load_checkpoint
 from ghp_pyro.config import Config
-from ghp_pyro.envs.families import Task, TaskFamily, get_family
+from ghp_pyro.envs.families import Task, TaskFamily
 from ghp_pyro.episodes import (
     FRESH_WEIGHTS_INDEX,
     Episode,
@@ -36,7 +36,7 @@ from ghp_pyro.episodes import (
 from ghp_pyro.evaluation import TestableRun, TestClock
 from ghp_pyro.learners import Learner, check_fit_checkpoint, make_learner
 from ghp_pyro.oracle import episode_line, oracle_episodes, oracle_returns
-from ghp_pyro.run_dir import RunDir, RunError, on_device, own_structure
+from ghp_pyro.run_dir import RunDir, RunError, on_device, own_structure, run_family
 from ghp_pyro.switching import ChangeHandling, Schedule, Switch
 
 
@@ -76,7 +76,7 @@ class FittedRun(TestableRun):
             raise CheckpointError(f"{rd.checkpoint} belongs to env {state.get('env')}, "
                                   f"not {cfg.env}")
         pyro.clear_param_store()
-        family = get_family(cfg.env)
+        family = run_family(rd, cfg.env)  # the run's own copy of a family file
         tasks = family.split("train", cfg.split_seed)
         env = family.make_env(tasks[0])
         built = own_structure(rd, cfg)  # the run's own copy of a structure file
@@ -179,7 +179,7 @@ class FittedRun(TestableRun):
                 if switch is not None and steps == switch.step:  # from the next step on
                     for i in stepped:
                         after = switch.task_after(family, tasks[i])
-                        envs[i].unwrapped.set_task(**family.env_task_kwargs(after))
+                        family.set_task(envs[i], after)
                 if steps % cfg.adapt.every == 0:
                     so_far = {}
                     for i in stepped:  # earlier episodes plus this one up to now

@@ -321,7 +321,7 @@ def preset(env: str = DEFAULT_ENV, name: str = "cpu", **top: Any) -> Config:
         )
     if overrides := family.preset_overrides.get(name):
         cfg = Config.from_dict(merge(cfg.to_dict(), overrides))
-    return dataclasses.replace(cfg, env=family.name, preset=name, **top)
+    return dataclasses.replace(cfg, env=family.key, preset=name, **top)
 
 
 def parse_sets(texts: tuple[str, ...] | list[str]) -> dict[str, Any]:
@@ -369,7 +369,7 @@ def resolve(
             raise ConfigError(f"--set {key}: the {key} has its own option, --{key}")
     data = read_yaml(config_file) if config_file is not None else {}
     data = merge(data, sets or {})
-    env = _agree("env", env, data.get("env"), config_file, canon=lambda n: get_family(n).name)
+    env = _agree("env", env, data.get("env"), config_file, canon=lambda n: get_family(n).key)
     preset_name = _agree("preset", preset_name, data.get("preset"), config_file)
     cfg = preset(env or DEFAULT_ENV, preset_name or "cpu")
     data = {k: v for k, v in data.items() if k not in ("env", "preset")}  # cfg has them now

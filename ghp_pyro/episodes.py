@@ -185,7 +185,7 @@ def run_tasks(
     on_step: Callable[[list[Episode], list[int]], None] | None = None,
 ) -> list[Episode]:
     """One episode on each of ``tasks`` of ``family``, in lockstep (see :func:`play_tasks`)."""
-    return play_tasks(envs, policy, steps, seeds, [family.env_task_kwargs(t) for t in tasks],
+    return play_tasks(envs, policy, steps, seeds, [family.reset_options(t) for t in tasks],
                       on_step)
 
 
@@ -199,7 +199,7 @@ def run_episode(
     on_step: Callable[[Episode], None] | None = None,
 ) -> Episode:
     """One episode on ``task`` of ``family`` (see :func:`play`)."""
-    return play(env, policy, steps, seed, family.env_task_kwargs(task), on_step)
+    return play(env, policy, steps, seed, family.reset_options(task), on_step)
 
 
 def env_dims(env: gym.Env) -> tuple[int, int]:

@@ -38,6 +38,7 @@ from ghp_pyro.run_dir import (
     RunDir,
     RunError,
     first_difference,
+    keep_family,
     keep_structure,
     own_structure,
     point_latest,
@@ -139,8 +140,8 @@ def resume_config(run_dir: str | os.PathLike, given: dict[str, Any],
         raise RunError(f"--resume: {run_dir} holds a PEARL run, not a GHP-MDP run; continue "
                        f"it with: ghp-pyro pearl --resume --run-dir {run_dir}")
     cfg = Config.load(Path(run_dir) / "config.yaml")
-    if family is not None and family.name != cfg.env:
-        raise RunError(f"{run_dir} holds a run of {cfg.env}, not {family.name}")
+    if family is not None and family.key != cfg.env:
+        raise RunError(f"{run_dir} holds a run of {cfg.env}, not {family.key}")
     given = dict(given)
     structure = given.get("structure")
     if structure and structure.endswith(".py"):  # a path: as typed, or absolute
@@ -233,6 +234,7 @@ def open_fit(cfg: Config, family: TaskFamily, rd: RunDir, resume: bool) -> FitSt
         rd.remove_stale_temp_files()
         write_text(rd.config, cfg.to_yaml())  # atomically, as every file of a run
         keep_structure(rd, cfg.structure)
+        keep_family(rd, cfg.env)
         rd.write_metrics([])
     return state
 
@@ -319,8 +321,8 @@ def fit(cfg: Config, family: TaskFamily, run_dir: str | os.PathLike, resume: boo
     cuts ``metrics.jsonl`` back to the checkpoint. ``cfg.threads`` (where set) is torch's
     thread count for the fit.
     """
-    if family.name != cfg.env:
-        raise ValueError(f"the config is of {cfg.env}, the family {family.name}")
+    if family.key != cfg.env:
+        raise ValueError(f"the config is of {cfg.env}, the family {family.key}")
     progress = progress or Progress()
     rd = RunDir(run_dir)
     summary_writer = _summary_writer() if tensorboard else None  # before anything is written

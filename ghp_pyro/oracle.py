@@ -217,7 +217,7 @@ def _plan_oracle(cfg: Config, family: TaskFamily, env: gym.Env, tasks: list[Task
     def on_step(episodes: list[Episode], stepped: list[int]) -> None:
         if switch is not None and len(episodes[stepped[0]]) == switch.step:
             for i in stepped:  # from the next step on, as in adaptation
-                envs[i].unwrapped.set_task(**family.env_task_kwargs(after[i]))
+                family.set_task(envs[i], after[i])
                 switched[i] = True
             planner.copy_warm_starts(stepped, [i + n for i in stepped])
 

@@ -204,6 +204,45 @@ def notify_stderr(message: str) -> None:
     print(message, file=sys.stderr)
 
 
+def keep_family(rd: RunDir, env: str) -> None:
+    """Keep a copy of a family file (``env``, a run's ``--env path.py[:NAME]``) in the run
+    directory (``family/<name>.py``, with ``family/source.json``: where it came from and its
+    SHA-256): the run loads that copy from then on (:func:`run_family`)."""
+    from ghp_pyro.envs.user_families import is_family_file, split_spec
+
+    if not is_family_file(env):
+        return
+    source, _ = split_spec(env)
+    copy = rd.path / "family" / source.name
+    copy.parent.mkdir(parents=True, exist_ok=True)
+    write_text(copy, source.read_text(encoding="utf-8"))
+    write_json(copy.parent / "source.json", {"original": env, "sha256": _sha256(copy)})
+
+
+def run_family(rd: RunDir, env: str, notify: Callable[[str], None] = notify_stderr) -> Any:
+    """The family of a run's ``env``: a family file's copy in the run directory
+    (:func:`keep_family`; ``notify`` is told, in one line, when the original has changed or
+    gone since), known by the original's spec as the run's config names it; else
+    :func:`~ghp_pyro.envs.families.get_family` of ``env``."""
+    from ghp_pyro.envs.families import get_family
+    from ghp_pyro.envs.user_families import is_family_file, split_spec
+
+    if not is_family_file(env):
+        return get_family(env)
+    original, attribute = split_spec(env)
+    copy = rd.path / "family" / original.name
+    if not copy.is_file():
+        return get_family(env)
+    if not original.is_file():
+        notify(f"{rd.path}: loading the run's own copy of {original.name} ({copy}); the "
+               f"original {original} is gone")
+    elif _sha256(original) != _sha256(copy):
+        notify(f"{rd.path}: loading the run's own copy of {original.name} ({copy}); the "
+               f"original {original} has changed since the fit")
+    family = get_family(f"{copy}:{attribute}")
+    return dataclasses.replace(family, source=env)
+
+
 def own_structure(rd: RunDir, cfg: Any, notify: Callable[[str], None] = notify_stderr) -> Any:
     """``cfg`` with its structure file replaced by the run's own copy (:func:`keep_structure`),
     where the run has one; ``notify`` is told, in one line, when the original has changed or
@@ -225,7 +264,17 @@ def own_structure(rd: RunDir, cfg: Any, notify: Callable[[str], None] = notify_s
 
 def default_run_dir(cfg: Any, root: str | os.PathLike = "runs") -> Path:
     """``<root>/<env>_<structure label>_seed<seed>`` for a config of any kind."""
-    return Path(root) / f"{cfg.env}_{structure_label(cfg.structure)}_seed{cfg.seed}"
+    return Path(root) / f"{env_label(cfg.env)}_{structure_label(cfg.structure)}_seed{cfg.seed}"
+
+
+def env_label(env: str) -> str:
+    """A run's ``env`` as a directory name says it: the family's name, or a family file's
+    stem (and the name after ``:``)."""
+    if not env.endswith(".py") and ".py:" not in env:
+        return env
+    path, _, attribute = env.partition(".py:")
+    stem = Path(path if attribute else env).stem
+    return f"{stem}-{attribute.lower()}" if attribute else stem
 
 
 def point_latest(run_dir: Path) -> None:

@@ -19,7 +19,7 @@ LONG_FUNCTIONS_ALLOWED = ("cli/", "ghp_pyro/benchmarks/")
 #: The modules that read a family's name from input (flags, a config file, a run directory's
 #: config.yaml, a Ray task's config) and so call ``get_family``.
 NAME_READERS = {"cli/common.py", "cli/main.py", "cli/pearl.py", "ghp_pyro/config.py",
-                "ghp_pyro/adaptation.py",
+                "ghp_pyro/adaptation.py", "ghp_pyro/run_dir.py",
                 "ghp_pyro/sweep.py", "ghp_pyro/baselines/pearl/config.py",
                 "ghp_pyro/baselines/pearl/pearl_run.py", "ghp_pyro/benchmarks/fit.py",
                 "ghp_pyro/benchmarks/svi.py", "ghp_pyro/benchmarks/storage.py",

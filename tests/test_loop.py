@@ -128,13 +128,14 @@ def fit_buffer(run_dir):
     return EpisodeStore(Path(run_dir) / "transitions").load(family, state["buffer"])[0]
 
 
-def kill_and_resume(tmp_path, at_line=None):
+def kill_and_resume(tmp_path, at_line=None, env_args=()):
     """SIGKILL a fit once ``at_line`` metric lines are written (default: inside the planned
-    episodes), resume it, and check it ends exactly as an uninterrupted fit."""
+    episodes), resume it, and check it ends exactly as an uninterrupted fit (``env_args``:
+    e.g. ``("--env", family_file)``)."""
     config = tmp_path / "slow.yaml"
     config.write_text("loop:\n  rounds: 2\n  episode_steps: 20\n")
     common = ["fit", "--preset", "smoke", "--structure", "structured", "--config", str(config),
-              "--quiet"]
+              "--quiet", *map(str, env_args)]
     reference = tmp_path / "reference"
     assert invoke(*common, "--run-dir", reference).exit_code == 0
     expected = read_jsonl(reference / "metrics.jsonl")

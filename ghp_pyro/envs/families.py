@@ -117,8 +117,12 @@ class Task:
 class TaskFamily:
     """A family of related MDPs sharing state and action spaces.
 
+    Its env is a registered id whose keywords are the factors (``gym_id``; ``set_task``
+    retasks it), or a function ``task -> gymnasium.Env`` wrapping an unchanged env
+    (``make_task_env``; ``retask`` retasks it).
+
     :param name: the short name used on the command line.
-    :param gym_id: the registered Gymnasium id.
+    :param gym_id: the registered Gymnasium id, or ``None`` with ``make_task_env``.
     :param factors: the factors of variation, in canonical order.
     :param termination: batched torch termination of predicted observations, or ``None``.
     :param env_kwargs: fixed keywords for the env (not factors).
@@ -133,6 +137,9 @@ class TaskFamily:
     :param preset_overrides: per preset name (``smoke``, ``cpu``, ``paper``), the values this
         family sets over the preset's shared base (nested mappings of
         :class:`ghp_pyro.config.Config` sections), so that a family's settings live with it.
+    :param make_task_env: ``task -> gymnasium.Env`` (instead of ``gym_id``).
+    :param retask: ``(env, task) -> None``: ``make_task_env``'s env changed to ``task``.
+    :param source: a user file's family's ``/abs/path.py[:NAME]`` (set by the loader).
     """
 
     name: str
@@ -146,6 +153,11 @@ class TaskFamily:
     max_episode_steps: int = 1000
     true_model: Callable[[list[Task], gym.Env], KnownModel] | None = None
     preset_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
+    make_task_env: Callable[[Task], gym.Env] | None = None
+    retask: Callable[[gym.Env, Task], None] | None = None
+    source: str | None = None
+
+    key = property(lambda self: self.source or self.name, doc="A run config's ``env``.")
 
     # Tasks --------------------------------------------------------------------------------
     def factor(self, name: str) -> Factor:
@@ -307,17 +319,33 @@ class TaskFamily:
             out[f.name] = f.env_value(v) if f.env_value else v
         return out
 
+    def reset_options(self, task: Task) -> dict[str, Any] | None:
+        """``env.reset``'s options for ``task``: a registered env's factors, else nothing."""
+        return None if self.make_task_env is not None else self.env_task_kwargs(task)
+
     def make_env(self, task: Task | None = None, **kwargs: Any) -> gym.Env:
-        """``gymnasium.make`` this family's env, on ``task`` (default: the first train task)."""
+        """This family's env on ``task`` (default: the first train task)."""
         task = task if task is not None else self.splits()["train"][0]
+        if self.make_task_env is not None:
+            return self.make_task_env(task)
         return gym.make(self.gym_id, **{**self.env_kwargs, **self.env_task_kwargs(task),
                                         **kwargs})
+
+    def set_task(self, env: gym.Env, task: Task) -> None:
+        """Change ``env`` (one this family made) to ``task`` mid-episode (else TaskError)."""
+        if self.make_task_env is not None:
+            if self.retask is None:
+                raise TaskError(f"{self.name}: its env cannot change task mid-episode (the "
+                                "family declares no retask); valid: runs without --switch")
+            self.retask(env, task)
+        else:
+            env.unwrapped.set_task(**self.env_task_kwargs(task))
 
     def describe(self, split_seed: int = 0) -> dict[str, Any]:
         """JSON-ready description: ``name``, ``gym_id``, ``factors``, ``splits``."""
         return {
             "name": self.name,
-            "gym_id": self.gym_id,
+            "gym_id": self.gym_id, "source": self.source,
             "factors": [
                 {
                     "name": f.name,
@@ -442,9 +470,31 @@ FAMILIES: dict[str, TaskFamily] = {
 }
 
 
+class FamilyFinder:
+    """Where :func:`get_family` looks beyond the package's families (in :data:`FINDERS`):
+    ``find(name)`` gives a family or ``None`` (a bad one raises :class:`TaskError`), and
+    ``names()`` what it offers, for an error's valid choices."""
+
+    def find(self, name: str) -> TaskFamily | None: ...
+
+    def names(self) -> list[str]: ...
+
+
+#: The finders: a user's files and installed packages (:mod:`ghp_pyro.envs.user_families`).
+FINDERS: list[FamilyFinder] = []
+
+
 def get_family(name: str) -> TaskFamily:
-    """The family of a short name (``cartpole-swingup``, ...) or gym id."""
+    """The family of a short name (``cartpole-swingup``, ...) or gym id, else of a finder
+    (:data:`FINDERS`: a user's file ``path.py`` with its ``FAMILY`` or ``path.py:NAME``, a
+    family installed through the ``ghp_pyro.families`` entry points)."""
     for f in FAMILIES.values():
         if name in (f.name, f.gym_id):
             return f
-    raise TaskError(f"unknown env {name!r}; valid: {', '.join(FAMILIES)}")
+    for finder in FINDERS:
+        if (found := finder.find(name)) is not None:
+            return found
+    valid = [*FAMILIES, *(n for finder in FINDERS for n in finder.names())]
+    raise TaskError(f"unknown env {name!r}; valid: {', '.join(valid)} or PATH.py defining "
+                    "FAMILY")
+

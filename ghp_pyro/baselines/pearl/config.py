@@ -207,7 +207,7 @@ def pearl_preset(env: str = DEFAULT_ENV, name: str = "cpu", tasks: str = "train"
         )
     else:
         cfg = PearlConfig(preset=name, tasks=tasks, oracle_preset="paper")
-    cfg.env = family.name
+    cfg.env = family.key
     if not family.has_known_model:
         cfg.oracle_preset = None
     fields = {f.name for f in dataclasses.fields(PearlConfig)}

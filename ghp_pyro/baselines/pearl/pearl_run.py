@@ -24,7 +24,7 @@ import functools
 import os
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
@@ -43,7 +43,7 @@ from ghp_pyro.checkpoint import (
     missing_keys,
     save_checkpoint,
 )
-from ghp_pyro.envs.families import Task, TaskFamily, get_family
+from ghp_pyro.envs.families import Task, TaskFamily
 from ghp_pyro.episodes import (
     Episode,
     Progress,
@@ -55,7 +55,14 @@ from ghp_pyro.episodes import (
 )
 from ghp_pyro.evaluation import TestableRun, TestClock
 from ghp_pyro.provenance import provenance, versions
-from ghp_pyro.run_dir import RunDir, RunError, on_device, point_latest
+from ghp_pyro.run_dir import (
+    RunDir,
+    RunError,
+    keep_family,
+    on_device,
+    point_latest,
+    run_family,
+)
 from ghp_pyro.summaries import write_summary
 
 #: The phases of training episodes, in the order an iteration collects them.
@@ -121,8 +128,18 @@ class PearlRun(TestableRun):
     learner: PearlLearner
     replay: TaskBuffers
     context: TaskBuffers
+    task_envs: dict[Task, gym.Env] = field(default_factory=dict)
 
     progress_name = "pearl"
+
+    def env_of(self, task: Task) -> gym.Env:
+        """The env an episode of ``task`` plays in: the shared one, which a registered env
+        takes its task in at reset, or the task's own (a family's ``make_task_env``)."""
+        if self.family.make_task_env is None:
+            return self.env
+        if task not in self.task_envs:
+            self.task_envs[task] = self.family.make_env(task)
+        return self.task_envs[task]
 
     @classmethod
     def create(cls, cfg: PearlConfig, family: TaskFamily, run_dir: str | os.PathLike
@@ -155,7 +172,7 @@ class PearlRun(TestableRun):
         if rd.kind != KIND:
             raise RunError(f"{rd.path} holds a GHP-MDP run, not a PEARL run")
         cfg = on_device(PearlConfig.load(rd.config), device, rd.path)
-        run = cls.create(cfg, get_family(cfg.env), rd.path)  # the name its config.yaml gives
+        run = cls.create(cfg, run_family(rd, cfg.env), rd.path)  # as its config.yaml names it
         run.restore(load_checkpoint(rd.checkpoint))
         return run
 
@@ -244,7 +261,8 @@ class PearlRun(TestableRun):
         else:
             loc, var = self.context_posterior(task_index)
         z = learner.sample_z(loc, var)
-        episode = run_episode(self.env, self.family, self.tasks[task_index],
+        episode = run_episode(self.env_of(self.tasks[task_index]), self.family,
+                              self.tasks[task_index],
                               lambda o: learner.act(o, z), self.cfg.episode_steps, seed)
         self.replay.add_episode(task_index, episode)
         if phase != "posterior_rl":
@@ -274,7 +292,7 @@ class PearlRun(TestableRun):
             loc, var = learner.posterior(context) if use_posterior else learner.prior()
             z = learner.sample_z(loc, var)
             episode = run_episode(
-                self.env, self.family, task,
+                self.env_of(task), self.family, task,
                 lambda o, z=z: learner.act(o, z, deterministic=cfg.eval_deterministic),
                 cfg.episode_steps, seed)
             if len(episode):
@@ -314,6 +332,7 @@ def fit_pearl(cfg: PearlConfig, family: TaskFamily, run_dir: str | os.PathLike,
     else:
         rd.path.mkdir(parents=True, exist_ok=True)
         cfg.save(rd.config)
+        keep_family(rd, cfg.env)
         rd.write_metrics([])
     rd.remove_stale_temp_files()  # left by a kill between a temporary file and its rename
     point_latest(rd.path)
