@@ -4,6 +4,7 @@ Pendulum example of docs/families/ at the smoke preset, real Gymnasium envs, rea
 import ast
 import hashlib
 import json
+import shlex
 import shutil
 import sys
 from importlib.metadata import EntryPoint
@@ -63,6 +64,32 @@ def test_the_example_family_runs_from_the_run_directory_alone(tmp_path, family_f
     r = invoke("adapt", "--run-dir", run, "--task", "weak", "--switch", "1@6:mass=0.8",
                "--quiet")
     assert r.exit_code == 0, r.output
+
+
+def readme_family_commands() -> list[list[str]]:
+    """The README's commands for the example family, verbatim, each as its arguments."""
+    text = (ROOT / "README.md").read_text()
+    start = text.index("```bash", text.index("## Bringing your own task family"))
+    block = text[start + len("```bash"): text.index("```", start + 1)]
+    commands = [shlex.split(part) for line in block.strip().splitlines()
+                for part in line.split("&&")]
+    assert all(c[0] == "ghp-pyro" for c in commands), commands
+    return [c[1:] for c in commands]
+
+
+def test_the_readmes_family_commands_run_verbatim(tmp_path, monkeypatch):
+    (tmp_path / "docs" / "families").mkdir(parents=True)
+    shutil.copy(EXAMPLE, tmp_path / "docs" / "families" / "pendulum.py")
+    monkeypatch.chdir(tmp_path)
+    commands = readme_family_commands()
+    assert [c[0] for c in commands] == ["tasks", "fit", "adapt", "evaluate", "plot"]
+    for args in commands:
+        r = CliRunner().invoke(main, args, catch_exceptions=False)
+        assert r.exit_code == 0, (args, r.output)
+    run = (tmp_path / "runs" / "latest").resolve()
+    assert run.name == "pendulum_structured_seed0"
+    assert (run / "family" / "pendulum.py").read_text() == EXAMPLE.read_text()
+    assert (run / "evaluation.json").exists() and (run / "adaptation.png").exists()
 
 
 def test_a_fit_of_a_family_file_killed_then_resumed_ends_as_an_uninterrupted_one(
