@@ -213,6 +213,12 @@ class ReplayBuffer:
             out.add(task, self.obs[keep], self.act[keep], self.next_obs[keep], self.reward[keep])
         return out
 
+    def rows(self, index: torch.Tensor) -> ReplayBuffer:
+        """The transitions at ``index``, as a buffer of the same tasks."""
+        index = index.to(self.device)
+        return ReplayBuffer(self.family, self.tasks,
+                            *(c[index] for c in self.columns(self._size).values()))
+
     def bootstrap(self, ensemble_size: int, generator: torch.Generator | None = None):
         """One bootstrap resample of the data per member: indices ``[E, N]``."""
         n = len(self)

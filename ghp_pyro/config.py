@@ -38,6 +38,12 @@ class TrainConfig:
     :param num_particles: latent samples per step (the paper's M = 2).
     :param specialist_steps: SVI steps per round for each of the Specialist's per-task models;
         ``None`` gives each ``steps`` (ten tasks then cost ten times one model's training).
+    :param holdout_fraction: the part of the data a round holds out to stop its training
+        early (mbrl-lib's ``validation_ratio``; 0: every round takes all ``steps`` on all the
+        data): every ``eval_every`` steps the held-out transitions' NLL, the round stopped
+        after ``patience`` looks without a 1% improvement and the best look's weights kept.
+    :param eval_every: SVI steps between looks at the held-out NLL.
+    :param patience: looks without improvement before a round stops.
     """
 
     steps: int = 1500
@@ -46,9 +52,14 @@ class TrainConfig:
     weight_decay: float = 5e-5
     num_particles: int = 2
     specialist_steps: int | None = None
+    holdout_fraction: float = 0.0
+    eval_every: int = 100
+    patience: int = 5
 
     def __post_init__(self) -> None:
-        validation.at_least(self, 1, "steps", "batch_size", "num_particles")
+        validation.at_least(self, 1, "steps", "batch_size", "num_particles", "eval_every",
+                            "patience")
+        validation.within(self, "holdout_fraction", 0.0, 0.5, "[0, 0.5]")
         if self.specialist_steps is not None:
             validation.at_least(self, 1, "specialist_steps")
         validation.positive(self, "lr")

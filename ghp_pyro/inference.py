@@ -69,6 +69,8 @@ class Trainer:
     :param weight_decay: L2 decay on the nets' parameters (not on the guide's), against the
         per-transition loss; see :meth:`svi_for` for its weight against each member's data.
     :param num_particles: latent samples per step (the paper's M = 2).
+    :param early_stopping: ``(holdout_fraction, eval_every, patience)`` (see
+        :class:`~ghp_pyro.config.TrainConfig`), or ``None``: every step on all the data.
     """
 
     def __init__(
@@ -77,8 +79,13 @@ class Trainer:
         lr: float = 1e-3,
         weight_decay: float = 5e-5,
         num_particles: int = 2,
+        early_stopping: tuple[float, int, int] | None = None,
     ) -> None:
         self.structure = structure
+        self.early_stopping = early_stopping if early_stopping and early_stopping[0] else None
+        #: The last :meth:`fit`'s early stop: ``stopped_at`` (steps taken) and ``heldout_nll``
+        #: (the best look's, whose weights were kept); empty without early stopping.
+        self.last_stop: dict[str, float] = {}
         # The decay is the nets' alone: not the guide's, nor a structure's own prior parameters.
         nets = (structure.dynamics._pyro_name + ".", structure.reward._pyro_name + ".")
 
@@ -115,15 +122,27 @@ class Trainer:
     ) -> list[float]:
         """Run ``steps`` SVI steps on minibatches of fresh per-member bootstraps of ``buffer``.
 
-        :returns: the loss (negative ELBO, per transition) of every step.
+        With early stopping, a random part of ``buffer`` (``generator``'s draw) is held out
+        and never trained on; the held-out NLL is looked at every ``eval_every`` steps and the
+        fit ends with the best look's weights (nets and guide) after ``patience`` looks
+        without an improvement of 1% of its size.
+
+        :returns: the loss (negative ELBO, per transition) of every step taken.
         :raises NonFiniteLossError: naming the step, when the loss is NaN or infinite.
         """
+        held_out = None
+        if self.early_stopping is not None:
+            order = torch.randperm(len(buffer), generator=generator)
+            cut = max(1, round(self.early_stopping[0] * len(buffer)))
+            held_out, buffer = buffer.rows(order[:cut]), buffer.rows(order[cut:])
         # The data go to the nets' device once a round; minibatches are gathered there.
         data = buffer.to(self.structure.dynamics.input_loc.device)
         fit_normalizers(self.structure, data)
         boot = buffer.bootstrap(self.structure.config.ensemble_size, generator).to(data.device)
         svi = self.svi_for(len(buffer))
         losses = []
+        stopper = None if held_out is None else _Patience(self.structure, held_out,
+                                                          *self.early_stopping[1:])
         for step, positions in enumerate(_minibatches(len(buffer), batch_size, steps, generator)):
             loss = svi.step(data.batch(boot, positions))
             if not math.isfinite(loss):  # NaN predictions make a NaN loss
@@ -131,7 +150,39 @@ class Trainer:
             losses.append(loss)
             if callback is not None:
                 callback(step, loss)
+            if stopper is not None and stopper.stop_after(step + 1):
+                break
+        if stopper is not None:
+            self.last_stop = stopper.finish(len(losses))
         return losses
+
+
+class _Patience:
+    """Early stopping on held-out transitions (mbrl-lib's ``ModelTrainer`` with patience):
+    the best look's state kept, restored at the end."""
+
+    def __init__(self, structure: Structure, held_out: ReplayBuffer, every: int,
+                 patience: int) -> None:
+        self.structure, self.held_out = structure, held_out
+        self.every, self.patience = every, patience
+        self.best, self.best_state, self.bad = math.inf, None, 0
+
+    def stop_after(self, steps: int) -> bool:
+        if steps % self.every:
+            return False
+        nll = float(member_nll(self.structure, self.held_out).mean())
+        if self.best_state is None or self.best - nll > 0.01 * abs(self.best):
+            self.best, self.bad = nll, 0
+            self.best_state = {k: v.detach().clone()
+                               for k, v in self.structure.state_dict().items()}
+        else:
+            self.bad += 1
+        return self.bad >= self.patience
+
+    def finish(self, steps: int) -> dict[str, float]:
+        if self.best_state is not None:
+            self.structure.load_state_dict(self.best_state)
+        return {"stopped_at": steps, "heldout_nll": round(self.best, 4)}
 
 
 def _minibatches(

@@ -138,7 +138,8 @@ class Learner:
         for s in self.structures:
             s.to(cfg.device)
         t = cfg.train
-        self.trainers = [Trainer(s, t.lr, t.weight_decay, t.num_particles)
+        self.trainers = [Trainer(s, t.lr, t.weight_decay, t.num_particles,
+                                 (t.holdout_fraction, t.eval_every, t.patience))
                          for s in self.structures]
         self._loaded_optim: list[dict[str, Any]] = [{} for _ in self.trainers]
 
@@ -258,7 +259,8 @@ class SharedLearner(Learner):
 
     def train(self, buffer: ReplayBuffer, round_index: int) -> dict[str, float]:
         gen = self.round_streams(round_index)
-        return {"train_loss": self._fit(self.trainers[0], buffer, self.cfg.train.steps, gen)}
+        loss = self._fit(self.trainers[0], buffer, self.cfg.train.steps, gen)
+        return {"train_loss": loss, **self.trainers[0].last_stop}
 
     def agent(self, env: gym.Env, phase: str) -> Agent:
         contexts = [task_context(self.family, self.tasks, t) for t in self.tasks]
@@ -291,7 +293,11 @@ class SpecialistLearner(Learner):
         steps = self.cfg.train.steps if steps is None else steps
         losses = [self._fit(trainer, buffer.of_task(task), steps, gen)
                   for task, trainer in zip(self.tasks, self.trainers)]
-        return {"train_loss": float(np.mean(losses))}
+        stops = [t.last_stop for t in self.trainers if t.last_stop]
+        return {"train_loss": float(np.mean(losses)), **({
+            "stopped_at": float(np.mean([s["stopped_at"] for s in stops])),
+            "heldout_nll": round(float(np.mean([s["heldout_nll"] for s in stops])), 4),
+        } if stops else {})}
 
     def agent(self, env: gym.Env, phase: str) -> Agent:
         contexts = [task_context(self.family, [t], t) for t in self.tasks]

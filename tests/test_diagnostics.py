@@ -118,3 +118,53 @@ def test_a_rounds_heldout_error_is_on_data_no_training_has_seen(tmp_path, monkey
 
 def cfg_tasks(cfg):
     return get_family(cfg.env).split("train", cfg.split_seed)
+
+
+def test_early_stopping_holds_out_data_stops_on_its_nll_and_keeps_the_best_weights(
+        monkeypatch):
+    """A round with a held-out part: never trained on, looked at every ``eval_every`` steps,
+    the round stopped after ``patience`` looks without improvement, the best look's nets and
+    guide restored."""
+    import pyro
+    from test_models import CONFIG, SYNTHETIC, buffer_of
+
+    from ghp_pyro import inference
+    from ghp_pyro.inference import Trainer, member_nll
+    from ghp_pyro.models import STRUCTURES
+
+    train = SYNTHETIC.splits()["train"]
+    data = buffer_of(train, 12, seed=0)  # few transitions: the nets overfit them quickly
+    pyro.clear_param_store()
+    structure = STRUCTURES["structured"](SYNTHETIC, train, 2, 1, CONFIG)
+    looks, trained_rows = [], []
+    nll = inference.member_nll
+
+    def recorded(s, buffer, *args, **kwargs):
+        out = nll(s, buffer, *args, **kwargs)
+        looks.append((torch.cat([buffer.obs, buffer.act], -1), float(out.mean())))
+        return out
+
+    batch = inference.ReplayBuffer.batch
+
+    def seen(self, boot, positions, context=None):
+        trained_rows.append(torch.cat([self.obs, self.act], -1))
+        return batch(self, boot, positions, context)
+
+    monkeypatch.setattr(inference, "member_nll", recorded)
+    monkeypatch.setattr(inference.ReplayBuffer, "batch", seen)
+    trainer = Trainer(structure, lr=1e-2, early_stopping=(0.25, 20, 3))
+    losses = trainer.fit(data, steps=3000, batch_size=64,
+                         generator=torch.Generator().manual_seed(0))
+    held = looks[0][0]
+    assert len(held) == round(0.25 * len(data))
+    assert not (held[:, None, :] == trained_rows[0][None]).all(-1).any()  # never trained on
+    stop = trainer.last_stop
+    assert stop["stopped_at"] == len(losses) < 3000 and len(losses) == 20 * len(looks)
+    best = min(v for _, v in looks)
+    assert stop["heldout_nll"] == pytest.approx(best, abs=1e-4)
+    # the weights kept are the best look's, not the last step's
+    monkeypatch.undo()
+    order = torch.randperm(len(data), generator=torch.Generator().manual_seed(0))
+    held_buffer = data.rows(order[: len(held)])
+    assert float(member_nll(structure, held_buffer).mean()) == pytest.approx(best, abs=1e-4)
+    assert looks[-1][1] > best
