@@ -44,6 +44,8 @@ class TrainConfig:
         after ``patience`` looks without a 1% improvement and the best look's weights kept.
     :param eval_every: SVI steps between looks at the held-out NLL.
     :param patience: looks without improvement before a round stops.
+    :param fresh_start: each round trains nets and guide from their initial weights with a
+        fresh optimizer (default: warm, from the last round's, as mbrl-lib's PETS does).
     """
 
     steps: int = 1500
@@ -55,8 +57,10 @@ class TrainConfig:
     holdout_fraction: float = 0.0
     eval_every: int = 100
     patience: int = 5
+    fresh_start: bool = False
 
     def __post_init__(self) -> None:
+        validation.flag(self, "fresh_start")
         validation.at_least(self, 1, "steps", "batch_size", "num_particles", "eval_every",
                             "patience")
         validation.within(self, "holdout_fraction", 0.0, 0.5, "[0, 0.5]")

@@ -93,8 +93,15 @@ class Trainer:
             decay = weight_decay if param_name.startswith(nets) else 0.0
             return {"lr": lr, "weight_decay": decay}
 
+        self._optim_args = optim_args
         self.optim = MultiTensorAdam(optim_args)
         self.elbo = make_elbo(structure, num_particles)
+
+    def restart(self, weights: dict[str, torch.Tensor]) -> None:
+        """Start again from ``weights`` (a state dict of the structure) with a fresh
+        optimizer."""
+        self.structure.load_state_dict(weights)
+        self.optim = MultiTensorAdam(self._optim_args)
 
     def svi_for(self, num_data: int) -> SVI:
         """SVI on the ELBO per transition (the full-data ELBO over ``num_data``).

@@ -142,6 +142,18 @@ class Learner:
                                  (t.holdout_fraction, t.eval_every, t.patience))
                          for s in self.structures]
         self._loaded_optim: list[dict[str, Any]] = [{} for _ in self.trainers]
+        # the weights each round starts from with train.fresh_start (those of the run's seed)
+        self._initial = ([{k: v.detach().clone() for k, v in s.state_dict().items()}
+                          for s in self.structures] if t.fresh_start else None)
+
+    def start_round(self) -> None:
+        """Before a round's training: with ``train.fresh_start``, every trainer back to its
+        initial weights and a fresh optimizer; else nothing (warm from the last round)."""
+        if self._initial is None:
+            return
+        for i, (trainer, weights) in enumerate(zip(self.trainers, self._initial, strict=True)):
+            trainer.restart(weights)
+            self._loaded_optim[i] = {}
 
     def structure_for(self, task: Task) -> Structure:
         """The model that plans on training task ``task``."""
@@ -258,6 +270,7 @@ class SharedLearner(Learner):
         return task_context(self.family, self.tasks, task)
 
     def train(self, buffer: ReplayBuffer, round_index: int) -> dict[str, float]:
+        self.start_round()
         gen = self.round_streams(round_index)
         loss = self._fit(self.trainers[0], buffer, self.cfg.train.steps, gen)
         return {"train_loss": loss, **self.trainers[0].last_stop}
@@ -288,6 +301,7 @@ class SpecialistLearner(Learner):
         return task_context(self.family, [task], task)
 
     def train(self, buffer: ReplayBuffer, round_index: int) -> dict[str, float]:
+        self.start_round()
         gen = self.round_streams(round_index)  # one stream through the tasks, in order
         steps = self.cfg.train.specialist_steps
         steps = self.cfg.train.steps if steps is None else steps

@@ -168,3 +168,50 @@ def test_early_stopping_holds_out_data_stops_on_its_nll_and_keeps_the_best_weigh
     held_buffer = data.rows(order[: len(held)])
     assert float(member_nll(structure, held_buffer).mean()) == pytest.approx(best, abs=1e-4)
     assert looks[-1][1] > best
+
+
+@pytest.mark.parametrize("structure", ["structured", "specialist"])
+def test_a_fresh_start_trains_each_round_from_the_initial_weights(structure):
+    """With ``train.fresh_start`` a round's weights are those of a new learner (the same
+    seed) trained on that round's data alone; warm (the default) they are not."""
+    import pyro
+
+    from ghp_pyro.buffer import ReplayBuffer
+    from ghp_pyro.episodes import seed_for
+    from ghp_pyro.learners import make_learner
+
+    family = get_family("cartpole-swingup")
+    tasks = family.split("train")[:3]
+
+    def buffer(seed):
+        g = torch.Generator().manual_seed(seed)
+        data = ReplayBuffer(family, tasks)
+        for task in tasks:
+            obs, act = torch.randn(30, 5, generator=g), torch.rand(30, 1, generator=g) * 2 - 1
+            data.add(task, obs, act, obs + 0.1 * torch.randn(30, 5, generator=g),
+                     torch.rand(30, generator=g))
+        return data
+
+    def learner(fresh):
+        cfg = resolve("cartpole-swingup", "smoke", None, {"train": {"fresh_start": fresh}},
+                      structure=structure)
+        pyro.clear_param_store()
+        reseed(seed_for(cfg, "init", 0))  # as a fit builds its learner
+        return make_learner(cfg, family, tasks, 5, 1)
+
+    def weights(ln):
+        return [{k: v.clone() for k, v in s.state_dict().items()} for s in ln.structures]
+
+    first, second = buffer(1), buffer(2)
+    runs = {}
+    for fresh in (True, False):
+        ln = learner(fresh)
+        ln.train(first, 0)
+        ln.train(second, 1)
+        runs[fresh] = weights(ln)
+    alone = learner(True)
+    alone.train(second, 1)
+    for a, b, warm in zip(runs[True], weights(alone), runs[False]):
+        for key in a:
+            torch.testing.assert_close(a[key], b[key], rtol=0, atol=0)
+        assert any(not torch.equal(a[k], warm[k]) for k in a)

@@ -5,6 +5,7 @@ import json
 import re
 import shutil
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -19,6 +20,7 @@ from ghp_pyro.episodes import Progress
 from ghp_pyro.run_dir import default_run_dir
 from ghp_pyro.sweep import SweepError, episodes_planned, episodes_played, parse_seeds
 
+ROOT = Path(__file__).resolve().parents[1]
 needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None,
                                reason="needs ray: pip install 'ghp-pyro[sweep]'")
 
@@ -288,3 +290,18 @@ def test_overrides_name_what_a_config_file_changes_in_the_preset(tmp_path):
     cfg = resolve(ENV, "smoke", path, structure="joint", seed=3)
     assert overrides(cfg) == {"loop.rounds": 2, "train.specialist_steps": 5}
     assert overrides(resolve(ENV, "smoke", structure="specialist")) == {}
+
+
+@needs_ray
+def test_a_sweep_of_a_family_file_runs_in_ray_workers_that_import_it(swept, shared_ray,
+                                                                      tmp_path):
+    family_file = tmp_path / "pendulum.py"
+    shutil.copy(ROOT / "docs" / "families" / "pendulum.py", family_file)
+    root = tmp_path / "sweep"
+    r = invoke("--env", family_file, "--preset", "smoke", "--structures", "generalist",
+               "--seeds", "0", "--root", root, "--quiet", catch=True)
+    assert r.exit_code == 0, r.output
+    run = root / "pendulum_generalist_seed0"
+    assert (run / "family" / "pendulum.py").exists() and (run / "evaluation.json").exists()
+    report = json.loads((root / "sweep.json").read_text())
+    assert report["failed"] == [] and report["table"]["generalist"]["n"] == 1
