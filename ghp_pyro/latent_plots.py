@@ -16,7 +16,7 @@ from matplotlib.lines import Line2D
 from matplotlib.ticker import MaxNLocator
 
 from ghp_pyro import palette
-from ghp_pyro.run_dir import RunError, structure_label
+from ghp_pyro.run_dir import RunError, env_label, structure_label
 
 
 def posterior_sites(run, sites: list[str] | None = None) -> dict:
@@ -64,7 +64,7 @@ def _seen_contexts(run, factor: str) -> list[int]:
 def about_run(run) -> str:
     """The title's words for one loaded run: family, preset, seed."""
     cfg = run.cfg
-    return palette.describe(cfg.env, [getattr(cfg, "preset", None)], [cfg.seed])
+    return palette.describe(env_label(cfg.env), [getattr(cfg, "preset", None)], [cfg.seed])
 
 
 def posteriors_figure(run, posterior: dict):

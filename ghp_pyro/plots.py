@@ -30,7 +30,7 @@ from ghp_pyro.latent_plots import (  # noqa: F401  (plot_switch_traces: the READ
     posteriors_figure,
     switch_traces_figure,
 )
-from ghp_pyro.run_dir import RunDir, RunError, structure_of
+from ghp_pyro.run_dir import RunDir, RunError, env_label, structure_of
 
 
 def learning_curves(runs: list[RunDir]) -> dict[str, list[tuple[float, float, float, float]]]:
@@ -214,7 +214,7 @@ def sample_efficiency(runs: list[RunDir]) -> list[dict]:
 def about_runs(runs: list[RunDir]) -> str:
     """The title's words for the runs: their family, preset(s) and seeds."""
     configs = [read_yaml(rd.config) for rd in runs]
-    envs = sorted({c.get("env", DEFAULT_ENV) for c in configs})
+    envs = sorted({env_label(c.get("env", DEFAULT_ENV)) for c in configs})
     return palette.describe(", ".join(envs), [c.get("preset") for c in configs],
                             [c["seed"] for c in configs])
 

@@ -6,8 +6,9 @@ Generalist, returns (the family has no known model, hence no oracle).
 ``RUNS/<structure>_seed<N>`` are ``ghp-pyro fit --env docs/families/pendulum.py --structure
 <structure> --preset cpu --seed <N>`` then ``ghp-pyro adapt --task holdout`` (``run.sh``).
 Printed: per structure, the mean over seeds (95% t-interval over seeds) of the training tasks'
-return in the first and last round and of the holdout's first episode, then the paired
-difference structured - Generalist per seed.
+mean return over the first 3 and the last 3 rounds (a failed swing-up costs about 1,000 more
+than a caught one, so one round's mean is one episode's luck) and of the holdout's first
+episode, then the paired difference structured - Generalist per seed.
 """
 
 from __future__ import annotations
@@ -23,7 +24,8 @@ STRUCTURES = ("structured", "generalist")
 
 
 def run_numbers(run: Path) -> dict[str, float]:
-    """A run's training return in its first and last round and its first holdout episode."""
+    """A run's mean training return over its first and last 3 rounds, and its first holdout
+    episode's."""
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     rounds: dict[int, list[float]] = defaultdict(list)
     for m in lines:
@@ -31,7 +33,9 @@ def run_numbers(run: Path) -> dict[str, float]:
             rounds[m["round"]].append(m["return"])
     holdout = json.loads((run / "adapt" / "holdout" / "summary.json").read_text())
     mean = lambda xs: sum(xs) / len(xs)  # noqa: E731
-    return {"first round": mean(rounds[min(rounds)]), "last round": mean(rounds[max(rounds)]),
+    order = sorted(rounds)
+    return {"rounds 1-3": mean([r for i in order[:3] for r in rounds[i]]),
+            "last 3 rounds": mean([r for i in order[-3:] for r in rounds[i]]),
             "holdout, first episode": holdout["first_episode_return"]}
 
 
@@ -48,7 +52,7 @@ def main() -> None:
                    for p in sorted(args.runs.glob(f"{s}_seed*"))
                    if (p / "adapt" / "holdout" / "summary.json").exists()}
                for s in STRUCTURES}
-    measures = ("first round", "last round", "holdout, first episode")
+    measures = ("rounds 1-3", "last 3 rounds", "holdout, first episode")
     print("| structure | seeds | " + " | ".join(measures) + " |")
     print("|---|---|" + "---|" * len(measures))
     for s, per_seed in numbers.items():
