@@ -233,14 +233,20 @@ def run_family(rd: RunDir, env: str, notify: Callable[[str], None] = notify_stde
     copy = rd.path / "family" / original.name
     if not copy.is_file():
         return get_family(env)
+    _tell_of_original(rd, original, copy, notify)
+    family = get_family(f"{copy}:{attribute}")
+    return dataclasses.replace(family, source=env)
+
+
+def _tell_of_original(rd: RunDir, original: Path, copy: Path,
+                      notify: Callable[[str], None]) -> None:
+    """One line to ``notify`` where the file a run keeps a copy of has gone or changed."""
     if not original.is_file():
         notify(f"{rd.path}: loading the run's own copy of {original.name} ({copy}); the "
                f"original {original} is gone")
     elif _sha256(original) != _sha256(copy):
         notify(f"{rd.path}: loading the run's own copy of {original.name} ({copy}); the "
                f"original {original} has changed since the fit")
-    family = get_family(f"{copy}:{attribute}")
-    return dataclasses.replace(family, source=env)
 
 
 def own_structure(rd: RunDir, cfg: Any, notify: Callable[[str], None] = notify_stderr) -> Any:
@@ -253,12 +259,7 @@ def own_structure(rd: RunDir, cfg: Any, notify: Callable[[str], None] = notify_s
     if not copy.is_file():
         return cfg
     original = Path(cfg.structure)
-    if not original.is_file():
-        notify(f"{rd.path}: loading the run's own copy of {original.name} ({copy}); the "
-               f"original {original} is gone")
-    elif _sha256(original) != _sha256(copy):
-        notify(f"{rd.path}: loading the run's own copy of {original.name} ({copy}); the "
-               f"original {original} has changed since the fit")
+    _tell_of_original(rd, original, copy, notify)
     return dataclasses.replace(cfg, structure=str(copy))
 
 
