@@ -277,7 +277,7 @@ def _build(cls: type, data: dict[str, Any], where: str) -> Any:
             kwargs[name] = _build(sub, value, f"{where}.{name}")
         elif isinstance(value, list):
             kwargs[name] = tuple(value)
-        elif ftype == "float" and isinstance(value, str):
+        elif ftype in ("float", "float | None") and isinstance(value, str):
             # YAML 1.1 reads 1e-3 (no dot) as a string
             try:
                 kwargs[name] = float(value)

@@ -9,7 +9,9 @@ block (unstandardized).
 
 Inputs are standardized and targets de-standardized with data statistics kept as buffers; the
 predicted log-variance is softly bounded by learned limits (:func:`soft_bound_logvar`), as in
-PETS (Chua et al. 2018).
+PETS (Chua et al. 2018). A net may model a positive target on the log scale instead
+(``log_offset``: a Gaussian over ``log(y + c)``, a shifted log-normal over ``y``), for a sparse
+reward whose small values carry the planner's only signal far from the goal.
 
 :class:`FoldedEnsemble` (from :meth:`GaussianEnsemble.folded`) is a detached, inference-only
 view of an ensemble with the standardization folded into the weights, and kernels that write
@@ -22,8 +24,10 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+import pyro.distributions as dist
 import torch
 import torch.nn.functional as F
+from pyro.distributions.transforms import AffineTransform
 from pyro.nn import PyroModule
 from torch import nn
 
@@ -82,6 +86,39 @@ def soft_bound_logvar(
     return min_logvar + F.softplus(logvar - min_logvar)
 
 
+class ShiftedLogNormal(dist.TransformedDistribution):
+    """``y`` with ``log(y + offset) ~ Normal(loc, scale)``: a log-normal moved down by
+    ``offset``, the likelihood of a net with a ``log_offset``."""
+
+    arg_constraints = {"loc": dist.constraints.real, "scale": dist.constraints.positive}
+
+    def __init__(self, loc: torch.Tensor, scale: torch.Tensor, offset: float,
+                 validate_args: bool | None = None) -> None:
+        self.offset = float(offset)
+        super().__init__(dist.LogNormal(loc, scale), AffineTransform(-self.offset, 1.0),
+                         validate_args=validate_args)
+
+    @property
+    def support(self) -> dist.constraints.Constraint:
+        return dist.constraints.greater_than(-self.offset)
+
+    loc = property(lambda self: self.base_dist.loc)
+    scale = property(lambda self: self.base_dist.scale)
+    mean = property(lambda self: self.base_dist.mean - self.offset)
+    variance = property(lambda self: self.base_dist.variance)
+
+    def expand(self, batch_shape, _instance=None):
+        new = self._get_checked_instance(ShiftedLogNormal, _instance)
+        new.offset = self.offset
+        return super().expand(batch_shape, _instance=new)
+
+
+def log_scale_mean(mean: torch.Tensor, var: torch.Tensor, offset: float) -> torch.Tensor:
+    """The mean ``exp(mean + var / 2) - offset`` of a :class:`ShiftedLogNormal` from its
+    log-scale mean and variance."""
+    return torch.exp(mean + 0.5 * var) - offset
+
+
 class GaussianEnsemble(PyroModule):
     """An ensemble of MLPs predicting a diagonal Gaussian over a target.
 
@@ -95,6 +132,10 @@ class GaussianEnsemble(PyroModule):
         one log-variance per member and output dimension instead, so that every row weighs the
         same in the fit of the mean: with a sparse target (a reward that is zero almost
         everywhere) a heteroscedastic net explains its rare large values away as noise.
+    :param log_offset: ``None``: the Gaussian is over the target. ``c > 0``: over
+        ``log(target + c)`` (the target must stay above ``-c``): :meth:`distribution` is then
+        a :class:`ShiftedLogNormal`, and the mean, variance and standardization are those of
+        the log-scale target.
     """
 
     def __init__(
@@ -105,9 +146,13 @@ class GaussianEnsemble(PyroModule):
         hidden: Sequence[int],
         ensemble_size: int,
         heteroscedastic: bool = True,
+        log_offset: float | None = None,
     ) -> None:
         super().__init__()
+        if log_offset is not None and not log_offset > 0:
+            raise ValueError(f"log_offset must be positive or None, got {log_offset!r}")
         self.heteroscedastic = bool(heteroscedastic)
+        self.log_offset = None if log_offset is None else float(log_offset)
         self.input_dims = tuple(int(d) for d in input_dims)
         self.input_dim = sum(self.input_dims)
         self.latent_dim = int(latent_dim)
@@ -132,11 +177,38 @@ class GaussianEnsemble(PyroModule):
     # Standardization ----------------------------------------------------------------------
     @torch.no_grad()
     def fit_normalizer(self, inputs: torch.Tensor, targets: torch.Tensor) -> None:
-        """Set the standardization from data: ``inputs [N, input_dim]``, ``targets [N, out]``."""
+        """Set the standardization from data: ``inputs [N, input_dim]``, ``targets [N, out]``
+        (on the log scale with a ``log_offset``).
+
+        :raises ValueError: when a ``log_offset`` net sees a target at or below ``-c``.
+        """
+        targets = self.modelled(targets)
         self.input_loc.copy_(inputs.mean(0))
         self.input_scale.copy_(_spread(inputs))
         self.target_loc.copy_(targets.mean(0))
         self.target_scale.copy_(_spread(targets))
+
+    def modelled(self, targets: torch.Tensor) -> torch.Tensor:
+        """The targets as the Gaussian sees them: ``log(targets + c)`` with a ``log_offset``.
+
+        :raises ValueError: for a target at or below ``-c`` there.
+        """
+        if self.log_offset is None:
+            return targets
+        low = float(targets.min()) if targets.numel() else 0.0
+        if low <= -self.log_offset:
+            raise ValueError(f"a net with log_offset {self.log_offset:g} models log(y + "
+                             f"{self.log_offset:g}), but the data has a target of {low:g}; "
+                             "give a larger offset, or none")
+        return torch.log(targets + self.log_offset)
+
+    def distribution(self, mean: torch.Tensor, logvar: torch.Tensor) -> dist.Distribution:
+        """The likelihood of the target given :meth:`forward`'s ``(mean, log_variance)``:
+        ``Normal``, or a :class:`ShiftedLogNormal` with a ``log_offset``."""
+        scale = torch.exp(0.5 * logvar)
+        if self.log_offset is None:
+            return dist.Normal(mean, scale)
+        return ShiftedLogNormal(mean, scale, self.log_offset)
 
     # Forward ------------------------------------------------------------------------------
     def first_layer(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -147,7 +219,8 @@ class GaussianEnsemble(PyroModule):
     def forward(
         self, inputs: Sequence[torch.Tensor], latent: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Predict ``(mean, log_variance)`` of the target, in target units.
+        """Predict ``(mean, log_variance)`` of the target, in target units (of
+        ``log(target + c)`` with a ``log_offset``: :meth:`distribution` makes the likelihood).
 
         :param inputs: observed parts, each ``[..., E or 1, N, d_i]``.
         :param latent: ``[..., E or 1, N, latent_dim]`` or ``None`` when ``latent_dim == 0``.
@@ -182,7 +255,8 @@ class GaussianEnsemble(PyroModule):
         return self.head_to_gaussian(out)
 
     def head_to_gaussian(self, out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Split the head's output into mean and softly bounded log-variance, de-standardized."""
+        """Split the head's output into mean and softly bounded log-variance, de-standardized
+        (on the log scale with a ``log_offset``)."""
         mean, logvar = out.split(self.output_dim, dim=-1)
         logvar = soft_bound_logvar(logvar, self.min_logvar, self.max_logvar)
         mean = mean * self.target_scale + self.target_loc
@@ -229,6 +303,8 @@ class FoldedEnsemble:
     :ivar parts: first-layer weight block of each observed input part, ``[E, d_i, H0]``.
     :ivar latent_weight: the latent's block ``[E, dz, H0]``, or ``None`` without a latent.
     :ivar output_dim: size of the target.
+    :ivar log_offset: the net's ``log_offset`` (its mean and variance are then of
+        ``log(target + c)``).
     :ivar widths: hidden layer sizes.
     """
 
@@ -265,6 +341,7 @@ class FoldedEnsemble:
         self.min_logvar = net.min_logvar.detach()
         self.log_target_scale = torch.log(scale)
         self.output_dim = d
+        self.log_offset = net.log_offset
         self.widths = net.hidden
         self.groups = 1
         self._grouped: list[tuple[torch.Tensor, torch.Tensor]] = []
@@ -314,6 +391,9 @@ class FoldedEnsemble:
         out.log_target_scale = cat([f.log_target_scale.expand(f.bias.shape[0], 1, d)
                                     for f in folds])
         out.output_dim, out.widths = d, first.widths
+        if len({f.log_offset for f in folds}) > 1:
+            raise ValueError("folds to concatenate model their targets on different scales")
+        out.log_offset = first.log_offset
         out.groups, out._grouped = 1, []
         out._reset_caches()
         return out

@@ -69,6 +69,10 @@ class ModelConfig:
     :param heteroscedastic_reward: whether the reward net predicts its log-variance from the
         inputs (as the dynamics net does) or learns one per member; see
         :class:`~ghp_pyro.nets.GaussianEnsemble`.
+    :param reward_log_offset: ``None``: a Gaussian likelihood of the reward. ``c > 0``: of
+        ``log(r + c)`` (a :class:`~ghp_pyro.nets.ShiftedLogNormal` over ``r``, which must stay
+        above ``-c``), so that the small rewards far from a narrow goal, which a Gaussian
+        fits as zero, stay apart: the planner's signal there (``docs/RESULTS.md``).
     """
 
     ensemble_size: int = 5
@@ -77,6 +81,7 @@ class ModelConfig:
     latent_dim: int | dict[str, int] = 4
     guide_init_scale: float = 0.1
     heteroscedastic_reward: bool = True
+    reward_log_offset: float | None = None
 
     def __post_init__(self) -> None:
         validation.at_least(self, 1, "ensemble_size")
@@ -90,6 +95,8 @@ class ModelConfig:
         validation.layer_sizes(self, "dynamics_hidden", "reward_hidden")
         validation.positive(self, "guide_init_scale")
         validation.flag(self, "heteroscedastic_reward")
+        if self.reward_log_offset is not None:
+            validation.positive(self, "reward_log_offset")
 
 
 _LIVE: weakref.WeakValueDictionary[str, Structure] = weakref.WeakValueDictionary()
@@ -188,6 +195,7 @@ class Structure(PyroModule, metaclass=_FinishedAfterInit):
         self.reward = GaussianEnsemble(
             (self.obs_dim, self.act_dim, self.obs_dim), d_rew, 1, c.reward_hidden,
             c.ensemble_size, heteroscedastic=c.heteroscedastic_reward,
+            log_offset=c.reward_log_offset,
         )
         self.guide = LatentGuide(self.model, init_scale=c.guide_init_scale)
         self._setup_guides()
@@ -247,7 +255,7 @@ class Structure(PyroModule, metaclass=_FinishedAfterInit):
             r_mean, r_logvar = self.reward((batch.obs, batch.act, batch.next_obs), z_reward)
             pyro.sample(
                 "reward",
-                dist.Normal(r_mean.squeeze(-1), torch.exp(0.5 * r_logvar.squeeze(-1))),
+                self.reward.distribution(r_mean.squeeze(-1), r_logvar.squeeze(-1)),
                 obs=batch.reward,
             )
 

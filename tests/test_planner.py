@@ -471,3 +471,38 @@ def test_a_rollout_that_blew_up_is_never_an_elite() -> None:
     assert math.isfinite(result.returns[2])
     action = planner.plan(torch.zeros(1))
     assert -0.5 <= action.item() <= 0.5, action
+
+
+@pytest.mark.parametrize("heteroscedastic_reward", [True, False])
+@pytest.mark.parametrize("reward_mode", ["mean", "sample"])
+def test_fast_rollout_of_a_log_scale_reward_matches_its_likelihood(
+    heteroscedastic_reward: bool, reward_mode: str
+) -> None:
+    dynamics, _ = _random_nets()
+    torch.manual_seed(1)
+    reward = GaussianEnsemble((3, 2, 3), 4, 1, (16,), 5, heteroscedastic=heteroscedastic_reward,
+                              log_offset=0.01)
+    with torch.no_grad():
+        reward.fit_normalizer(torch.randn(64, 8) * 3 + 1, torch.rand(64, 1) ** 4)
+        reward.max_logvar.uniform_(-1, 1)
+    # The reference: the mean of the net's own likelihood (a shifted log-normal).
+    reference = FunctionModel(
+        lambda o, a, z: o + dynamics((o, a), z)[0],
+        lambda o, a, o2, z: reward.distribution(*reward((o, a, o2), z)).mean[..., 0],
+        ensemble_size=5, dynamics_latent_dim=4, reward_latent_dim=4,
+    )
+    fast = LearnedModel(dynamics, reward, sample_dynamics=False)
+    config = CEMConfig(horizon=4, particles=10, reward=reward_mode)
+    latents = {"dynamics": torch.randn(10, 4), "reward": torch.randn(10, 4)}
+    obs, actions = torch.randn(3), torch.rand(7, 4, 2) * 2 - 1
+    got = CEMPlanner(fast, [-1, -1], [1, 1], config).rollout(obs, actions, latents)
+    assert bool((got.rewards > -0.01).all())  # the likelihood's support, drawn or not
+    if reward_mode == "mean":
+        expected = CEMPlanner(reference, [-1, -1], [1, 1], config).rollout(obs, actions, latents)
+        torch.testing.assert_close(got.rewards, expected.rewards, rtol=1e-5, atol=1e-5)
+        o, a, o2, z = torch.randn(5, 6, 3), torch.randn(5, 6, 2), torch.randn(5, 6, 3), \
+            torch.randn(5, 6, 4)
+        with torch.no_grad():
+            torch.testing.assert_close(fast.reward(o, a, o2, z, None),
+                                       reward.distribution(*reward((o, a, o2), z)).mean[..., 0],
+                                       rtol=1e-5, atol=1e-5)

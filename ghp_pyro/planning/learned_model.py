@@ -14,7 +14,7 @@ from collections.abc import Sequence
 
 import torch
 
-from ghp_pyro.nets import FoldedEnsemble, GaussianEnsemble
+from ghp_pyro.nets import FoldedEnsemble, GaussianEnsemble, log_scale_mean
 from ghp_pyro.planning.planning_model import PlanningModel, RewardFn, Rollout
 from ghp_pyro.planning.rows import RowLayout, rows_by_task, rows_from_task
 
@@ -120,7 +120,8 @@ class LearnedModel(PlanningModel):
         self, obs: Tensor, act: Tensor, next_obs: Tensor, z: Tensor | None = None,
         tasks: Tensor | None = None,
     ) -> tuple[Tensor, Tensor]:
-        """``(mean, log-variance)`` of the reward ``[M, R, 1]``, by the folded fast kernels."""
+        """``(mean, log-variance)`` of the reward net's Gaussian ``[M, R, 1]`` (of ``log(r +
+        c)`` for a net with a ``log_offset``), by the folded fast kernels."""
         _, net = self.folded(tasks)
         return net.gaussian(net.trunk_and_head(net.first_layer((obs, act, next_obs), z)))
 
@@ -137,7 +138,11 @@ class LearnedModel(PlanningModel):
             r = self.true_reward(*(rows_by_task(x, t, self.per_task) for x in (obs, act, next_obs)),
                                  None, tasks)
             return rows_from_task(r, obs.shape[0], self.per_task)
-        return self.reward_distribution(obs, act, next_obs, z, tasks)[0][..., 0]
+        mean, logvar = self.reward_distribution(obs, act, next_obs, z, tasks)
+        offset = self.reward_net.log_offset
+        if offset is not None:
+            mean = log_scale_mean(mean, logvar.exp(), offset)
+        return mean[..., 0]
 
     def start_rollout(
         self,
@@ -251,12 +256,18 @@ class _LearnedRollout:
                 continue  # after every block, below
             h = self.rew.trunk(self._pre(self.rew, self.rew_in[:, r0:r1]), self.buffers)
             r = self.rewards[:, r0:r1]
-            if self.rew_noise is None:
+            offset = self.rew.log_offset
+            if self.rew_noise is None and offset is None:
                 r.copy_(self.rew.head(h, self.head_out, columns=1)[0])
-            else:
-                mean, raw = self.rew.head(h, self.head_out)
-                torch.addcmul(mean, self.rew.std_of_raw(raw), self.rew_noise[t, :, r0:r1],
-                              out=r)
+                continue
+            mean, raw = self.rew.head(h, self.head_out)
+            std = self.rew.std_of_raw(raw)
+            if self.rew_noise is not None:
+                torch.addcmul(mean, std, self.rew_noise[t, :, r0:r1], out=r)
+            else:  # the log-normal's mean: exp(mean + var / 2) - c
+                torch.addcmul(mean, std, std, value=0.5, out=r)
+            if offset is not None:
+                r.exp_().sub_(offset)
         if self.true_reward is not None:
             by_task = self.layout.by_task
             r = self.true_reward(by_task(self.dyn_in[..., :ds]),
