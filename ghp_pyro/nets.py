@@ -113,10 +113,12 @@ class ShiftedLogNormal(dist.TransformedDistribution):
         return super().expand(batch_shape, _instance=new)
 
 
-def log_scale_mean(mean: torch.Tensor, var: torch.Tensor, offset: float) -> torch.Tensor:
-    """The mean ``exp(mean + var / 2) - offset`` of a :class:`ShiftedLogNormal` from its
-    log-scale mean and variance."""
-    return torch.exp(mean + 0.5 * var) - offset
+def log_scale_median(mean: torch.Tensor, offset: float) -> torch.Tensor:
+    """The median ``exp(mean) - offset`` of a :class:`ShiftedLogNormal` from its log-scale
+    mean: the planner's reward. Its mean ``exp(mean + var / 2) - offset`` would scale each
+    member's rewards by that member's variance (by 30% and more on the cartpole's held-out
+    transitions near the goal, ``docs/RESULTS.md``)."""
+    return torch.exp(mean) - offset
 
 
 class GaussianEnsemble(PyroModule):

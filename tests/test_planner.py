@@ -485,10 +485,11 @@ def test_fast_rollout_of_a_log_scale_reward_matches_its_likelihood(
     with torch.no_grad():
         reward.fit_normalizer(torch.randn(64, 8) * 3 + 1, torch.rand(64, 1) ** 4)
         reward.max_logvar.uniform_(-1, 1)
-    # The reference: the mean of the net's own likelihood (a shifted log-normal).
+    def median(o, a, o2, z):  # the planner's reward: the median of the net's shifted log-normal
+        return reward.distribution(*reward((o, a, o2), z)).icdf(torch.tensor(0.5))[..., 0]
+
     reference = FunctionModel(
-        lambda o, a, z: o + dynamics((o, a), z)[0],
-        lambda o, a, o2, z: reward.distribution(*reward((o, a, o2), z)).mean[..., 0],
+        lambda o, a, z: o + dynamics((o, a), z)[0], median,
         ensemble_size=5, dynamics_latent_dim=4, reward_latent_dim=4,
     )
     fast = LearnedModel(dynamics, reward, sample_dynamics=False)
@@ -503,6 +504,5 @@ def test_fast_rollout_of_a_log_scale_reward_matches_its_likelihood(
         o, a, o2, z = torch.randn(5, 6, 3), torch.randn(5, 6, 2), torch.randn(5, 6, 3), \
             torch.randn(5, 6, 4)
         with torch.no_grad():
-            torch.testing.assert_close(fast.reward(o, a, o2, z, None),
-                                       reward.distribution(*reward((o, a, o2), z)).mean[..., 0],
+            torch.testing.assert_close(fast.reward(o, a, o2, z, None), median(o, a, o2, z),
                                        rtol=1e-5, atol=1e-5)

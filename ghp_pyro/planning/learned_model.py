@@ -14,7 +14,7 @@ from collections.abc import Sequence
 
 import torch
 
-from ghp_pyro.nets import FoldedEnsemble, GaussianEnsemble, log_scale_mean
+from ghp_pyro.nets import FoldedEnsemble, GaussianEnsemble, log_scale_median
 from ghp_pyro.planning.planning_model import PlanningModel, RewardFn, Rollout
 from ghp_pyro.planning.rows import RowLayout, rows_by_task, rows_from_task
 
@@ -138,10 +138,10 @@ class LearnedModel(PlanningModel):
             r = self.true_reward(*(rows_by_task(x, t, self.per_task) for x in (obs, act, next_obs)),
                                  None, tasks)
             return rows_from_task(r, obs.shape[0], self.per_task)
-        mean, logvar = self.reward_distribution(obs, act, next_obs, z, tasks)
+        mean = self.reward_distribution(obs, act, next_obs, z, tasks)[0]
         offset = self.reward_net.log_offset
-        if offset is not None:
-            mean = log_scale_mean(mean, logvar.exp(), offset)
+        if offset is not None:  # a log-scale reward: its median
+            mean = log_scale_median(mean, offset)
         return mean[..., 0]
 
     def start_rollout(
@@ -256,18 +256,14 @@ class _LearnedRollout:
                 continue  # after every block, below
             h = self.rew.trunk(self._pre(self.rew, self.rew_in[:, r0:r1]), self.buffers)
             r = self.rewards[:, r0:r1]
-            offset = self.rew.log_offset
-            if self.rew_noise is None and offset is None:
+            if self.rew_noise is None:
                 r.copy_(self.rew.head(h, self.head_out, columns=1)[0])
-                continue
-            mean, raw = self.rew.head(h, self.head_out)
-            std = self.rew.std_of_raw(raw)
-            if self.rew_noise is not None:
-                torch.addcmul(mean, std, self.rew_noise[t, :, r0:r1], out=r)
-            else:  # the log-normal's mean: exp(mean + var / 2) - c
-                torch.addcmul(mean, std, std, value=0.5, out=r)
-            if offset is not None:
-                r.exp_().sub_(offset)
+            else:
+                mean, raw = self.rew.head(h, self.head_out)
+                torch.addcmul(mean, self.rew.std_of_raw(raw), self.rew_noise[t, :, r0:r1],
+                              out=r)
+            if self.rew.log_offset is not None:  # a log-scale reward: its median, or a draw
+                r.exp_().sub_(self.rew.log_offset)
         if self.true_reward is not None:
             by_task = self.layout.by_task
             r = self.true_reward(by_task(self.dyn_in[..., :ds]),
