@@ -199,9 +199,9 @@ class GaussianEnsemble(PyroModule):
             return targets
         low = float(targets.min()) if targets.numel() else 0.0
         if low <= -self.log_offset:
-            raise ValueError(f"a net with log_offset {self.log_offset:g} models log(y + "
-                             f"{self.log_offset:g}), but the data has a target of {low:g}; "
-                             "give a larger offset, or none")
+            raise ValueError(f"{self.log_offset:g} models log(y + {self.log_offset:g}), but "
+                             f"the data has a target of {low:g}; give an offset above "
+                             f"{-low:g}, or none (a Gaussian)")
         return torch.log(targets + self.log_offset)
 
     def distribution(self, mean: torch.Tensor, logvar: torch.Tensor) -> dist.Distribution:

@@ -483,3 +483,12 @@ def test_bench_storage_in_a_read_only_directory_is_one_line(tmp_path, monkeypatc
     read_only(monkeypatch, mount)
     r = invoke("bench", "storage", "--episodes", 2, "--steps", 10, "--dir", mount)
     assert_one_line(r, 2, "cannot write", "Read-only file system")
+
+
+def test_a_log_scale_reward_below_its_offset_stops_the_fit_in_one_line(tmp_path):
+    family_file = Path(__file__).parents[1] / "docs" / "families" / "pendulum.py"  # r < 0
+    r = invoke("fit", "--env", family_file, "--preset", "smoke", "--set",
+               "model.reward_log_offset=0.001", "--run-dir", tmp_path / "run", "--quiet")
+    line = assert_one_line(r, 2, "model.reward_log_offset: 0.001 models log(y + 0.001)",
+                           "give an offset above", banner=True)
+    assert "data has a target of -" in line

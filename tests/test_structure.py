@@ -4,6 +4,7 @@ import re
 import textwrap
 
 import pyro
+import pyro.distributions as dist
 import pytest
 import torch
 from pyro import poutine
@@ -13,6 +14,7 @@ from ghp_pyro.checkpoint import CheckpointError, load_checkpoint, save_checkpoin
 from ghp_pyro.envs.families import get_family
 from ghp_pyro.inference import Adapter, Trainer
 from ghp_pyro.models import STRUCTURES, load_structure
+from ghp_pyro.nets import ShiftedLogNormal
 from ghp_pyro.structure import ModelConfig, StructureError
 
 FAMILY = get_family("crippled-leg-direction-ant")
@@ -279,6 +281,51 @@ def test_homoscedastic_reward_fits_rare_rewards_a_heteroscedastic_net_explains_a
             mean = structure.reward((obs, act, nxt))[0].squeeze(-1).mean(0)
         error[heteroscedastic] = float(((mean - reward)[bump] ** 2).mean().sqrt())
     assert error[False] < 0.6 * error[True], error
+
+
+def _rank_correlation(a: torch.Tensor, b: torch.Tensor) -> float:
+    ra, rb = a.argsort().argsort().double(), b.argsort().argsort().double()
+    ra, rb = ra - ra.mean(), rb - rb.mean()
+    return float((ra * rb).sum() / (ra.norm() * rb.norm()))
+
+
+def test_a_log_scale_reward_ranks_the_small_rewards_far_from_a_bump_a_gaussian_cannot():
+    # The swing-up's reward far from the goal is tiny but falls with the distance: the planner's
+    # only signal there. A Gaussian fits those rows as zero plus noise; log(r + c) keeps them
+    # apart. The same data, nets and training; the far rows ranked against their true order.
+    family = get_family("cartpole-swingup")
+    task = family.split("train", 0)[0]
+    g = torch.Generator().manual_seed(0)
+    obs, act = torch.randn(800, 5, generator=g), torch.rand(800, 1, generator=g) * 2 - 1
+    nxt = obs + 0.1 * torch.randn(800, 5, generator=g)
+    distance = (nxt[:, :2] - 0.5).norm(dim=-1)
+    reward = torch.exp(-distance**2 / (2 * 0.25**2))
+    far = (distance > 0.75) & (distance < 1.25)  # rewards between 1e-2 and 1e-5
+    assert int(far.sum()) > 100
+    buf = ReplayBuffer(family, [task])
+    buf.add(task, obs, act, nxt, reward)
+    ranks = {}
+    for offset in (None, 1e-6):
+        pyro.clear_param_store()
+        pyro.set_rng_seed(0)
+        config = ModelConfig(ensemble_size=1, dynamics_hidden=(16,), reward_hidden=(64, 64),
+                             heteroscedastic_reward=False, reward_log_offset=offset)
+        structure = STRUCTURES["generalist"](family, [task], 5, 1, config)
+        Trainer(structure, lr=3e-3).fit(buf, 300, 400, torch.Generator().manual_seed(0))
+        with torch.no_grad():
+            mean = structure.reward((obs, act, nxt))[0].squeeze(-1).mean(0)
+        trace = poutine.trace(structure.model).get_trace(
+            buf.batch(torch.arange(800)[None], torch.arange(800)))
+        likelihood = trace.nodes["reward"]["fn"]
+        if offset is None:
+            assert isinstance(likelihood, dist.Normal)
+        else:  # log(r + c) ~ Normal(mean, sd): r's density carries the Jacobian 1 / (r + c)
+            assert isinstance(likelihood, ShiftedLogNormal)
+            log_r = torch.log(reward + offset)
+            expected = dist.Normal(likelihood.loc, likelihood.scale).log_prob(log_r) - log_r
+            torch.testing.assert_close(likelihood.log_prob(reward), expected)
+        ranks[offset] = _rank_correlation(mean[far], reward[far])
+    assert ranks[1e-6] > 0.9 and ranks[1e-6] > ranks[None] + 0.2, ranks
 
 
 def test_same_named_structures_side_by_side_keep_their_own_parameters():

@@ -1,6 +1,7 @@
 """Why the learned reward plans badly: plans valued by the learned and the true reward.
 
     python docs/results/reward_scale/valuation.py RUN_DIR... [--tries 4] [--out FILE.json]
+    python docs/results/reward_scale/valuation.py --report FILE.json    # the table
 
 For each finished ``cpu`` fit of the cartpole (its final nets and guide) and each training
 task, from the start state of the task's last episode: CEM plans, on the learned dynamics,
@@ -17,6 +18,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+from pathlib import Path
 
 import pyro
 import torch
@@ -38,12 +40,40 @@ def value(planner, obs, plan, latents) -> float:
     return float(result.rewards.sum(0).mean())  # [H, pop, P] -> H-step sum, mean over P
 
 
+def report(rows: list[dict]) -> None:
+    """Per run: how often each reward prefers plan A, and the plans' mean values."""
+    print("| run | pairs | true prefers A | learned prefers B | both | true(A) | true(B) | "
+          "learned(A) | learned(B) |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    runs: dict[str, list[dict]] = {}
+    for row in rows:
+        runs.setdefault(row["run"], []).append(row)
+    for run, rs in [*runs.items(), ("all", rows)]:
+        n = len(rs)
+
+        def share(test, rs=rs, n=n) -> str:
+            return f"{sum(map(test, rs)) / n:.2f}"
+
+        def mean(key: str, rs=rs, n=n) -> str:
+            return f"{sum(r[key] for r in rs) / n:.4f}"
+
+        print(f"| {Path(run).name} | {n} | {share(lambda r: r['true_A'] > r['true_B'])} | "
+              f"{share(lambda r: r['learned_B'] > r['learned_A'])} | "
+              f"{share(lambda r: r['true_A'] > r['true_B'] and r['learned_B'] > r['learned_A'])}"
+              f" | {mean('true_A')} | {mean('true_B')} | {mean('learned_A')} | "
+              f"{mean('learned_B')} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("runs", nargs="+")
+    ap.add_argument("runs", nargs="*")
     ap.add_argument("--tries", type=int, default=4)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--report", default=None, help="print the table of a --out file")
     args = ap.parse_args()
+    if args.report:
+        report(json.loads(Path(args.report).read_text()))
+        return
     torch.set_num_threads(1)
     rows = []
     for rd in args.runs:
