@@ -16,12 +16,14 @@ from ghp_pyro.config import PRESETS, STRUCTURE_NAMES, ConfigError
 from ghp_pyro.envs.families import FAMILIES, TaskError
 from ghp_pyro.episodes import Progress
 from ghp_pyro.inference import NonFiniteLossError
+from ghp_pyro.nets import TargetRangeError
 from ghp_pyro.run_dir import RunError
 from ghp_pyro.structure_checks import StructureError
 
 #: The library's errors for bad input, one type per concern: a family, task or split; a
 #: setting; a checkpoint; a run directory; a user's structure.
-USER_ERRORS = (TaskError, ConfigError, CheckpointError, RunError, StructureError)
+USER_ERRORS = (TaskError, ConfigError, CheckpointError, RunError, StructureError,
+               TargetRangeError)
 
 
 #: The options' help and choices, from the library's own lists.

@@ -19,7 +19,7 @@ from pyro import poutine
 from pyro.infer import SVI, Trace_ELBO
 
 from ghp_pyro.buffer import Context, ReplayBuffer, TransitionBatch
-from ghp_pyro.config import ConfigError
+from ghp_pyro.nets import TargetRangeError
 from ghp_pyro.optim import MultiTensorAdam, TaskRowsAdam
 from ghp_pyro.structure import Structure
 
@@ -61,8 +61,8 @@ def fit_normalizers(structure: Structure, buffer: ReplayBuffer) -> None:
         structure.reward.fit_normalizer(
             torch.cat([buffer.obs, buffer.act, buffer.next_obs], -1), buffer.reward[:, None]
         )
-    except ValueError as e:  # a log-scale reward below its offset: the config's to fix
-        raise ConfigError(f"model.reward_log_offset: {e}") from e
+    except TargetRangeError as e:  # a log-scale reward below its offset: the config's to fix
+        raise TargetRangeError(f"model.reward_log_offset: {e}") from e
 
 
 class Trainer:

@@ -9,9 +9,7 @@ block (unstandardized).
 
 Inputs are standardized and targets de-standardized with data statistics kept as buffers; the
 predicted log-variance is softly bounded by learned limits (:func:`soft_bound_logvar`), as in
-PETS (Chua et al. 2018). A net may model a positive target on the log scale instead
-(``log_offset``: a Gaussian over ``log(y + c)``, a shifted log-normal over ``y``), for a sparse
-reward whose small values carry the planner's only signal far from the goal.
+PETS (Chua et al. 2018). A net with a ``log_offset`` models ``log(y + c)`` instead.
 
 :class:`FoldedEnsemble` (from :meth:`GaussianEnsemble.folded`) is a detached, inference-only
 view of an ensemble with the standardization folded into the weights, and kernels that write
@@ -27,9 +25,10 @@ from collections.abc import Sequence
 import pyro.distributions as dist
 import torch
 import torch.nn.functional as F
-from pyro.distributions.transforms import AffineTransform
 from pyro.nn import PyroModule
 from torch import nn
+
+from ghp_pyro.likelihoods import ShiftedLogNormal
 
 
 class EnsembleLinear(PyroModule):
@@ -86,39 +85,8 @@ def soft_bound_logvar(
     return min_logvar + F.softplus(logvar - min_logvar)
 
 
-class ShiftedLogNormal(dist.TransformedDistribution):
-    """``y`` with ``log(y + offset) ~ Normal(loc, scale)``: a log-normal moved down by
-    ``offset``, the likelihood of a net with a ``log_offset``."""
-
-    arg_constraints = {"loc": dist.constraints.real, "scale": dist.constraints.positive}
-
-    def __init__(self, loc: torch.Tensor, scale: torch.Tensor, offset: float,
-                 validate_args: bool | None = None) -> None:
-        self.offset = float(offset)
-        super().__init__(dist.LogNormal(loc, scale), AffineTransform(-self.offset, 1.0),
-                         validate_args=validate_args)
-
-    @property
-    def support(self) -> dist.constraints.Constraint:
-        return dist.constraints.greater_than(-self.offset)
-
-    loc = property(lambda self: self.base_dist.loc)
-    scale = property(lambda self: self.base_dist.scale)
-    mean = property(lambda self: self.base_dist.mean - self.offset)
-    variance = property(lambda self: self.base_dist.variance)
-
-    def expand(self, batch_shape, _instance=None):
-        new = self._get_checked_instance(ShiftedLogNormal, _instance)
-        new.offset = self.offset
-        return super().expand(batch_shape, _instance=new)
-
-
-def log_scale_median(mean: torch.Tensor, offset: float) -> torch.Tensor:
-    """The median ``exp(mean) - offset`` of a :class:`ShiftedLogNormal` from its log-scale
-    mean: the planner's reward. Its mean ``exp(mean + var / 2) - offset`` would scale each
-    member's rewards by that member's variance (by 30% and more on the cartpole's held-out
-    transitions near the goal, ``docs/RESULTS.md``)."""
-    return torch.exp(mean) - offset
+class TargetRangeError(ValueError):
+    """Data outside what a net can model (a target at or below ``-c`` for a ``log_offset``)."""
 
 
 class GaussianEnsemble(PyroModule):
@@ -136,8 +104,8 @@ class GaussianEnsemble(PyroModule):
         everywhere) a heteroscedastic net explains its rare large values away as noise.
     :param log_offset: ``None``: the Gaussian is over the target. ``c > 0``: over
         ``log(target + c)`` (the target must stay above ``-c``): :meth:`distribution` is then
-        a :class:`ShiftedLogNormal`, and the mean, variance and standardization are those of
-        the log-scale target.
+        a :class:`~ghp_pyro.likelihoods.ShiftedLogNormal`, and the mean, variance and
+        standardization are those of the log-scale target.
     """
 
     def __init__(
@@ -182,7 +150,7 @@ class GaussianEnsemble(PyroModule):
         """Set the standardization from data: ``inputs [N, input_dim]``, ``targets [N, out]``
         (on the log scale with a ``log_offset``).
 
-        :raises ValueError: when a ``log_offset`` net sees a target at or below ``-c``.
+        :raises TargetRangeError: when a ``log_offset`` net sees a target at or below ``-c``.
         """
         targets = self.modelled(targets)
         self.input_loc.copy_(inputs.mean(0))
@@ -191,22 +159,20 @@ class GaussianEnsemble(PyroModule):
         self.target_scale.copy_(_spread(targets))
 
     def modelled(self, targets: torch.Tensor) -> torch.Tensor:
-        """The targets as the Gaussian sees them: ``log(targets + c)`` with a ``log_offset``.
-
-        :raises ValueError: for a target at or below ``-c`` there.
-        """
+        """The targets as the Gaussian sees them: ``log(targets + c)`` with a ``log_offset``
+        (:class:`TargetRangeError` for a target at or below ``-c``)."""
         if self.log_offset is None:
             return targets
         low = float(targets.min()) if targets.numel() else 0.0
         if low <= -self.log_offset:
-            raise ValueError(f"{self.log_offset:g} models log(y + {self.log_offset:g}), but "
+            raise TargetRangeError(f"{self.log_offset:g} models log(y + {self.log_offset:g}), but "
                              f"the data has a target of {low:g}; give an offset above "
                              f"{-low:g}, or none (a Gaussian)")
         return torch.log(targets + self.log_offset)
 
     def distribution(self, mean: torch.Tensor, logvar: torch.Tensor) -> dist.Distribution:
         """The likelihood of the target given :meth:`forward`'s ``(mean, log_variance)``:
-        ``Normal``, or a :class:`ShiftedLogNormal` with a ``log_offset``."""
+        ``Normal``, or a :class:`~ghp_pyro.likelihoods.ShiftedLogNormal` with a ``log_offset``."""
         scale = torch.exp(0.5 * logvar)
         if self.log_offset is None:
             return dist.Normal(mean, scale)

@@ -13,8 +13,8 @@ from ghp_pyro.buffer import Context, ReplayBuffer, task_context
 from ghp_pyro.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from ghp_pyro.envs.families import get_family
 from ghp_pyro.inference import Adapter, Trainer
+from ghp_pyro.likelihoods import ShiftedLogNormal
 from ghp_pyro.models import STRUCTURES, load_structure
-from ghp_pyro.nets import ShiftedLogNormal
 from ghp_pyro.structure import ModelConfig, StructureError
 
 FAMILY = get_family("crippled-leg-direction-ant")

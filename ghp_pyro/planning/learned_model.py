@@ -14,7 +14,8 @@ from collections.abc import Sequence
 
 import torch
 
-from ghp_pyro.nets import FoldedEnsemble, GaussianEnsemble, log_scale_median
+from ghp_pyro.likelihoods import log_scale_median
+from ghp_pyro.nets import FoldedEnsemble, GaussianEnsemble
 from ghp_pyro.planning.planning_model import PlanningModel, RewardFn, Rollout
 from ghp_pyro.planning.rows import RowLayout, rows_by_task, rows_from_task
 
