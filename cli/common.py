@@ -16,7 +16,7 @@ from ghp_pyro.config import PRESETS, STRUCTURE_NAMES, ConfigError
 from ghp_pyro.envs.families import FAMILIES, TaskError
 from ghp_pyro.episodes import Progress
 from ghp_pyro.inference import NonFiniteLossError
-from ghp_pyro.nets import TargetRangeError
+from ghp_pyro.likelihoods import TargetRangeError
 from ghp_pyro.run_dir import RunError
 from ghp_pyro.structure_checks import StructureError
 

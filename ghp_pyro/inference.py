@@ -19,7 +19,7 @@ from pyro import poutine
 from pyro.infer import SVI, Trace_ELBO
 
 from ghp_pyro.buffer import Context, ReplayBuffer, TransitionBatch
-from ghp_pyro.nets import TargetRangeError
+from ghp_pyro.likelihoods import TargetRangeError
 from ghp_pyro.optim import MultiTensorAdam, TaskRowsAdam
 from ghp_pyro.structure import Structure
 

@@ -13,6 +13,10 @@ import torch
 from pyro.distributions.transforms import AffineTransform
 
 
+class TargetRangeError(ValueError):
+    """Data outside what a net can model (a target at or below ``-c`` for a ``log_offset``)."""
+
+
 class ShiftedLogNormal(dist.TransformedDistribution):
     """``y`` with ``log(y + offset) ~ Normal(loc, scale)``: a log-normal moved down by
     ``offset``, the likelihood of a net with a ``log_offset``."""
@@ -40,9 +44,10 @@ class ShiftedLogNormal(dist.TransformedDistribution):
         return super().expand(batch_shape, _instance=new)
 
 
-def log_scale_median(mean: torch.Tensor, offset: float) -> torch.Tensor:
+def log_scale_median(mean: torch.Tensor, offset: float, cap: torch.Tensor) -> torch.Tensor:
     """The median ``exp(mean) - offset`` of a :class:`ShiftedLogNormal` from its log-scale
-    mean: the planner's reward. Its mean ``exp(mean + var / 2) - offset`` would scale each
-    member's rewards by that member's variance (by 30% and more on the cartpole's held-out
-    transitions near the goal, ``docs/RESULTS.md``)."""
-    return torch.exp(mean) - offset
+    mean, the mean capped at ``cap`` (the largest log-scale target seen): the planner's
+    reward. ``exp`` of a mean extrapolated above the data promised returns of 1e30 in early
+    rounds; the log-normal's own mean ``exp(mean + var / 2) - offset`` would also scale each
+    member's rewards by that member's variance (``docs/RESULTS.md``)."""
+    return torch.exp(torch.minimum(mean, cap)) - offset

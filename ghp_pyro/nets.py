@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from pyro.nn import PyroModule
 from torch import nn
 
-from ghp_pyro.likelihoods import ShiftedLogNormal
+from ghp_pyro.likelihoods import ShiftedLogNormal, TargetRangeError
 
 
 class EnsembleLinear(PyroModule):
@@ -85,10 +85,6 @@ def soft_bound_logvar(
     return min_logvar + F.softplus(logvar - min_logvar)
 
 
-class TargetRangeError(ValueError):
-    """Data outside what a net can model (a target at or below ``-c`` for a ``log_offset``)."""
-
-
 class GaussianEnsemble(PyroModule):
     """An ensemble of MLPs predicting a diagonal Gaussian over a target.
 
@@ -143,20 +139,21 @@ class GaussianEnsemble(PyroModule):
         self.register_buffer("input_scale", torch.ones(self.input_dim))
         self.register_buffer("target_loc", torch.zeros(output_dim))
         self.register_buffer("target_scale", torch.ones(output_dim))
+        if self.log_offset is not None:  # the largest log-scale target seen: the planner's cap
+            self.register_buffer("target_max", torch.full((output_dim,), math.inf))
 
     # Standardization ----------------------------------------------------------------------
     @torch.no_grad()
     def fit_normalizer(self, inputs: torch.Tensor, targets: torch.Tensor) -> None:
         """Set the standardization from data: ``inputs [N, input_dim]``, ``targets [N, out]``
-        (on the log scale with a ``log_offset``).
-
-        :raises TargetRangeError: when a ``log_offset`` net sees a target at or below ``-c``.
-        """
+        (on the log scale with a ``log_offset``: :meth:`modelled`)."""
         targets = self.modelled(targets)
         self.input_loc.copy_(inputs.mean(0))
         self.input_scale.copy_(_spread(inputs))
         self.target_loc.copy_(targets.mean(0))
         self.target_scale.copy_(_spread(targets))
+        if self.log_offset is not None and len(targets):
+            self.target_max.copy_(targets.max(0).values)
 
     def modelled(self, targets: torch.Tensor) -> torch.Tensor:
         """The targets as the Gaussian sees them: ``log(targets + c)`` with a ``log_offset``
@@ -272,7 +269,7 @@ class FoldedEnsemble:
     :ivar latent_weight: the latent's block ``[E, dz, H0]``, or ``None`` without a latent.
     :ivar output_dim: size of the target.
     :ivar log_offset: the net's ``log_offset`` (its mean and variance are then of
-        ``log(target + c)``).
+        ``log(target + c)``), and ``target_max`` ``[E, 1, d]`` the largest such target seen.
     :ivar widths: hidden layer sizes.
     """
 
@@ -310,6 +307,7 @@ class FoldedEnsemble:
         self.log_target_scale = torch.log(scale)
         self.output_dim = d
         self.log_offset = net.log_offset
+        self.target_max = net.target_max.expand(e, 1, d) if net.log_offset else None
         self.widths = net.hidden
         self.groups = 1
         self._grouped: list[tuple[torch.Tensor, torch.Tensor]] = []
@@ -362,6 +360,8 @@ class FoldedEnsemble:
         if len({f.log_offset for f in folds}) > 1:
             raise ValueError("folds to concatenate model their targets on different scales")
         out.log_offset = first.log_offset
+        out.target_max = (None if first.log_offset is None
+                          else cat([f.target_max.expand(f.bias.shape[0], 1, d) for f in folds]))
         out.groups, out._grouped = 1, []
         out._reset_caches()
         return out

@@ -506,3 +506,23 @@ def test_fast_rollout_of_a_log_scale_reward_matches_its_likelihood(
         with torch.no_grad():
             torch.testing.assert_close(fast.reward(o, a, o2, z, None), median(o, a, o2, z),
                                        rtol=1e-5, atol=1e-5)
+
+
+def test_a_log_scale_reward_is_capped_at_the_largest_reward_seen() -> None:
+    # exp of a log-scale mean extrapolated above the data would promise unbounded returns.
+    dynamics, _ = _random_nets()
+    reward = GaussianEnsemble((3, 2, 3), 4, 1, (16,), 5, heteroscedastic=False, log_offset=0.01)
+    with torch.no_grad():
+        reward.fit_normalizer(torch.randn(64, 8), torch.rand(64, 1) * 0.5)
+        assert torch.allclose(reward.target_max, torch.log(torch.tensor([0.5 + 0.01])), atol=0.1)
+        reward.head.bias[..., 0] += 50.0  # every prediction far above anything seen
+    fast = LearnedModel(dynamics, reward, sample_dynamics=False)
+    latents = {"dynamics": torch.randn(10, 4), "reward": torch.randn(10, 4)}
+    for mode in ("mean", "sample"):
+        got = CEMPlanner(fast, [-1, -1], [1, 1], CEMConfig(horizon=4, particles=10, reward=mode)
+                         ).rollout(torch.randn(3), torch.rand(7, 4, 2) * 2 - 1, latents)
+        largest = float(reward.target_max.exp() - 0.01)
+        torch.testing.assert_close(got.rewards, torch.full_like(got.rewards, largest))
+    o, a, o2, z = (torch.randn(5, 6, d) for d in (3, 2, 3, 4))
+    with torch.no_grad():
+        assert float(fast.reward(o, a, o2, z, None).max()) <= largest + 1e-6

@@ -140,9 +140,9 @@ class LearnedModel(PlanningModel):
                                  None, tasks)
             return rows_from_task(r, obs.shape[0], self.per_task)
         mean = self.reward_distribution(obs, act, next_obs, z, tasks)[0]
-        offset = self.reward_net.log_offset
-        if offset is not None:  # a log-scale reward: its median
-            mean = log_scale_median(mean, offset)
+        net = self.folded(tasks)[1]
+        if net.log_offset is not None:  # a log-scale reward: its median, capped
+            mean = log_scale_median(mean, net.log_offset, net.target_max)
         return mean[..., 0]
 
     def start_rollout(
@@ -263,7 +263,8 @@ class _LearnedRollout:
                 mean, raw = self.rew.head(h, self.head_out)
                 torch.addcmul(mean, self.rew.std_of_raw(raw), self.rew_noise[t, :, r0:r1],
                               out=r)
-            if self.rew.log_offset is not None:  # a log-scale reward: its median, or a draw
+            if self.rew.log_offset is not None:  # a log-scale reward: its median, or a draw,
+                torch.minimum(r, self.rew.target_max, out=r)  # capped at the largest seen
                 r.exp_().sub_(self.rew.log_offset)
         if self.true_reward is not None:
             by_task = self.layout.by_task
