@@ -256,19 +256,28 @@ def test_a_model_that_breaks_the_interface_fails_at_construction_saying_how(
         cls(FAMILY, TASKS, 27, 8, CONFIG)
 
 
-def test_homoscedastic_reward_fits_rare_rewards_a_heteroscedastic_net_explains_away():
-    # A reward that is zero almost everywhere (a sharp bump, as the swing-up's): a net that
-    # predicts its own variance calls the rare bump rows noise; a constant variance fits them.
+def _bump_data(rows: int, centre: float, width: float):
+    """Random transitions of one cartpole task whose reward is a bump ``exp(-d^2 / (2 w^2))``
+    in the distance ``d`` of the next state's first two coordinates from ``(centre, centre)``:
+    the family, the task, ``(obs, act, next_obs)``, ``d`` and the buffer."""
     family = get_family("cartpole-swingup")
     task = family.split("train", 0)[0]
     g = torch.Generator().manual_seed(0)
-    obs, act = torch.randn(600, 5, generator=g), torch.rand(600, 1, generator=g) * 2 - 1
-    nxt = obs + 0.1 * torch.randn(600, 5, generator=g)
-    reward = torch.exp(-((nxt[:, :2] - 1.0) ** 2).sum(-1) / (2 * 0.3**2))
+    obs, act = torch.randn(rows, 5, generator=g), torch.rand(rows, 1, generator=g) * 2 - 1
+    nxt = obs + 0.1 * torch.randn(rows, 5, generator=g)
+    squared = ((nxt[:, :2] - centre) ** 2).sum(-1)
+    buf = ReplayBuffer(family, [task])
+    buf.add(task, obs, act, nxt, torch.exp(-squared / (2 * width**2)))
+    return family, task, (obs, act, nxt), squared.sqrt(), buf
+
+
+def test_homoscedastic_reward_fits_rare_rewards_a_heteroscedastic_net_explains_away():
+    # A reward that is zero almost everywhere (a sharp bump, as the swing-up's): a net that
+    # predicts its own variance calls the rare bump rows noise; a constant variance fits them.
+    family, task, (obs, act, nxt), _, buf = _bump_data(600, centre=1.0, width=0.3)
+    reward = buf.reward
     bump = reward > 0.1
     assert 10 < int(bump.sum()) < 60
-    buf = ReplayBuffer(family, [task])
-    buf.add(task, obs, act, nxt, reward)
     error = {}
     for heteroscedastic in (True, False):
         pyro.clear_param_store()
@@ -293,17 +302,10 @@ def test_a_log_scale_reward_ranks_the_small_rewards_far_from_a_bump_a_gaussian_c
     # The swing-up's reward far from the goal is tiny but falls with the distance: the planner's
     # only signal there. A Gaussian fits those rows as zero plus noise; log(r + c) keeps them
     # apart. The same data, nets and training; the far rows ranked against their true order.
-    family = get_family("cartpole-swingup")
-    task = family.split("train", 0)[0]
-    g = torch.Generator().manual_seed(0)
-    obs, act = torch.randn(800, 5, generator=g), torch.rand(800, 1, generator=g) * 2 - 1
-    nxt = obs + 0.1 * torch.randn(800, 5, generator=g)
-    distance = (nxt[:, :2] - 0.5).norm(dim=-1)
-    reward = torch.exp(-distance**2 / (2 * 0.25**2))
+    family, task, (obs, act, nxt), distance, buf = _bump_data(800, centre=0.5, width=0.25)
+    reward = buf.reward
     far = (distance > 0.75) & (distance < 1.25)  # rewards between 1e-2 and 1e-5
     assert int(far.sum()) > 100
-    buf = ReplayBuffer(family, [task])
-    buf.add(task, obs, act, nxt, reward)
     ranks = {}
     for offset in (None, 1e-6):
         pyro.clear_param_store()
