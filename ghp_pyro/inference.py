@@ -354,11 +354,11 @@ def _log_likelihood(
 ) -> torch.Tensor:
     """Log-likelihood of every transition of ``buffer`` under each member, ``[E, n]`` (see
     :func:`member_nll`)."""
-    trace = _transition_trace(structure, buffer, context, latents)
+    trace = transition_trace(structure, buffer, context, latents)
     return sum(trace.nodes[site]["fn"].log_prob(trace.nodes[site]["value"]) for site in sites)
 
 
-def _transition_trace(
+def transition_trace(
     structure: Structure,
     buffer: ReplayBuffer,
     context: Context | None,
@@ -411,7 +411,7 @@ def one_step_errors(structure: Structure, buffer: ReplayBuffer) -> dict[str, flo
         ``dynamics_mse`` (per state dimension: each member's predicted mean against the true
         change), ``reward_nll`` and ``reward_mse``.
     """
-    trace = _transition_trace(structure, buffer, None, "posterior")
+    trace = transition_trace(structure, buffer, None, "posterior")
     out: dict[str, float | list] = {}
     for site, name in (("delta", "dynamics"), ("reward", "reward")):
         node = trace.nodes[site]

@@ -247,11 +247,13 @@ def test_warm_start_shifts_the_previous_plan() -> None:
     planner = CEMPlanner(model, [-1.0], [2.0], config)
     middle = torch.tensor([[0.5]])
     assert torch.equal(planner.initial_mean(), middle.expand(5, 1))
+    assert planner.last_plan() is None
     first = planner.plan(torch.zeros(1))
-    plan = planner._previous_plan.clone()  # the final CEM mean, kept for the warm start
+    plan = planner.last_plan().clone()  # the final CEM mean, kept for the warm start
     assert torch.equal(first, plan[0])
     assert torch.equal(planner.initial_mean(), torch.cat((plan[1:], middle)))
     planner.reset()
+    assert planner.last_plan() is None
     assert torch.equal(planner.initial_mean(), middle.expand(5, 1))
 
 

@@ -201,12 +201,14 @@ class CEMPlanner:
         self._previous_plans[dst] = self._previous_plans[src]
         self._planned[dst] = self._planned[src]
 
-    @property
-    def _previous_plan(self) -> Tensor | None:
-        """The last plan of task slot 0 (one task's planner), ``None`` before one."""
-        if self._previous_plans is None or not bool(self._planned[0]):
+    def last_plan(self, slot: int = 0) -> Tensor | None:
+        """The CEM mean the last planning step of task slot ``slot`` ended on, ``[H, da]``
+        (what the warm start shifts), ``None`` before that slot's first plan."""
+        if self._previous_plans is None or slot >= len(self._planned) or not bool(
+            self._planned[slot]
+        ):
             return None
-        return self._previous_plans[0]
+        return self._previous_plans[slot]
 
     def initial_mean(self, tasks: Tensor | None = None) -> Tensor:
         """The CEM means the next planning step starts from: each task's previous plan shifted

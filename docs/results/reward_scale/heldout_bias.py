@@ -18,7 +18,7 @@ import torch
 from ghp_pyro.adaptation import FittedRun
 from ghp_pyro.buffer import EpisodeStore, ReplayBuffer
 from ghp_pyro.checkpoint import load_checkpoint
-from ghp_pyro.inference import _transition_trace
+from ghp_pyro.inference import transition_trace
 
 BINS = ((0.0, 0.01), (0.01, 0.1), (0.1, 0.5), (0.5, 1.01))
 
@@ -37,7 +37,7 @@ def main(run_dirs: list[str]) -> None:
         for entry in files[-10:]:
             held.extend(load_checkpoint(EpisodeStore(run.rd.transitions).path(entry["episode"])))
         structure = run.learner.structure_for(tasks[0])
-        node = _transition_trace(structure, held, None, "posterior").nodes["reward"]
+        node = transition_trace(structure, held, None, "posterior").nodes["reward"]
         predicted = node["fn"].mean.reshape(-1, len(held)).mean(0)
         true = held.reward.reshape(-1)
         for lo, hi in BINS:

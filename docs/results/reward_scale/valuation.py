@@ -32,7 +32,7 @@ from ghp_pyro.episodes import seed_for
 def plan_once(planner, obs, latents) -> torch.Tensor:
     planner.reset(1)
     planner.plan(obs, latents)
-    return planner._previous_plans[0].clone()  # the plan's mean sequence [H, da]
+    return planner.last_plan(0).clone()  # the plan's mean sequence [H, da]
 
 
 def value(planner, obs, plan, latents) -> float:
