@@ -5,7 +5,8 @@
 ``RUNS_DIR`` holds fits named ``VARIANT_sSEED`` (``docs/results/reward_scale/pilot.sh``).
 Per fit: the mean oracle fraction of each round's planned episodes (training tasks), its
 mean over all rounds and over the last 3; the share of planned episodes below 0.05 of the
-oracle; then each variant against ``base`` on the seeds both have.
+oracle; then each variant against ``base`` on the seeds both have, paired by seed (the mean
+difference and its 95% Student-t interval, whole seeds as the units).
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ import json
 import statistics
 import sys
 from pathlib import Path
+
+from ghp_pyro.claims import t_interval
 
 
 def rounds_of(run: Path) -> dict[int, list[dict]]:
@@ -49,9 +52,13 @@ def main(root: Path) -> None:
         seeds = sorted(s for v, s in fits if v == variant and ("base", s) in fits)
         for key in ("mean", "last3"):
             diffs = [fits[variant, s][key] - fits["base", s][key] for s in seeds]
+            if not diffs:
+                continue
+            mean, lo, hi = t_interval(diffs)
             print(f"{variant} - base, {key}, seeds {seeds}: "
                   + ", ".join(f"{d:+.3f}" for d in diffs)
-                  + (f" (mean {statistics.mean(diffs):+.3f})" if diffs else ""))
+                  + f" (mean {mean:+.3f}"
+                  + (f" [{lo:+.3f}, {hi:+.3f}])" if len(diffs) > 1 else ")"))
 
 
 if __name__ == "__main__":
