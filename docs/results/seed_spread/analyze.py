@@ -15,7 +15,9 @@ below ``scores.MIN_ORACLE_RETURN``, is left out). Per structure, over its seeds:
   of the oracle and the mean of the others; how much of the seeds' spread the stuck share
   explains (the squared correlation over seeds);
 - **which net**: the same fits' seeds with the planner on the true reward (the learned
-  dynamics alone), beside the learned reward on the same seeds.
+  dynamics alone), beside the learned reward on the same seeds;
+- **after round 16**: the 24-round pilot fits, per block of 8 rounds, the same split of the
+  mean into stuck episodes and the others, and the episodes that ended early.
 """
 
 from __future__ import annotations
@@ -140,11 +142,32 @@ def net_table(learned: dict[str, dict[int, list[dict]]],
                       f"{sum(v < STUCK for v in x) / len(x):.2f} |")
 
 
+def long_fit_table(root: Path) -> None:
+    print("\n### after round 16: the 24-round fits, per 8 rounds\n")
+    print("| run | rounds | mean | stuck (< 0.05) | mean of the others | ended early | "
+          "stuck and ended early |")
+    print("|---|---|---:|---:|---:|---:|---:|")
+    for run in sorted(p for p in root.iterdir() if (p / "summary.json").exists()):
+        episodes = train_episodes(run)
+        limit = RunDir(run).read_config()["loop"]["episode_steps"]
+        for lo in range(0, max(e["round"] for e in episodes) + 1, 8):
+            block = [e for e in episodes if lo <= e["round"] < lo + 8]
+            x = [e["oracle_fraction"] for e in block]
+            stuck = [e for e in block if e["oracle_fraction"] < STUCK]
+            rest = [v for v in x if v >= STUCK]
+            early = [e for e in block if e["steps"] < limit]
+            print(f"| {run.name} | {lo + 1}-{lo + 8} | {statistics.mean(x):.3f} | "
+                  f"{len(stuck) / len(x):.2f} | {statistics.mean(rest):.3f} | "
+                  f"{len(early) / len(block):.2f} | "
+                  f"{sum(e in early for e in stuck) / max(1, len(stuck)):.2f} |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--runs", type=Path, default=Path("docs/results/protocol/runs"))
     parser.add_argument("--true-reward", type=Path,
                         default=Path("docs/results/protocol/true_reward_runs"))
+    parser.add_argument("--long", type=Path, default=Path("docs/results/protocol/pilot"))
     parser.add_argument("--structures", nargs="+", default=["structured", "joint"])
     args = parser.parse_args()
     learned = fits(args.runs)
@@ -153,6 +176,7 @@ def main() -> None:
         task_decomposition(structure, learned[structure])
         episode_table(structure, learned[structure])
     net_table(learned, fits(args.true_reward))
+    long_fit_table(args.long)
 
 
 if __name__ == "__main__":
