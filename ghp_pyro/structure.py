@@ -70,9 +70,9 @@ class ModelConfig:
         inputs (as the dynamics net does) or learns one per member; see
         :class:`~ghp_pyro.nets.GaussianEnsemble`.
     :param reward_log_offset: ``None``: a Gaussian likelihood of the reward. ``c > 0``: of
-        ``log(r + c)`` (a :class:`~ghp_pyro.likelihoods.ShiftedLogNormal` over ``r``, which must stay
-        above ``-c``), so that the small rewards far from a narrow goal, which a Gaussian
-        fits as zero, stay apart: the planner's signal there (``docs/RESULTS.md``).
+        ``log(r + c)`` (a :class:`~ghp_pyro.likelihoods.ShiftedLogNormal` over ``r``, which
+        must stay above ``-c``), so that the small rewards far from a narrow goal, which a
+        Gaussian fits as zero, stay apart: the planner's signal there (``docs/RESULTS.md``).
     """
 
     ensemble_size: int = 5
