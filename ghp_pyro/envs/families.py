@@ -433,14 +433,11 @@ CARTPOLE = TaskFamily(
     max_episode_steps=200,
     true_model=_cartpole_models,
     preset_overrides={
-        # The swing-up's reward is a narrow bump, zero almost everywhere: a reward net with a
-        # constant variance (and two layers) fits it; a heteroscedastic one explains it away
-        # and the agent never learns to balance. Far from the bump a Gaussian's error is as
-        # large as the rewards the planner must rank there; a Gaussian over log(r + 1e-6)
-        # keeps them apart (docs/RESULTS.md, "Why the learned reward plans badly").
+        # The swing-up's reward is a narrow bump: a constant-variance reward net fits it (a
+        # heteroscedastic one explains it away), log(r + 1e-6) ranks its tiny far field.
         "smoke": {"model": {"heteroscedastic_reward": False}},
         "cpu": {"model": {"reward_hidden": (64, 64), "heteroscedastic_reward": False,
-                          "reward_log_offset": 1e-6}},
+                          "reward_log_offset": 1e-6}},  # docs/RESULTS.md
         "paper": {"loop": {"rounds": 15, "episode_steps": 200}},
     },
 )

@@ -1,4 +1,4 @@
-# Issue #28's PEARL and PEARL-N seeds on cartpole-swingup: `ghp-pyro pearl --config` over the
+# The first protocol's PEARL and PEARL-N seeds on cartpole-swingup: `ghp-pyro pearl --config` over the
 # cpu preset. Two changes, neither chosen on the cartpole's returns:
 # - the original's 3 x 200 context encoder (oyster's), in place of the preset's 2 x 64: on the
 #   point-navigation check the 2 x 64 encoder never learned to infer the goal, the 3 x 200 one

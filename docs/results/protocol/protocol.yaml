@@ -1,6 +1,8 @@
-# Issue #27's protocol runs (docs/PROTOCOL.md): the cpu preset, with
+# The first protocol's runs (docs/PROTOCOL.md): the cpu preset, with
 env: cartpole-swingup
 preset: cpu
+model:
+  reward_log_offset: null   # the Gaussian reward the cpu preset had when the protocol ran
 loop:
   rounds: 16          # the budget rule on the pilot fits (docs/results/protocol/budget.py)
 train:
