@@ -1,10 +1,11 @@
 """The ``cusum`` change detector: its threshold, false alarms and goal switches on cartpole.
 
-    python docs/results/detector/analyze.py RUNS --calibration 0 1 --evaluation 2 3 4 5 6
-    python docs/results/detector/analyze.py RUNS --calibration 0 1 --threshold-only
+    python docs/results/detector/analyze.py RUNS --calibration 300 301 --evaluation 0 302 1 2 3
+    python docs/results/detector/analyze.py RUNS --calibration 300 301 --threshold-only
 
 ``RUNS/seed<N>`` are structured fits at the ``cpu`` preset (``run.sh`` makes them and every
-adaptation read here). The rule, fixed before the runs:
+adaptation read here, each found by the schedule its ``summary.json`` records). The rule,
+fixed before the runs:
 
 - **Calibration** (the training tasks of the ``--calibration`` seeds, fresh test latents,
   alarms off, so that every look's sum is recorded): 3 episodes without a change, and 2 with
@@ -17,8 +18,8 @@ adaptation read here). The rule, fixed before the runs:
   margin new tasks and seeds need), the one detecting most switches within 20 steps with
   the goal suspected.
 - **False alarms** (the validation tasks of the ``--evaluation`` seeds, 5 episodes each,
-  nothing changed, ``--on-change factor`` with the chosen drift and threshold as the
-  package's defaults): the fraction of episodes
+  nothing changed, ``--on-change factor`` with the chosen drift and threshold, or those of
+  ``--threshold`` and ``--drift``): the fraction of episodes
   with at least one alarm, its 95% Wilson interval over episodes, and the per-seed rates (the
   ``nll`` detector at its default beside it, where it was run).
 - **Goal switches** (the weak and holdout splits of the ``--evaluation`` seeds, the goal
@@ -43,7 +44,6 @@ import numpy as np
 from ghp_pyro.claims import t_interval
 from ghp_pyro.envs.families import get_family
 from ghp_pyro.switching import (
-    DEFAULT_DRIFT,
     DEFAULT_FROM_EPISODE,
     DEFAULT_THRESHOLDS,
     suspects,
@@ -125,13 +125,28 @@ def wilson(hits: int, n: int) -> tuple[float, float]:
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def alarms_off(run: Path, name: str) -> Path:
-    """The adaptation ``name`` with alarms off (``_threshold-1e+09``; ``_from-1`` where the
-    default first episode is not 1)."""
-    found = sorted((run / "adapt").glob(f"{name}_threshold-1e+09*"))
-    if not found:
-        raise SystemExit(f"{run}: no adaptation {name}_threshold-1e+09 (see run.sh)")
-    return found[0]
+def adaptation(run: Path, split: str, **schedule) -> Path | None:
+    """The finished adaptation of ``run`` on ``split`` whose summary records this schedule
+    (``switches``, ``on_change``, ``detector``, ``threshold``, ...; a setting a summary does
+    not record, from before the option existed, matches any value)."""
+    for summary in sorted((run / "adapt").glob("*/summary.json")):
+        s = json.loads(summary.read_text())
+        recorded = s.get("schedule") or {}
+        if s["split"] == split and all(recorded.get(k) in (None, v)
+                                       for k, v in schedule.items()):
+            return summary.parent
+    return None
+
+
+def alarms_off(run: Path, switches: list[str], on_change: str) -> Path:
+    """The calibration's adaptation on the training tasks with alarms off (threshold 1e9,
+    looking from the first episode)."""
+    found = adaptation(run, "train", switches=switches, on_change=on_change,
+                       detector="cusum", threshold=1e9, from_episode=1)
+    if found is None:
+        raise SystemExit(f"{run}: no training-task adaptation with switches {switches}, "
+                         f"--on-change {on_change} and alarms off (see run.sh)")
+    return found
 
 
 def calibrate(runs: Path, seeds: list[int]) -> tuple[tuple[float, float], list[str]]:
@@ -140,9 +155,9 @@ def calibrate(runs: Path, seeds: list[int]) -> tuple[tuple[float, float], list[s
     that detects most goal switches within 20 steps with the goal suspected (ties: the smaller
     drift, then the smaller threshold)."""
     null = [looks_of(t) for s in seeds for t in per_task(
-        alarms_off(runs / f"seed{s}", "train_factor_cusum"))]
+        alarms_off(runs / f"seed{s}", [], "factor"))]
     switched = [(looks_of(t), t) for s in seeds for t in per_task(alarms_off(
-        runs / f"seed{s}", "train_switch-2@50-goal_x-0.0_continue_cusum"))
+        runs / f"seed{s}", ["2@50:goal_x=0.0"], "continue"))
                 if t[-1]["switch"]]  # not those whose goal already was 0
     rows, best = [], None
     for drift in DRIFTS:
@@ -170,7 +185,7 @@ def calibrate(runs: Path, seeds: list[int]) -> tuple[tuple[float, float], list[s
             if (d in SHOWN_DRIFTS and h in SHOWN) or (d, h) == best[:2]]
     first = [max((v for look in m["change_scores"] for k, v in look.items() if k != "step"),
                  default=0.0) for s in seeds
-             for m in lines(alarms_off(runs / f"seed{s}", "train_factor_cusum"))
+             for m in lines(alarms_off(runs / f"seed{s}", [], "factor"))
              if m["episode"] == 0]
     out += ["", f"The first episodes, which the detector does not look at: an episode's largest "
             f"CUSUM (no drift) has median {np.median(first):.0f} nats and ranges from "
@@ -182,17 +197,17 @@ def calibrate(runs: Path, seeds: list[int]) -> tuple[tuple[float, float], list[s
     return best[:2], out
 
 
-def false_alarms(runs: Path, seeds: list[int], dirs: dict[str, str]) -> list[str]:
-    """Per detector, the episodes it looked at (``cusum``: from its first episode on) and those
-    with an alarm, pooled and per seed."""
+def false_alarms(dirs: dict[str, dict[int, Path]]) -> list[str]:
+    """Per detector (``dirs``: detector -> seed -> its validation adaptation), the episodes it
+    looked at (``cusum``: from its first episode on) and those with an alarm, pooled and per
+    seed."""
     out = ["| detector | episodes looked at | with an alarm | fraction [95% Wilson, episodes] | "
            "per seed |", "|---|---:|---:|---|---|"]
-    for name, sub in dirs.items():
+    for name, by_seed in dirs.items():
         per_seed = {}
-        for s in seeds:
+        for s, directory in by_seed.items():
             first = DEFAULT_FROM_EPISODE if name == "cusum" else 1
-            episodes = [m for m in lines(runs / f"seed{s}" / "adapt" / sub)
-                        if m["episode"] + 1 >= first]
+            episodes = [m for m in lines(directory) if m["episode"] + 1 >= first]
             per_seed[s] = (sum(bool(m["detections"]) for m in episodes), len(episodes))
         hits = sum(h for h, _ in per_seed.values())
         n = sum(k for _, k in per_seed.values())
@@ -220,21 +235,20 @@ def remaining(line: dict, step: int) -> int:
     return line["recovery_steps"] if line["recovery_steps"] is not None else line["steps"] - step
 
 
-def switches(runs: Path, seeds: list[int], split: str, dirs: dict[str, list[str]]
-             ) -> list[str]:
-    """One split's goal switches under each detector (``dirs``: detector -> its
-    adaptation directories, one per switch)."""
+def switches(dirs: dict[str, dict[int, list[Path]]]) -> list[str]:
+    """One split's goal switches under each detector (``dirs``: detector -> seed -> its
+    adaptations, one per switch)."""
     out = ["| detector | switched episodes | alarm within 20 steps | goal suspected | "
            "alarms before the switch (episodes) | recovery steps [95% t, seeds] | "
            "oracle fraction after the switch [95% t, seeds] |",
            "|---|---:|---:|---:|---:|---|---|"]
     per_seed = defaultdict(dict)
-    for name, subs in dirs.items():
+    for name, by_seed_dirs in dirs.items():
         switched, within, right, early = 0, 0, 0, 0
         by_seed = defaultdict(list)
-        for s in seeds:
-            for sub in subs:
-                for m in lines(runs / f"seed{s}" / "adapt" / sub):
+        for s, directories in by_seed_dirs.items():
+            for directory in directories:
+                for m in lines(directory):
                     if not m["switch"]:
                         continue  # the first episode, or a switch to the task's own goal
                     step = int(m["switch"].split("@")[-1].split(":")[0])
@@ -269,6 +283,11 @@ def main() -> None:
     parser.add_argument("runs", type=Path)
     parser.add_argument("--calibration", type=int, nargs="+", required=True)
     parser.add_argument("--evaluation", type=int, nargs="+", default=[])
+    parser.add_argument("--threshold", type=float, default=None,
+                        help="evaluate the cusum at this threshold (nats) instead of the "
+                             "calibrated one")
+    parser.add_argument("--drift", type=float, default=0.0,
+                        help="with --threshold: the cusum's drift (nats per transition)")
     parser.add_argument("--threshold-only", action="store_true",
                         help="print the calibrated threshold alone (for run.sh)")
     args = parser.parse_args()
@@ -281,7 +300,7 @@ def main() -> None:
             + f" (commits {', '.join(sorted({f['commit'][:7] for f in fits.values()}))}).",
             ""] + text
     main_job = args.runs / "seed0" / "adapt" / "holdout" / "summary.json"
-    if main_job.exists():  # seed 0 with `adapt --task holdout`: the README's main job
+    if 0 in fits and main_job.exists():  # seed 0, `adapt --task holdout`: the main job
         s = json.loads(main_job.read_text())
         text[2:2] = [f"The main job (seed 0, then `adapt --task holdout`): last round "
                      f"{fits[0]['train']['oracle_fraction']:.3f} of the oracle (return "
@@ -291,34 +310,39 @@ def main() -> None:
     if args.threshold_only:
         print(f"{drift:g} {threshold:g}")
         return
-    if (drift, threshold) != (DEFAULT_DRIFT, DEFAULT_THRESHOLDS["cusum"]):
-        raise SystemExit(f"the calibrated drift {drift:g} and threshold {threshold:g} are not "
-                         "the package's defaults, which the evaluation's runs used")
-    cusum = "factor_cusum"  # the defaults: the calibrated drift and threshold
-    dirs = {"cusum": f"validation_{cusum}", "nll": "validation_factor"}
-    validated = [s for s in args.evaluation
-                 if (args.runs / f"seed{s}" / "adapt" / dirs["cusum"] / "summary.json").exists()]
+    if args.threshold is not None:
+        drift, threshold = args.drift, args.threshold
+
+    def evaluated(s: int, split: str, detector: str, switch: str | None = None) -> Path | None:
+        """Seed ``s``'s evaluation run: cusum at the chosen drift and threshold, nll at its
+        default, with ``--on-change factor``."""
+        settings = ({"threshold": threshold, "drift": drift, "from_episode": FROM_EPISODE}
+                    if detector == "cusum" else {"threshold": DEFAULT_THRESHOLDS["nll"]})
+        return adaptation(args.runs / f"seed{s}", split, switches=[switch] if switch else [],
+                          on_change="factor", detector=detector, **settings)
+
+    validated = [s for s in args.evaluation if evaluated(s, "validation", "cusum")]
     text += ["", f"False alarms on the validation tasks (seeds {', '.join(map(str, validated))}, "
              "5 episodes per task, nothing changed):", ""]
-    text += false_alarms(args.runs, validated, {  # nll where it was run for those seeds
-        d: sub for d, sub in dirs.items() if d == "cusum" or all(
-            (args.runs / f"seed{s}" / "adapt" / sub / "summary.json").exists()
-            for s in validated)})
+    text += false_alarms({  # nll where it was run for those seeds
+        d: {s: evaluated(s, "validation", d) for s in validated} for d in ("cusum", "nll")
+        if d == "cusum" or all(evaluated(s, "validation", d) for s in validated)})
     goals = {"weak": ("0.0", "-1.0"), "holdout": ("-1.0",)}
     for split, values in goals.items():
-        def done(s: int, v: str, split: str = split) -> bool:  # under both detectors
-            return all((args.runs / f"seed{s}" / "adapt" / f"{split}_switch-2@50-goal_x-{v}_{d}"
-                        / "summary.json").exists() for d in (cusum, "factor"))
+        def done(s: int, v: str, detector: str, split: str = split) -> bool:
+            return evaluated(s, split, detector, f"2@50:goal_x={v}") is not None
 
-        values = tuple(v for v in values if any(done(s, v) for s in args.evaluation))
-        seeds = [s for s in args.evaluation if all(done(s, v) for v in values)]
-        if not values or not seeds:
+        values = tuple(v for v in values if any(done(s, v, "cusum") for s in args.evaluation))
+        seeds = {d: [s for s in args.evaluation if all(done(s, v, d) for v in values)]
+                 for d in ("cusum", "nll")}
+        if not values or not seeds["cusum"]:
             continue
         text += ["", f"Goal switches on the {split} split (step 50 of the second episode, to "
-                 f"goal_x {' and '.join(values)}; seeds {', '.join(map(str, seeds))}):", ""]
-        text += switches(args.runs, seeds, split, {
-            "cusum": [f"{split}_switch-2@50-goal_x-{v}_{cusum}" for v in values],
-            "nll": [f"{split}_switch-2@50-goal_x-{v}_factor" for v in values]})
+                 f"goal_x {' and '.join(values)}; seeds {', '.join(map(str, seeds['cusum']))}"
+                 + ("" if seeds["nll"] == seeds["cusum"] else
+                    f", nll on {', '.join(map(str, seeds['nll'])) or 'none'}") + "):", ""]
+        text += switches({d: {s: [evaluated(s, split, d, f"2@50:goal_x={v}") for v in values]
+                              for s in seeds[d]} for d in ("cusum", "nll") if seeds[d]})
     print("\n".join(text))
 
 
