@@ -322,11 +322,12 @@ def main() -> None:
                           on_change="factor", detector=detector, **settings)
 
     validated = [s for s in args.evaluation if evaluated(s, "validation", "cusum")]
-    text += ["", f"False alarms on the validation tasks (seeds {', '.join(map(str, validated))}, "
-             "5 episodes per task, nothing changed):", ""]
-    text += false_alarms({  # nll where it was run for those seeds
-        d: {s: evaluated(s, "validation", d) for s in validated} for d in ("cusum", "nll")
-        if d == "cusum" or all(evaluated(s, "validation", d) for s in validated)})
+    if validated:
+        text += ["", f"False alarms on the validation tasks (seeds "
+                 f"{', '.join(map(str, validated))}, 5 episodes per task, nothing changed):", ""]
+        text += false_alarms({  # nll where it was run for those seeds
+            d: {s: evaluated(s, "validation", d) for s in validated} for d in ("cusum", "nll")
+            if d == "cusum" or all(evaluated(s, "validation", d) for s in validated)})
     goals = {"weak": ("0.0", "-1.0"), "holdout": ("-1.0",)}
     for split, values in goals.items():
         def done(s: int, v: str, detector: str, split: str = split) -> bool:
