@@ -218,12 +218,12 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, se
               help="How a change is detected, with --switch or --on-change: nll (a net's "
                    "latest window explained worse than the data since the last change) or "
                    "cusum (a CUSUM of the log Bayes factor of a factor's latent drawn afresh "
-                   "from its prior). Default: the config's adapt.detector (nll).")
+                   "from its prior). Default: the config's adapt.detector (cusum).")
 @click.option("--change-threshold", type=click.FloatRange(min=0, min_open=True), default=None,
               help="The detector's threshold, with --switch or --on-change: nll, the standard "
                    "errors by which a net's latest window must be explained worse (default: "
                    "adapt.change_threshold, 5); cusum, the nats a factor's cumulative log "
-                   "Bayes factor must pass (default: adapt.cusum_threshold, 500; it looks from "
+                   "Bayes factor must pass (default: adapt.cusum_threshold, 750; it looks from "
                    "a task's adapt.cusum_from_episode, 2).")
 @click.option("--cusum-drift", type=click.FloatRange(min=0), default=None,
               help="cusum: nats per transition taken off each look's log Bayes factor "

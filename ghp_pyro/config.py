@@ -110,15 +110,16 @@ class AdaptConfig:
         ``[EPISODE@]STEP:factor=value,...`` (:mod:`ghp_pyro.switching`; ``--switch``).
     :param on_change: what adaptation does about a change: ``continue`` (the paper's
         adaptation, unaware of changes), ``reset`` or ``factor`` (``--on-change``).
-    :param detector: how a change is detected: ``nll`` or ``cusum`` (see :data:`DETECTORS`).
+    :param detector: how a change is detected: ``cusum`` (the default) or ``nll`` (see
+        :data:`DETECTORS`).
     :param change_threshold: ``nll``: a net's latest window of transitions counts as a change
         when its mean predictive NLL exceeds that of the transitions since the last change by
         this many standard errors.
     :param cusum_threshold: ``cusum``: an alarm when a factor's cumulative log Bayes factor
         (less the drift) passes this many nats. The defaults of the threshold, the drift and
         the first episode were chosen on the training tasks of two ``cpu`` fits of the
-        cartpole family, for at most 5% of episodes without a change to alarm
-        (``docs/results/detector/``); another family or budget calibrates its own.
+        cartpole family (its log-scale reward), for at most 5% of episodes without a change
+        to alarm (``docs/results/detector/``); another family or budget calibrates its own.
     :param cusum_drift: ``cusum``: nats per transition taken off each look's log Bayes factor
         before it is summed (Page's reference value): the evidence for a change that a
         window shows without one, as the latents absorb what the nets get wrong.
@@ -135,9 +136,9 @@ class AdaptConfig:
     done_penalty: float = -100.0
     switches: tuple[str, ...] = ()
     on_change: str = "continue"
-    detector: str = "nll"
+    detector: str = "cusum"
     change_threshold: float = 5.0
-    cusum_threshold: float = 500.0
+    cusum_threshold: float = 750.0
     cusum_drift: float = 0.0
     cusum_from_episode: int = 2
 

@@ -14,17 +14,19 @@ episode (``--switch [EPISODE@]STEP:factor=value,...``), and the adapter may hand
 
 Two detectors (``--detector``):
 
-- ``cusum`` (:class:`BayesFactorDetector`): at each adaptation round, the transitions not yet
-  adapted on are scored under two hypotheses, their predictive log-likelihood when a factor's
-  latent is drawn afresh from its prior against when every latent comes from the current
-  guide (TS-infinity's members and latent samples, each kept along the window, log-mean-exp
-  over them); a CUSUM of that log Bayes factor per factor alarms when one passes the
-  threshold (in nats), and suspects the factor with the largest sum (Page's CUSUM, Biometrika
-  1954, on the likelihood ratio); the change is dated to where that sum last left zero.
-- ``nll`` (:class:`ChangeDetector`): per net, the latest window's predictive NLL under the
-  current posterior against the transitions since the last change, in standard errors of the
-  latter; the suspected factors are those whose latents feed exactly the nets that degraded
-  (a factor feeding both nets, like the cartpole's pole length, only when both do).
+- ``cusum`` (:class:`BayesFactorDetector`, the default): at each adaptation round, the
+  transitions not yet adapted on are scored under two hypotheses, their predictive
+  log-likelihood when a factor's latent is drawn afresh from its prior against when every
+  latent comes from the current guide (TS-infinity's members and latent samples, each kept
+  along the window, log-mean-exp over them); a CUSUM of that log Bayes factor per factor
+  alarms when one passes the threshold (in nats), and suspects the factor with the largest
+  sum (Page's CUSUM, Biometrika 1954, on the likelihood ratio); the change is dated to where
+  that sum last left zero.
+- ``nll`` (:class:`ChangeDetector`, kept to compare): per net, the latest window's
+  predictive NLL under the current posterior against the transitions since the last change,
+  in standard errors of the latter; the suspected factors are those whose latents feed
+  exactly the nets that degraded (a factor feeding both nets, like the cartpole's pole
+  length, only when both do).
 
 Per-factor handling needs one latent site per factor (a ``<factor>_values`` plate, as the
 structured model's and user structures written that way); the joint model has one latent per
@@ -56,6 +58,8 @@ from ghp_pyro.structure import Structure
 
 #: Each detector's default threshold: standard errors (``nll``), nats (``cusum``).
 DEFAULT_THRESHOLDS = {"nll": AdaptConfig.change_threshold, "cusum": AdaptConfig.cusum_threshold}
+#: The detector of a schedule that names none.
+DEFAULT_DETECTOR = AdaptConfig.detector
 #: The ``cusum`` detector's defaults: its drift (nats per transition) and first episode.
 DEFAULT_DRIFT, DEFAULT_FROM_EPISODE = AdaptConfig.cusum_drift, AdaptConfig.cusum_from_episode
 
@@ -128,7 +132,7 @@ class Schedule:
 
     :param switches: the scheduled changes.
     :param on_change: ``continue``, ``reset`` or ``factor`` (see the module docstring).
-    :param detector: ``nll`` or ``cusum`` (see the module docstring).
+    :param detector: ``cusum`` (the default) or ``nll`` (see the module docstring).
     :param threshold: ``nll``: a net degrades when the mean negative log-likelihood of the
         latest window exceeds that of the transitions since the last change by this many
         standard errors (both under the current posterior); ``cusum``: an alarm when a
@@ -143,7 +147,7 @@ class Schedule:
     on_change: str = "continue"
     threshold: float | None = None
     window: int | None = None
-    detector: str = "nll"
+    detector: str = DEFAULT_DETECTOR
     drift: float = DEFAULT_DRIFT
     from_episode: int = DEFAULT_FROM_EPISODE
 
@@ -171,12 +175,12 @@ class Schedule:
 
     def name(self) -> str:
         """The schedule in a directory name, e.g. ``switch-2@50-goal_x-1.0_factor`` (then
-        ``_cusum`` for that detector, and ``_threshold-3`` where the threshold is not the
-        detector's default)."""
+        ``_nll`` for a detector other than the default, and ``_threshold-3`` where the
+        threshold is not the detector's default)."""
         parts = [f"switch-{s}".replace(":", "-").replace("=", "-").replace(",", "_")
                  for s in self.switches]
         parts.append(self.on_change)
-        if self.detector != "nll":
+        if self.detector != DEFAULT_DETECTOR:
             parts.append(self.detector)
         if self.threshold != DEFAULT_THRESHOLDS[self.detector]:
             parts.append(f"threshold-{self.threshold:g}")
@@ -398,7 +402,7 @@ def schedule_for(cfg: Any, family: TaskFamily, switches: tuple[str, ...] = (),
     steps = getattr(getattr(cfg, "loop", None), "episode_steps", 10**9)
     given = {"--change-threshold": threshold, "--detector": detector, "--cusum-drift": drift,
              "--cusum-from-episode": from_episode}
-    detector = detector or getattr(adapt, "detector", "nll")
+    detector = detector or getattr(adapt, "detector", DEFAULT_DETECTOR)
     if threshold is None:
         key = "cusum_threshold" if detector == "cusum" else "change_threshold"
         threshold = getattr(adapt, key, None)

@@ -41,10 +41,14 @@ def test_a_switch_is_parsed_against_the_family():
              for threshold in (5.0, 3.0)}
     assert len(names) == 4
     assert Schedule((s,), "factor", 3.0).name().endswith("_factor_threshold-3")
-    # the cusum detector names itself, its threshold (nats) only where not its default
-    assert Schedule((s,), "factor", detector="cusum").name().endswith("_factor_cusum")
+    # the default detector (cusum) is not named, nor its threshold (nats) where the default;
+    # nll names itself
+    assert Schedule((s,), "factor", detector="cusum").name().endswith("_factor")
     assert Schedule((s,), "factor", 9.0, detector="cusum").name().endswith(
-        "_factor_cusum_threshold-9")
+        "_factor_threshold-9")
+    assert Schedule((s,), "factor", detector="nll").name().endswith("_factor_nll")
+    assert Schedule((s,), "factor", 9.0, detector="nll").name().endswith(
+        "_factor_nll_threshold-9")
     for text, message in (("100:goal_x=1.0", "step 100 is not inside an episode of 100"),
                           ("50:goal=1.0", "unknown factor 'goal'"),
                           ("50:goal_x=0.3", "goal_x has no value '0.3'"),
@@ -250,7 +254,7 @@ def test_the_cusum_detector_runs_end_to_end_and_names_its_factor(smoke_run):
                "--on-change", "factor", "--detector", "cusum", "--change-threshold", "0.01",
                "--quiet")
     assert r.exit_code == 0, r.output
-    out = smoke_run / "adapt" / "holdout_switch-6-goal_x-1.0_factor_cusum_threshold-0.01"
+    out = smoke_run / "adapt" / "holdout_switch-6-goal_x-1.0_factor_threshold-0.01"
     summary = json.loads((out / "summary.json").read_text())
     assert summary["schedule"]["detector"] == "cusum"
     lines = read_jsonl(out / "metrics.jsonl")
@@ -333,7 +337,7 @@ def test_adapt_takes_the_cusum_drift_and_first_episode_from_the_command_line(smo
     r = invoke("adapt", "--run-dir", smoke_run, "--episodes", 2, "--on-change", "factor",
                "--detector", "cusum", "--cusum-drift", 3, "--cusum-from-episode", 1, "--quiet")
     assert r.exit_code == 0, r.output
-    out = smoke_run / "adapt" / "holdout_factor_cusum_drift-3_from-1"
+    out = smoke_run / "adapt" / "holdout_factor_drift-3_from-1"
     schedule = json.loads((out / "summary.json").read_text())["schedule"]
     assert (schedule["drift"], schedule["from_episode"]) == (3.0, 1)
     assert all(m["change_scores"] for m in read_jsonl(out / "metrics.jsonl"))  # from the first

@@ -131,9 +131,9 @@ def adaptation(run: Path, split: str, **schedule) -> Path | None:
     not record, from before the option existed, matches any value)."""
     for summary in sorted((run / "adapt").glob("*/summary.json")):
         s = json.loads(summary.read_text())
-        recorded = s.get("schedule") or {}
-        if s["split"] == split and all(recorded.get(k) in (None, v)
-                                       for k, v in schedule.items()):
+        recorded = s.get("schedule")  # none: a plain adaptation
+        if s["split"] == split and recorded and all(recorded.get(k) in (None, v)
+                                                    for k, v in schedule.items()):
             return summary.parent
     return None
 
