@@ -1,6 +1,6 @@
 #!/bin/bash
-# Issue #29's test of its own extrapolation: continue a finished run from its checkpoint
-# to more rounds, then evaluate it, in a new directory (the original is untouched):
+# Continue a finished run from its checkpoint to more rounds, then evaluate it, in a new
+# directory (the original is untouched):
 #   scripts/extend_fit.sh RUN_DIR NEW_RUN_DIR ROUNDS
 # RUN_DIR: a fitted run (with its checkpoint.pt); NEW_RUN_DIR: a directory that does not exist
 # yet; ROUNDS: the loop rounds the new run ends with. GHP_PYRO names the ghp-pyro command to run
@@ -12,12 +12,12 @@
 # as the ROUNDS-round fit of the same seed would. Its own fit and evaluation are rewritten, so
 # the copy leaves out summary.json, evaluation.json and adapt/.
 #
-# Run in session 26 on the three structured runs, to 30 rounds (8 more: what their 3-seed
-# second-half slope, +0.007 m/s per round, says reaching 0.25 m/s takes from +0.190), with the
-# test fixed before any of the new rounds was read: the walking rule of scripts/reward_parts.py
-# on the 30-round runs (last-3-round speed >= 0.25 m/s, the lower end of its 95% t-interval over
-# the 3 seeds above the random episodes' speed). The Generalists are not extended: no trend to
-# test.
+# Run on the ant-walk study's three crippled-leg structured runs, to 30 rounds (8 more: what their
+# 3-seed second-half slope, +0.007 m/s per round, says reaching 0.25 m/s takes from +0.190), with
+# the test fixed before any of the new rounds was read: the walking rule of
+# scripts/reward_parts.py on the 30-round runs (last-3-round speed >= 0.25 m/s, the lower end of
+# its 95% t-interval over the 3 seeds above the random episodes' speed). The Generalists are not
+# extended: no trend to test.
 set -euo pipefail
 usage="usage: extend_fit.sh RUN_DIR NEW_RUN_DIR ROUNDS"
 [[ $# -eq 1 && ($1 == -h || $1 == --help) ]] && { echo "$usage"; exit 0; }

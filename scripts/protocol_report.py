@@ -16,7 +16,7 @@ runs under ``docs/results/protocol/true_reward_runs``. Writes into ``docs/result
   environment steps (log axis), and the test episodes of both splits, mean over seeds with
   the seeds' 95% t-interval;
 - ``true_reward.md`` and ``true_reward.png``: the reward-learning decomposition;
-- ``pearl.md``, ``pearl.json`` and ``pearl.png``: issue #28's PEARL and PEARL-N seeds
+- ``pearl.md``, ``pearl.json`` and ``pearl.png``: the PEARL and PEARL-N seeds
   (``docs/results/protocol/pearl_runs``, config ``pearl.yaml``) beside the protocol's
   structures, and the sample-efficiency ratio.
 
@@ -563,7 +563,7 @@ def cli(argv: list[str] | None = None) -> None:
                    metavar="DIR", help="the true-reward runs (default: "
                    "docs/results/protocol/true_reward_runs)")
     p.add_argument("--pearl-runs", type=Path, default=STUDY / "pearl_runs", metavar="DIR",
-                   help="issue #28's PEARL runs (default: docs/results/protocol/pearl_runs)")
+                   help="the PEARL runs (default: docs/results/protocol/pearl_runs)")
     p.add_argument("--out", type=Path, default=STUDY, metavar="DIR",
                    help="where the report's files are written (default: docs/results/protocol)")
     a = p.parse_args(argv)

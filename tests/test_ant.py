@@ -361,8 +361,8 @@ def test_walking_report_on_the_committed_pilot_and_a_walking_copy(tmp_path) -> N
     assert rows["structured"][6] == "no"
     assert (tmp_path / "pilot.png").stat().st_size > 10_000
 
-    # Three seeds, as #29 runs: the pilot's runs with 0.4, 0.45 and 0.5 m/s more along
-    # the direction in every training step.
+    # Three seeds, as the ant-walk study runs: the pilot's runs with 0.4, 0.45 and 0.5 m/s more
+    # along the direction in every training step.
     walking = tmp_path / "walking"
     for run in pilot.glob("*_seed0"):
         for seed, faster in ((0, 0.4), (1, 0.45), (2, 0.5)):

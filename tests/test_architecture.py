@@ -6,6 +6,7 @@ rooms stay small; a family is looked up by name only where a name is read from i
 from __future__ import annotations
 
 import ast
+import os
 import re
 from pathlib import Path
 
@@ -225,3 +226,40 @@ def test_the_private_name_scan_sees_each_way_of_reaching_one(tmp_path):
                       "def _mine(): pass\n_mine()\n")
     found = _private_uses(source, tmp_path)
     assert [f.split(":")[1] for f in found] == ["1", "2", "5", "6", "7"], found
+
+
+#: Words that tell of the project's history (a session, an issue by number) rather than of it.
+HISTORY = re.compile(r"\bsessions? \d+\b|\bissues? #?\d+\b|(?<![\w&/#])#\d{1,3}\b(?![0-9A-Fa-f])",
+                     re.IGNORECASE)
+TEXT_SUFFIXES = {".py", ".md", ".sh", ".yaml", ".yml", ".toml", ".txt", ".cfg"}
+
+
+def _history_mentions(paths: list[Path], root: Path) -> list[str]:
+    found = []
+    for path in paths:
+        for number, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+            if HISTORY.search(line):
+                found.append(f"{path.relative_to(root)}:{number}: {line.strip()}")
+    return found
+
+
+def test_the_files_speak_of_the_project_not_its_history():
+    """Code, docs, configs and scripts name no session and no issue number: history lives in
+    git."""
+    paths = []
+    for folder, subfolders, files in os.walk(ROOT):
+        subfolders[:] = [d for d in subfolders if not d.startswith(".") and d not in
+                         ("build", "runs", "__pycache__") and not d.endswith(".egg-info")]
+        paths += [Path(folder) / f for f in files if Path(f).suffix in TEXT_SUFFIXES]
+    assert len(paths) > 50
+    found = _history_mentions([p for p in paths if p != Path(__file__)], ROOT)
+    assert not found, "history in the project's files:\n" + "\n".join(found)
+
+
+def test_the_history_scan_sees_sessions_and_issue_numbers(tmp_path):
+    source = tmp_path / "notes.md"
+    source.write_text("Run in session 26.\nSee issue #29.\n(#27) the pilot\nIssues 3 and 4\n"
+                      "colour #0072B2\nhttps://github.com/x/y/pull/12#issuecomment-1\n"
+                      "the session's seed\nstep #1a\n")
+    found = _history_mentions([source], tmp_path)
+    assert [f.split(":")[1] for f in found] == ["1", "2", "3", "4"], found

@@ -1,4 +1,4 @@
-"""Every failure is one line (issue #24): bad input exits 2, a full disk exits 1, checked
+"""Every failure is one line: bad input exits 2, a full disk exits 1, checked
 before the expensive work, with nothing good overwritten and no temporary file left.
 
 The OS errors a test cannot cause as root (a read-only file system, a full disk) are injected

@@ -185,8 +185,8 @@ EXTEND = Path(__file__).resolve().parents[1] / "scripts" / "extend_fit.sh"
 
 
 def test_extend_fit_sh_continues_a_finished_fit_as_the_longer_fit_would(tmp_path, smoke_run):
-    # #29's extended crippled-leg runs rest on this: rounds added to a finished fit are the
-    # rounds a longer fit of the same seed plays.
+    # The ant-walk study's extended crippled-leg runs rest on this: rounds added to a finished
+    # fit are the rounds a longer fit of the same seed plays.
     longer = tmp_path / "longer.yaml"
     longer.write_text("loop:\n  rounds: 2\n")
     r = invoke("fit", "--preset", "smoke", "--config", longer, "--run-dir", tmp_path / "two",

@@ -1,4 +1,4 @@
-"""PEARL's point-navigation check (issue #28): the family, its oracle and score, and the loop."""
+"""PEARL's point-navigation check: the family, its oracle and score, and the loop."""
 
 import numpy as np
 import pytest

@@ -10,7 +10,7 @@ each multiplier with both intervals of ``ghp-pyro sweep`` (over (seed, task) pai
 whole seeds: :func:`ghp_pyro.claims.seed_interval`).
 
     python docs/results/adapt_lr/table.py               # every seed here (0-9)
-    python docs/results/adapt_lr/table.py --seeds 0-4   # session 7's five seeds
+    python docs/results/adapt_lr/table.py --seeds 0-4   # the first five seeds
     python docs/results/adapt_lr/table.py --plot docs/results/adapt_lr/claims_lr.png
 """
 

@@ -1,4 +1,4 @@
-# Issue #29's crippled-leg-direction-ant runs: structured and Generalist x 3 seeds, two runs at
+# The ant-walk study's crippled-leg-direction-ant runs: structured and Generalist x 3 seeds, two runs at
 # a time with one thread each, sized so that the six fits and their evaluations take about 3
 # hours on 2 cores. A round here is 12 tasks x 200 steps; on the AMD EPYC its planning step for
 # 12 tasks in lockstep took 496 ms and its 1,000 SVI steps 25.6 s (docs/BENCHMARKS.md, idle, 2

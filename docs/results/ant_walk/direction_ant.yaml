@@ -1,4 +1,4 @@
-# Issue #29's DirectionAnt runs: structured and Generalist x 3 seeds, two runs at a time with one
+# The ant-walk study's DirectionAnt runs: structured and Generalist x 3 seeds, two runs at a time with one
 # thread each, sized so that the six fits and their evaluations take about 3 hours on 2 cores.
 # The DirectionAnt pilot (docs/results/direction_ant_pilot, AMD EPYC) took 72-110 s per round of
 # 7 x 200 steps with the other fit beside it, with no trend over its 8 rounds: 36 rounds are

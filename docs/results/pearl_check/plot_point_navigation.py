@@ -1,4 +1,4 @@
-"""Plot the point-navigation check's curves (issue #28).
+"""Plot the point-navigation check's curves.
 
     python docs/results/pearl_check/plot_point_navigation.py RESULT.json [...] --out PNG
 

@@ -1,4 +1,4 @@
-"""PEARL on 2-D point navigation, goals on a half circle (issue #28): does the port solve a
+"""PEARL on 2-D point navigation, goals on a half circle: does the port solve a
 family PEARL is known to solve?
 
     python docs/results/pearl_check/point_navigation.py [--iterations 150] [--seed 0] \

@@ -1,4 +1,4 @@
-"""What the point-navigation PEARL's encoder knows (issue #28): how much of the goal its
+"""What the point-navigation PEARL's encoder knows: how much of the goal its
 posterior means carry, from a state the check script saved.
 
     python docs/results/pearl_check/probe_point_navigation.py RESULT.json

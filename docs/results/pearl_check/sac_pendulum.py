@@ -1,4 +1,4 @@
-"""PEARL's SAC core on a task with published behaviour: Gymnasium's ``Pendulum-v1`` (issue #28).
+"""PEARL's SAC core on a task with published behaviour: Gymnasium's ``Pendulum-v1``.
 
     python docs/results/pearl_check/sac_pendulum.py [--steps 20000] [--reward-scale 5] [--seed 0]
 

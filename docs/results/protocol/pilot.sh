@@ -1,5 +1,5 @@
 #!/bin/bash
-# Issue #27's pilot fits (structured, cartpole-swingup, 24 rounds), seeds as arguments, at once
+# The first protocol's pilot fits (structured, cartpole-swingup, 24 rounds), seeds as arguments, at once
 for seed in "$@"; do
   /work/main/.venv/bin/ghp-pyro fit --config /work/main/docs/results/protocol/pilot.yaml \
     --structure structured --seed $seed --run-dir /work/measure/s16/pilot/seed$seed \

@@ -1,5 +1,5 @@
 #!/bin/bash
-# #27: the adaptation step size on the validation split (docs/PROTOCOL.md): each pilot fit
+# The first protocol: the adaptation step size on the validation split (docs/PROTOCOL.md): each pilot fit
 # adapted on `validation`, one episode per task, at lr_multiplier 5 and 50 (copies of the run
 # directory that differ in that one setting; checkpoints are not copied back into docs/).
 for seed in "$@"; do

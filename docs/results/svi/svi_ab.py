@@ -1,4 +1,4 @@
-"""The SVI step before and after session 15, in one process, interleaved step by step.
+"""The SVI step of 1383d68 beside the current one, in one process, interleaved step by step.
 
 "before" rebuilds 1383d68's step inside this code: AutoNormal guides (an auxiliary Normal and a
 Delta site per latent), the multi-tensor Adam (``foreach``) and the broadcast-matmul forward of

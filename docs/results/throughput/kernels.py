@@ -1,4 +1,4 @@
-"""Kernels per CEM iteration of one lockstep planning step, before and after issue #23.
+"""Kernels per CEM iteration of one lockstep planning step, at de8432a beside the current planner.
 
 Usage: ``python docs/results/throughput/kernels.py /path/to/worktree-of-de8432a``
 

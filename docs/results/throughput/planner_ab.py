@@ -2,7 +2,7 @@
 
 Usage: ``python docs/results/throughput/planner_ab.py /path/to/worktree-of-de8432a``
 
-The old planner and nets are copied out of the given worktree (the commit before issue #23)
+The old planner and nets are copied out of the given worktree (the commit before lockstep planning)
 into a temporary package ``oldghp``, so both versions run in this process on the same weights:
 the old one task at a time, the new one task at a time and all tasks in lockstep. Shapes: the
 ``cpu`` preset's on cartpole-swingup (10 tasks, 5 members, 2x64 dynamics with a latent of 8,

@@ -1,5 +1,5 @@
 """PEARL on 2-D point navigation with goals on a half circle: a task family PEARL is known to
-solve, for checking the port before it is compared with anything (issue #28).
+solve, for checking the port before it is compared with anything.
 
 The family is oyster's ``point-robot`` env with the goals of its ``sparse-point-robot``
 (katerakelly/oyster, ``rlkit/envs/point_robot.py``), with the dense reward: a point starts at
