@@ -1,7 +1,8 @@
 #!/bin/bash
-# The first protocol: the adaptation step size on the validation split (docs/PROTOCOL.md): each pilot fit
-# adapted on `validation`, one episode per task, at lr_multiplier 5 and 50 (copies of the run
-# directory that differ in that one setting; checkpoints are not copied back into docs/).
+# The first protocol: the adaptation step size on the validation split (docs/PROTOCOL.md):
+# each pilot fit adapted on `validation`, one episode per task, at lr_multiplier 5 and 50
+# (copies of the run directory that differ in that one setting; checkpoints are not copied
+# back into docs/).
 for seed in "$@"; do
   run=/work/measure/s16/pilot/seed$seed
   for m in 5 50; do
