@@ -1,8 +1,9 @@
 """The posterior traces of one adaptation's switched episodes, from its committed files.
 
-    python docs/results/detector/switch_figure.py \
-        docs/results/detector/runs/seed3/adapt/weak_switch-2@50-goal_x-0.0_factor_cusum \
-        docs/switch.png
+    python docs/results/detector/switch_figure.py ADAPTATION_DIR OUT.png
+
+e.g. the README's ``docs/switch.png`` from ``docs/results/detector/log_reward_runs/seed3/adapt/``
+``weak_switch-2@50-goal_x-0.0_factor_cusum_threshold-750``.
 
 The same figure ``ghp-pyro adapt --switch ...`` draws as ``posterior_trace.png`` beside its
 ``metrics.jsonl``: the run's ``config.yaml`` (two folders up) gives the steps between looks and
