@@ -6,6 +6,9 @@ variant, and each variant against ``m5`` (the `cpu` preset's 5x, every 10 steps)
 ``OUT_DIR`` holds ``<run>_<variant>/adapt/validation`` (``docs/results/adapt_settings/sweep.sh``).
 The first episode's oracle fraction is the mean over the validation tasks whose oracle did not
 fail; the interval is Student's t over the fits (whole seeds as the units).
+
+The rule, fixed before the sweep ran: the variant with the largest mean over the fits becomes
+the `cpu` preset's test-time setting if it beats ``m5`` in every fit; else ``m5`` stays.
 """
 
 from __future__ import annotations
