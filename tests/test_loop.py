@@ -210,6 +210,34 @@ def test_extend_fit_sh_continues_a_finished_fit_as_the_longer_fit_would(tmp_path
     assert (extended / "metrics.jsonl").read_text() == extended_before
 
 
+COPY_RUN_FILES = Path(__file__).resolve().parents[1] / "scripts" / "copy_run_files.sh"
+
+
+def test_copy_run_files_sh_copies_the_files_a_report_reads_and_nothing_else(tmp_path, smoke_run):
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    fit = smoke_run.rename(runs / "seed0")
+    finished, unfinished = fit / "adapt" / "holdout", fit / "adapt" / "weak"
+    for adaptation in (finished, unfinished):
+        adaptation.mkdir(parents=True)
+        (adaptation / "metrics.jsonl").write_text('{"episode": 0}\n')
+        (adaptation / "posterior_trace.png").write_bytes(b"png")
+    (finished / "summary.json").write_text("{}")
+    (runs / "seed1").mkdir()  # a fit that did not finish
+    (runs / "seed1" / "metrics.jsonl").write_text("")
+    (runs / "latest").symlink_to(fit)
+    out = tmp_path / "out"
+    subprocess.run(["bash", str(COPY_RUN_FILES), str(runs), str(out), "*"], check=True)
+    copied = sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file())
+    assert copied == ["seed0/adapt/holdout/metrics.jsonl", "seed0/adapt/holdout/summary.json",
+                      "seed0/config.yaml", "seed0/metrics.jsonl", "seed0/oracle.json",
+                      "seed0/summary.json"]
+    assert (out / "seed0" / "metrics.jsonl").read_bytes() == (fit / "metrics.jsonl").read_bytes()
+    usage = subprocess.run(["bash", str(COPY_RUN_FILES), str(runs)], capture_output=True,
+                           text=True)
+    assert usage.returncode == 2 and usage.stderr.startswith("usage:")
+
+
 def test_bad_inputs_are_one_line_exit_2_and_overwrite_nothing(tmp_path, smoke_run):
     run = smoke_run
     before = (run / "metrics.jsonl").read_text()

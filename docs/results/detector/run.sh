@@ -8,7 +8,8 @@
 # runs/ is the study of seeds "0 1" and "2 3 4" at 432dd25, whose cpu preset had a Gaussian
 # reward.
 # Writes RUNS/seed<N>, fitting the seeds that have no fit there (run from the repo root); then
-# copy_runs.sh. The runs here ran in two queues side by side, --threads 1 each.
+# scripts/copy_run_files.sh RUNS OUT "seed*". The runs here ran in two queues side by side,
+# --threads 1 each.
 set -euo pipefail
 runs=$1 calibration=$2 evaluation=$3
 for seed in $calibration $evaluation; do
