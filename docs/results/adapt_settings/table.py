@@ -5,7 +5,9 @@ variant, and each variant against ``m5`` (the `cpu` preset's 5x, every 10 steps)
 
 ``OUT_DIR`` holds ``<run>_<variant>/adapt/validation`` (``docs/results/adapt_settings/sweep.sh``).
 The first episode's oracle fraction is the mean over the validation tasks whose oracle did not
-fail; the interval is Student's t over the fits (whole seeds as the units).
+fail; the interval is Student's t over the fits (whole seeds as the units). A variant with
+another ``adapt.done_penalty`` has another oracle (the oracle plans with the test's penalty),
+so its returns, the env's own reward, are the comparison; the fractions are printed too.
 
 The rule, fixed before the sweep ran: the variant with the largest mean over the fits becomes
 the `cpu` preset's test-time setting if it beats ``m5`` in every fit; else ``m5`` stays.
@@ -46,23 +48,25 @@ def main(out: Path) -> None:
             variants.append(variant)
     runs = sorted({r for r, _ in results})
     variants.sort(key=lambda v: (v != BASE, v))
-    print("| fit | " + " | ".join(variants) + " |")
-    print("|---|" + "---:|" * len(variants))
-    for run in runs:
-        print(f"| {run} | " + " | ".join(
-            f"{results[run, v][0]:.3f}" if (run, v) in results else "-" for v in variants) + " |")
-    print()
-    for variant in variants:
-        if variant == BASE:
-            continue
-        both = [r for r in runs if (r, variant) in results and (r, BASE) in results]
-        diffs = [results[r, variant][0] - results[r, BASE][0] for r in both]
-        if len(diffs) > 1:
+    for which, label in ((0, "oracle fraction"), (1, "return")):
+        print(f"First validation episode, {label}:\n")
+        print("| fit | " + " | ".join(variants) + " |")
+        print("|---|" + "---:|" * len(variants))
+        for run in runs:
+            print(f"| {run} | " + " | ".join(
+                f"{results[run, v][which]:.3f}" if (run, v) in results else "-"
+                for v in variants) + " |")
+        print()
+        for variant in variants:
+            both = [r for r in runs if (r, variant) in results and (r, BASE) in results]
+            diffs = [results[r, variant][which] - results[r, BASE][which] for r in both]
+            if variant == BASE or len(diffs) < 2:
+                continue
             mean, lo, hi = t_interval(diffs)
-            print(f"{variant} - {BASE}, first validation episode, {len(both)} fits: "
+            print(f"{variant} - {BASE}, {label}, {len(both)} fits: "
                   + ", ".join(f"{d:+.3f}" for d in diffs)
                   + f" (mean {mean:+.3f}, 95% t over fits [{lo:+.3f}, {hi:+.3f}])")
-
+        print()
 
 if __name__ == "__main__":
     main(Path(sys.argv[1]))

@@ -8,7 +8,7 @@ episodes, the model's diagnostics and the first validation episode.
 
 - the mean oracle fraction of each round's planned episodes (training tasks), its mean over
   rounds 1-16 and over rounds 14-16 (the last 3 of 16); for fits of more rounds, rounds 11-16
-  against 25-30 (the issue's no-decline test: the later block at least the earlier minus 0.05);
+  against 25-30 (no decline with data: the later block at least the earlier minus 0.05);
 - per block of rounds (1-8, 9-16, 17-24, 25-30): the mean, the share of planned episodes
   below 0.05 of the oracle ("stuck"), and the mean over the others; the median over the
   block's rounds of the reward net's NLL on the episodes a round is about to train on, and of
