@@ -50,7 +50,6 @@ import argparse
 import json
 import math
 import statistics
-import subprocess
 import time
 from pathlib import Path
 from typing import Any
@@ -62,10 +61,8 @@ from ghp_pyro.config import Config
 from ghp_pyro.envs.cartpole import cartpole_termination
 from ghp_pyro.envs.families import get_family
 from ghp_pyro.episodes import env_dims, reseed, run_tasks, seed_for
-from ghp_pyro.machine import cpu_model
 from ghp_pyro.oracle import episode_line, oracle_returns
-
-HERE = Path(__file__).resolve().parent
+from ghp_pyro.provenance import provenance, versions
 
 
 def mbrl_config(cfg: Config, learned_reward: bool) -> Any:
@@ -157,14 +154,6 @@ def true_reward_fn(family: Any, task: Any, env: Any) -> Any:
     return lambda act, next_obs: reward(None, act, next_obs, None).reshape(-1, 1)
 
 
-def commit() -> str | None:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=HERE, capture_output=True,
-                              text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("run_dir", type=Path, help="the fit whose tasks and schedule PETS plays")
@@ -245,8 +234,8 @@ def main() -> None:
         "epochs_per_round": epochs,
         "dynamics_model": {k: mcfg.dynamics_model[k] for k in (
             "ensemble_size", "num_layers", "hid_size") if k in mcfg.dynamics_model},
-        "num_elites": mcfg.overrides.get("num_elites"), "commit": commit(),
-        "cpu": cpu_model(), "threads": torch.get_num_threads()}
+        "num_elites": mcfg.overrides.get("num_elites"), "versions": versions(),
+        **provenance(), "threads": torch.get_num_threads()}
     (args.out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
 
 
