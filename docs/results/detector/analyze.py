@@ -67,21 +67,23 @@ def lines(directory: Path) -> list[dict]:
     return [json.loads(t) for t in (directory / "metrics.jsonl").read_text().splitlines()]
 
 
-def looks_of(task_lines: list[dict], every: int = 10) -> list[list[tuple[int, int, dict]]]:
+def looks_of(task_lines: list[dict]) -> list[list[tuple[int, int, dict]]]:
     """Per episode of one task (alarms off, no drift), each look's (step, transitions scored,
     factor -> log Bayes factor, or ``None`` where the sum was clipped at 0): a sum above 0 is
-    the last one plus the look's factor; a first look also scores what the episode before
-    left after its last look."""
+    the last one plus the look's factor; a look scores the transitions since the last look,
+    and a first look also what the episode before left after its last (at any
+    ``adapt.every``)."""
     out, last, left = [], None, 0
     for m in sorted(task_lines, key=lambda m: m["episode"]):
-        episode = []
+        episode, seen = [], 0
         for look in m["change_scores"]:
             sums = {k: v for k, v in look.items() if k != "step"}
             last = last or dict.fromkeys(sums, 0.0)
             factors = {k: sums[k] - last[k] if sums[k] > 0 else None for k in sums}
-            episode.append((look["step"], every + left if not episode else every, factors))
-            last = sums
-        left = m["steps"] % every
+            episode.append((look["step"], look["step"] - seen + (left if not episode else 0),
+                            factors))
+            last, seen = sums, look["step"]
+        left = m["steps"] - seen + (left if not episode else 0)
         out.append(episode)
     return out
 

@@ -1,10 +1,12 @@
 """The `cpu` default over 16 and 30 rounds: the training curve, its blocks, the stuck
 episodes, the model's diagnostics and the first validation episode.
 
-    python docs/results/long_fits/report.py RUNS_DIR
+    python docs/results/long_fits/report.py RUNS_DIR [--settings SETTINGS_DIR]
 
 ``RUNS_DIR`` holds fits named ``sSEED_rROUNDS`` (``docs/results/long_fits/run.sh``), each with
-``adapt/validation`` (one episode per task). Per fit:
+``adapt/validation`` (one episode per task), or, with ``--settings``, the copies of each fit
+that ``docs/results/adapt_settings/sweep.sh`` adapted there (``sSEED_rROUNDS_VARIANT``), one
+column per variant. Per fit:
 
 - the mean oracle fraction of each round's planned episodes (training tasks), its mean over
   rounds 1-16 and over rounds 14-16 (the last 3 of 16); for fits of more rounds, rounds 11-16
@@ -19,10 +21,10 @@ episodes, the model's diagnostics and the first validation episode.
 
 from __future__ import annotations
 
+import argparse
 import json
 import re
 import statistics
-import sys
 from pathlib import Path
 
 from ghp_pyro.claims import t_interval
@@ -92,18 +94,31 @@ def fmt(x: float | None, spec: str = ".3f") -> str:
     return "-" if x is None else format(x, spec)
 
 
-def main(root: Path) -> None:
+def validation_by_variant(settings: Path, run: str) -> dict[str, float | None]:
+    """Variant -> the first validation episode of ``run``'s copy adapted under it."""
+    return {copy.name[len(run) + 1:]: first_validation_episode(copy)
+            for copy in sorted(settings.glob(f"{run}_*"))}
+
+
+def main(root: Path, settings: Path | None = None) -> None:
     fits = {}
     for run in sorted(root.iterdir()):
         match = re.fullmatch(r"s(\d+)_r(\d+)", run.name)
         if match and (run / "summary.json").exists():
             fits[int(match[1]), int(match[2])] = describe(run)
-    print("| seed | rounds | oracle fraction by round | mean 1-16 | 14-16 | first validation ep. |")
-    print("|---:|---:|---|---:|---:|---:|")
+            if settings is not None:
+                for variant, value in validation_by_variant(settings, run.name).items():
+                    fits[int(match[1]), int(match[2])][f"validation_first_{variant}"] = value
+    columns = sorted({k for f in fits.values() for k in f if k.startswith("validation_first_")})
+    columns = columns if settings is not None else ["validation_first"]
+    names = [c.removeprefix("validation_first").lstrip("_") for c in columns]
+    print("| seed | rounds | oracle fraction by round | mean 1-16 | 14-16 | "
+          + " | ".join(f"first validation ep. {n}".rstrip() for n in names) + " |")
+    print("|---:|---:|---|---:|---:|" + "---:|" * len(columns))
     for (seed, n), f in sorted(fits.items()):
         curve = " ".join(f"{x:.2f}" for x in f["rounds"].values())
         print(f"| {seed} | {n} | {curve} | {fmt(f['mean16'])} | {fmt(f['last3_of16'])} | "
-              f"{fmt(f['validation_first'])} |")
+              + " | ".join(fmt(f.get(c)) for c in columns) + " |")
     print()
     print("| seed | rounds | block | mean | stuck | the others | reward NLL | optimism |")
     print("|---:|---:|---|---:|---:|---:|---:|---:|")
@@ -116,8 +131,9 @@ def main(root: Path) -> None:
     if len(sixteen) > 1:
         for key, label in (("mean16", "mean over rounds 1-16"),
                            ("last3_of16", "mean over rounds 14-16"),
-                           ("validation_first", "first validation episode")):
-            values = [f[key] for f in sixteen.values() if f[key] is not None]
+                           *((c, f"first validation episode {n}".rstrip())
+                             for c, n in zip(columns, names))):
+            values = [f[key] for f in sixteen.values() if f.get(key) is not None]
             if len(values) > 1:
                 mean, lo, hi = t_interval(values)
                 print(f"16 rounds, {label}, seeds {sorted(sixteen)}: "
@@ -131,4 +147,9 @@ def main(root: Path) -> None:
 
 
 if __name__ == "__main__":
-    main(Path(sys.argv[1]))
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", type=Path, help="the fits, sSEED_rROUNDS")
+    parser.add_argument("--settings", type=Path, default=None,
+                        help="sweep.sh's copies of the fits, sSEED_rROUNDS_VARIANT")
+    args = parser.parse_args()
+    main(args.runs, args.settings)
