@@ -185,15 +185,23 @@ def storage(episodes: int, steps: int, obs_dim: int, act_dim: int, directory: st
               help="Sizes of the round.")
 @click.option("--seed", type=SEED, default=0, show_default=True,
               help="Run seed.")
+@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
+              help="Override one setting of the preset, as fit's --set does, e.g. --set "
+                   "train.steps=500; repeatable.")
 @threads_option
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
-def fit_round(env: str, structure: str, preset_name: str, seed: int, as_json: bool) -> None:
+def fit_round(env: str, structure: str, preset_name: str, seed: int, sets: tuple[str, ...],
+              as_json: bool) -> None:
     """One round of a fit: training, then one planned episode of every training task in
     lockstep, with the time of each part, tasks per second and the planner's GFLOP/s."""
     from ghp_pyro.benchmarks.fit import bench_fit
+    from ghp_pyro.config import parse_sets, resolve
 
+    with user_errors():  # a bad --set: one line, before any work
+        settings = parse_sets(sets)
+        resolve(env, preset_name, None, settings, structure=structure, seed=seed)
     click.echo(f"one {preset_name}-preset round of {structure} on {env} ...", err=True)
-    r = bench_fit(env, structure, preset_name, seed)
+    r = bench_fit(env, structure, preset_name, seed, settings)
     if as_json:
         click.echo(json.dumps(r))
         return

@@ -69,6 +69,7 @@ def test_unknown_env_is_one_line_exit_2():
     (["bench", "svi", "--hidden", "wide"], "expected sizes >= 1"),
     (["bench", "planner", "--ensemble", "0"], "0 is not in the range x>=1"),
     (["bench", "fit", "--seed", "-1"], "-1 is not in the range x>=0"),
+    (["bench", "fit", "--set", "train.stepz=5"], "unknown key(s) stepz in config.train"),
     # checked before mbrl-lib is imported (it is not installed here): its 20 particles
     (["bench", "mbrl", "--mbrl-ensemble-size", "3"],
      "invalid --mbrl-ensemble-size 3: mbrl-lib splits its 20 particles evenly over the 3 "
@@ -78,6 +79,18 @@ def test_bad_bench_sizes_are_one_line_exit_2(args, message):
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 2 and message in result.output, result.output
     assert len(result.output.strip().splitlines()) == 1, result.output
+
+
+def test_bench_fit_times_a_round_under_the_settings_given():
+    result = CliRunner().invoke(main, [
+        "bench", "fit", "--preset", "smoke", "--structure", "specialist", "--set",
+        "train.specialist_steps=3", "--set", "loop.episode_steps=6", "--threads", "1",
+        "--json"])
+    assert result.exit_code == 0, result.output
+    r = json.loads(result.output.strip().splitlines()[-1])
+    assert r["settings"] == {"train": {"specialist_steps": 3}, "loop": {"episode_steps": 6}}
+    assert r["train_steps"] == 3 * r["tasks"]  # each task's model its own 3 steps
+    assert r["episode_steps"] == 6 and 0 < r["env_steps"] <= 6 * r["tasks"]
 
 
 @pytest.mark.parametrize(("args", "message", "command"), [

@@ -20,7 +20,7 @@ import pyro
 import torch
 
 from ghp_pyro.buffer import ReplayBuffer
-from ghp_pyro.config import preset
+from ghp_pyro.config import resolve
 from ghp_pyro.envs.families import get_family
 from ghp_pyro.episodes import env_dims, reseed, run_tasks, seed_for
 from ghp_pyro.learners import make_learner
@@ -45,15 +45,19 @@ def _roofline(members: int, rows: int, width: int, repeats: int = 20) -> float:
 
 
 def bench_fit(env: str = "cartpole-swingup", structure: str = "structured",
-              preset_name: str = "cpu", seed: int = 0) -> dict[str, Any]:
+              preset_name: str = "cpu", seed: int = 0,
+              sets: dict[str, Any] | None = None) -> dict[str, Any]:
     """Time one round of a fit of ``structure`` on ``env`` at ``preset_name``.
+
+    :param sets: settings over the preset's, as ``fit --set`` takes them
+        (:func:`~ghp_pyro.config.parse_sets`), e.g. ``{"train": {"steps": 500}}``.
 
     :return: ``train_s``, ``plan_s``, ``env_s``, ``other_s``, ``round_s`` (their sum),
         ``tasks``, ``tasks_per_s`` (planned episodes per second of the round), ``env_steps``,
         ``planning_steps`` (lockstep calls), ``planner_gflop_per_s``, ``roofline_gflop_per_s``
         and ``roofline_fraction`` at the batched shape, and the machine.
     """
-    cfg = preset(env, preset_name, structure=structure, seed=seed)
+    cfg = resolve(env, preset_name, None, sets, structure=structure, seed=seed)
     pyro.clear_param_store()
     family = get_family(cfg.env)
     tasks = family.split("train", cfg.split_seed)
@@ -117,15 +121,18 @@ def bench_fit(env: str = "cartpole-swingup", structure: str = "structured",
     rows = (1 if cfg.structure == "specialist" else len(tasks)) * p.population * p.particles // e
     roof = _roofline(members, rows, max(cfg.model.dynamics_hidden))
     round_s = train_s + episode_s
+    steps = cfg.train.steps
+    if cfg.structure == "specialist":  # each task's model takes its own steps
+        steps = len(tasks) * (cfg.train.specialist_steps or steps)
     return {
         "env": cfg.env, "structure": cfg.structure, "preset": cfg.preset, "seed": seed,
         "tasks": len(tasks), "episode_steps": cfg.loop.episode_steps,
-        "train_steps": cfg.train.steps,
+        "train_steps": steps, "settings": sets or {},
         "train_s": train_s, "plan_s": plan_s, "env_s": env_s,
         "other_s": episode_s - plan_s - env_s, "round_s": round_s,
         "tasks_per_s": len(tasks) / round_s,
         "env_steps": sum(len(ep) for ep in episodes), "planning_steps": calls,
-        "train_ms_per_step": 1000 * train_s / cfg.train.steps,
+        "train_ms_per_step": 1000 * train_s / steps,
         "plan_ms_per_step": 1000 * plan_s / max(1, calls),
         "planner_gflop_per_s": planner_gflops,
         "roofline_shape": [members, rows, max(cfg.model.dynamics_hidden),
