@@ -45,7 +45,7 @@ def planned_episodes(run: Path) -> dict[int, list[dict]]:
 
 def first_validation_episode(run: Path) -> float | None:
     path = run / "adapt" / "validation" / "metrics.jsonl"
-    if not path.exists():
+    if not (path.parent / "summary.json").exists():  # none, or an adaptation not finished
         return None
     first: dict[str, dict] = {}
     for line in path.read_text().splitlines():
