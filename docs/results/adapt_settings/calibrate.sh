@@ -24,9 +24,11 @@ for seed in "${seeds[@]}"; do
     grep -q "^  lr_multiplier: 50$" "$copy.tmp/config.yaml" && grep -q "^  every: 5$" "$copy.tmp/config.yaml"
     mv "$copy.tmp" "$copy"
   fi
-  [ -f "$copy/adapt/train_factor_cusum_threshold-1e+09_from-1/summary.json" ] ||
+  # (a directory names the detector where it is not the config's default)
+  compgen -G "$copy/adapt/train_factor*_threshold-1e+09_from-1/summary.json" > /dev/null ||
     "$ghp" adapt --run-dir "$copy" --task train --episodes 3 --on-change factor "${off[@]}"
-  [ -f "$copy/adapt/train_switch-2@50-goal_x-0.0_continue_cusum_threshold-1e+09_from-1/summary.json" ] ||
+  compgen -G "$copy/adapt/train_switch-2@50-goal_x-0.0_continue*_threshold-1e+09_from-1/summary.json" \
+    > /dev/null ||
     "$ghp" adapt --run-dir "$copy" --task train --episodes 2 --switch 2@50:goal_x=0.0 \
       --on-change continue "${off[@]}"
 done
