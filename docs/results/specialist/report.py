@@ -27,7 +27,7 @@ WITHIN = 0.02
 def describe(run: Path) -> dict:
     rounds: dict[int, list[float]] = {}
     stops: dict[int, float] = {}  # a round's mean over the task models, on its every episode
-    for m in RunDir(run).read_scored_metrics():
+    for m in RunDir(run).read_metrics():  # as the fit scored each episode (paired oracle)
         if m["phase"] == "train":
             if m["oracle_fraction"] is not None:
                 rounds.setdefault(m["round"] + 1, []).append(m["oracle_fraction"])

@@ -24,12 +24,17 @@ STRUCTURES = ("structured", "joint", "generalist")
 MARGIN = 0.05
 
 
-def rounds_of(run: Path) -> dict[int, list[float]]:
+def rounds_of(run: Path, as_protocol: bool) -> dict[int, list[float]]:
     """Round (from 1) -> the oracle fractions of its planned episodes; a run that records no
-    ``round`` (the first protocol's) plays its tasks in order, one episode each a round. A
-    task whose oracle failed has no fractions (``RunDir.read_scored_metrics``, as the
-    protocol's verdicts read them)."""
-    rows = RunDir(run).read_scored_metrics()
+    ``round`` (the first protocol's) plays its tasks in order, one episode each a round.
+
+    ``as_protocol``: a task whose oracle failed has no fractions at all
+    (``RunDir.read_scored_metrics``, as the protocol's verdicts read its runs, whose oracle
+    was one per task). Otherwise each episode's fraction as the fit scored it against its
+    paired oracle (``None`` where that one failed), as ``long_fits/report.py`` reads it:
+    ``read_scored_metrics`` would drop a whole task for one paired oracle that failed."""
+    rd = RunDir(run)
+    rows = rd.read_scored_metrics() if as_protocol else rd.read_metrics()
     tasks = len({r["task"] for r in rows if r["phase"] == "random"})
     planned = [r for r in rows if r["phase"] == "train"]
     out: dict[int, list[float]] = {}
@@ -40,15 +45,16 @@ def rounds_of(run: Path) -> dict[int, list[float]]:
     return out
 
 
-def measures(run: Path) -> tuple[float, float]:
+def measures(run: Path, as_protocol: bool) -> tuple[float, float]:
     """The mean over rounds 1-16 and over rounds 14-16 of the round's mean oracle fraction."""
-    per_round = {k: statistics.mean(v) for k, v in rounds_of(run).items() if k <= 16}
+    per_round = {k: statistics.mean(v) for k, v in rounds_of(run, as_protocol).items()
+                 if k <= 16}
     return (statistics.mean(per_round.values()),
             statistics.mean(per_round[k] for k in (14, 15, 16)))
 
 
-def seeds_of(runs: dict[int, Path]) -> dict[int, tuple[float, float]]:
-    return {seed: measures(run) for seed, run in sorted(runs.items())
+def seeds_of(runs: dict[int, Path], as_protocol: bool) -> dict[int, tuple[float, float]]:
+    return {seed: measures(run, as_protocol) for seed, run in sorted(runs.items())
             if (run / "summary.json").exists()}
 
 
@@ -65,10 +71,10 @@ def main(root: Path, protocol: Path) -> None:
     means = {}
     for structure in STRUCTURES:
         ours = seeds_of({int(m[1]): run for run in sorted((root / structure).glob("s*_r16"))
-                         if (m := re.fullmatch(r"s(\d+)_r16", run.name))})
+                         if (m := re.fullmatch(r"s(\d+)_r16", run.name))}, False)
         theirs = seeds_of({int(m[1]): run for run in sorted(protocol.glob(
             f"cartpole-swingup_{structure}_seed*"))
-            if (m := re.fullmatch(rf"cartpole-swingup_{structure}_seed(\d+)", run.name))})
+            if (m := re.fullmatch(rf"cartpole-swingup_{structure}_seed(\d+)", run.name))}, True)
         for label, fits in (("first protocol", theirs), ("cpu defaults", ours)):
             if not fits:
                 continue
