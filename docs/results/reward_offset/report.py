@@ -5,12 +5,16 @@
 
 ``BASELINE_DIR/sSEED_r16`` are fits at the default (``docs/results/long_fits/runs``);
 ``VARIANT_DIR/sSEED_r16_log12`` the same seeds with ``model.reward_log_offset: 1e-12``
-(``run.sh``). Why: on the unseen seeds' fits the planned episodes of the long-pole tasks
-(0.9 m) are the ones that stay at 0 of the oracle, with the planner's predicted return over
-its horizon exactly 0; 55% of those tasks' transitions have a reward below 1e-12 and 66% below
-1e-6, against 9% below 1e-6 for the short pole (0.5 m): with the pole hanging, the tip is 1.8 m
-from the goal and the reward ``exp(-d^2 / (2 * 0.25^2))`` is about 6e-12, so ``log(r + 1e-6)``
-is flat over the lower half of the long pole's swing and the planner ranks nothing there.
+(``run.sh``). Why: in the committed 16-round fits of pilots 300-302 at the default, rounds
+9-16, 27 of the 29 planned episodes stuck below 0.05 of the oracle are the long pole's (0.9 m;
+6, 12 and 9 of its 22-24 episodes a seed), and in every stuck episode the planner's predicted
+return over its horizon is below 0.01 (``predicted_return_h``): it sees no reward anywhere it
+can reach. Of those fits' long-pole transitions 59-68% have a reward below 1e-6 and 46-56%
+below 1e-12, against 8-9% below 1e-6 for the short pole (0.5 m). The long pole's tip hangs
+1.8 m from the goal, where the reward ``exp(-d^2 / (2 * 0.25^2))`` is about 6e-12 (2e-6 with
+the pole level): ``log(r + 1e-6)`` is flat over the lower half of its swing and ranks nothing
+there. (The pattern was first seen in the unseen seeds'
+training tasks; the counts here are the pilots'.)
 
 The rule, fixed before the variant's runs: ``log12`` becomes the ``cpu`` default if, in every
 seed, both its mean oracle fraction over rounds 1-16 and over rounds 14-16 (the planned
