@@ -33,12 +33,16 @@ BLOCKS = ((1, 8), (9, 16), (17, 24), (25, 30))
 STUCK = 0.05
 
 
-def planned_episodes(run: Path) -> dict[int, list[dict]]:
-    """Round (from 1) -> that round's planned training episodes."""
+def planned_episodes(run: Path, max_fraction: float | None = None) -> dict[int, list[dict]]:
+    """Round (from 1) -> that round's planned training episodes; with ``max_fraction``, an
+    oracle fraction above it counts as none (its paired oracle taken as failed)."""
     out: dict[int, list[dict]] = {}
     for line in (run / "metrics.jsonl").read_text().splitlines():
         row = json.loads(line)
         if row["phase"] == "train" and row.get("round") is not None:
+            fraction = row["oracle_fraction"]
+            if max_fraction is not None and fraction is not None and fraction > max_fraction:
+                row["oracle_fraction"] = None
             out.setdefault(row["round"] + 1, []).append(row)
     return out
 
@@ -59,8 +63,8 @@ def mean_of(values: list[float]) -> float:
     return statistics.mean(values) if values else float("nan")
 
 
-def describe(run: Path) -> dict:
-    rounds = planned_episodes(run)
+def describe(run: Path, max_fraction: float | None = None) -> dict:
+    rounds = planned_episodes(run, max_fraction)
     per_round = {k: mean_of([r["oracle_fraction"] for r in v if r["oracle_fraction"] is not None])
                  for k, v in sorted(rounds.items())}
     diagnostics = {r["round"] + 1: r for r in json.loads((run / "summary.json").read_text())
@@ -100,12 +104,12 @@ def validation_by_variant(settings: Path, run: str) -> dict[str, float | None]:
             for copy in sorted(settings.glob(f"{run}_*"))}
 
 
-def main(root: Path, settings: Path | None = None) -> None:
+def main(root: Path, settings: Path | None = None, max_fraction: float | None = None) -> None:
     fits = {}
     for run in sorted(root.iterdir()):
         match = re.fullmatch(r"s(\d+)_r(\d+)", run.name)
         if match and (run / "summary.json").exists():
-            fits[int(match[1]), int(match[2])] = describe(run)
+            fits[int(match[1]), int(match[2])] = describe(run, max_fraction)
             if settings is not None:
                 for variant, value in validation_by_variant(settings, run.name).items():
                     fits[int(match[1]), int(match[2])][f"validation_first_{variant}"] = value
@@ -151,5 +155,9 @@ if __name__ == "__main__":
     parser.add_argument("runs", type=Path, help="the fits, sSEED_rROUNDS")
     parser.add_argument("--settings", type=Path, default=None,
                         help="sweep.sh's copies of the fits, sSEED_rROUNDS_VARIANT")
+    parser.add_argument("--max-fraction", type=float, default=None,
+                        help="a sensitivity check, not the measure: a training episode's "
+                             "oracle fraction above this counts as none, as if its paired "
+                             "oracle had failed (one that swings up from few starts)")
     args = parser.parse_args()
-    main(args.runs, args.settings)
+    main(args.runs, args.settings, args.max_fraction)
