@@ -434,8 +434,7 @@ CARTPOLE = TaskFamily(
     true_model=_cartpole_models,
     preset_overrides={
         # The swing-up's reward is a narrow bump: a constant-variance reward net fits it (a
-        # heteroscedastic one explains it away), log(r + 1e-12) ranks its tiny far field,
-        # down to the long pole hanging (a reward of about 6e-12).
+        # heteroscedastic one explains it away), log(r + 1e-12) ranks its far field (~6e-12).
         "smoke": {"model": {"heteroscedastic_reward": False}},
         "cpu": {"model": {"reward_hidden": (64, 64), "heteroscedastic_reward": False,
                           "reward_log_offset": 1e-12}},  # docs/RESULTS.md
