@@ -13,8 +13,8 @@ can reach. Of those fits' long-pole transitions 59-68% have a reward below 1e-6 
 below 1e-12, against 8-9% below 1e-6 for the short pole (0.5 m). The long pole's tip hangs
 1.8 m from the goal, where the reward ``exp(-d^2 / (2 * 0.25^2))`` is about 6e-12 (2e-6 with
 the pole level): ``log(r + 1e-6)`` is flat over the lower half of its swing and ranks nothing
-there. (The pattern was first seen in the unseen seeds'
-training tasks; the counts here are the pilots'.)
+there. (The pattern was first seen in the unseen seeds' training tasks; the counts here are
+the pilots'.)
 
 The rule, fixed before the variant's runs: ``log12`` becomes the ``cpu`` default if, in every
 seed, both its mean oracle fraction over rounds 1-16 and over rounds 14-16 (the planned
@@ -26,19 +26,19 @@ t-interval over seeds.
 from __future__ import annotations
 
 import argparse
-import json
 import re
 import statistics
 from pathlib import Path
 
 from ghp_pyro.claims import t_interval
+from ghp_pyro.run_dir import RunDir
 
 POLES = ("0.5", "0.7", "0.9")
 
 
 def planned(run: Path) -> list[dict]:
-    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-    return [r for r in rows if r["phase"] == "train" and r.get("round") is not None]
+    return [r for r in RunDir(run).read_metrics()  # as the fit scored each episode
+            if r["phase"] == "train" and r.get("round") is not None]
 
 
 def pole_of(task: str) -> str:
