@@ -10,8 +10,9 @@
 # or adaptation already finished is skipped, a fit begun is resumed.
 #   docs/results/unseen_seeds/run.sh RUNS_DIR [SEED...]     (default seeds 200-204)
 # RUNS_DIR/STRUCTURE/sSEED_rROUNDS gets each fit, RUNS_DIR/validation_settings the copies. The
-# committed runs (docs/results/unseen_seeds/runs, without checkpoints or transitions:
-# scripts/copy_run_files.sh) ran in two queues side by side, --threads 1 each.
+# committed runs (without checkpoints or transitions: scripts/copy_run_files.sh) ran in two
+# queues side by side, --threads 1 each: runs_1e-12 at the cpu default (the reward's log
+# offset 1e-12), runs at the offset before (1e-6).
 set -euo pipefail
 [[ $# -ge 1 ]] || { echo "usage: run.sh RUNS_DIR [SEED...]" >&2; exit 2; }
 root=$1; shift
