@@ -223,12 +223,12 @@ def fit(env_name, structure, preset_name, seed, run_dir, device, config_file, se
               help="The detector's threshold, with --switch or --on-change: nll, the standard "
                    "errors by which a net's latest window must be explained worse (default: "
                    "adapt.change_threshold, 5); cusum, the nats a factor's cumulative log "
-                   "Bayes factor must pass (default: adapt.cusum_threshold, 750; it looks from "
-                   "a task's adapt.cusum_from_episode, 2).")
+                   "Bayes factor must pass (default: adapt.cusum_threshold, 750, or 200 in the "
+                   "cartpole cpu preset; it looks from a task's adapt.cusum_from_episode, 2).")
 @click.option("--cusum-drift", type=click.FloatRange(min=0), default=None,
               help="cusum: nats per transition taken off each look's log Bayes factor "
                    "before it is summed (Page's reference value; default: adapt.cusum_drift, "
-                   "0).")
+                   "0, or 20 in the cartpole cpu preset).")
 @click.option("--cusum-from-episode", type=click.IntRange(min=1), default=None,
               help="cusum: the episode of a task (from 1) from which the detector looks "
                    "(default: adapt.cusum_from_episode, 2: in the first, the posterior is "
@@ -240,7 +240,8 @@ def adapt(run_dir, split, episodes, device, quiet, switches, on_change, detector
     Fresh test-task latents start at the prior; every adapt.every steps, adapt.iterations SVI
     iterations at adapt.lr_multiplier times the training learning rate on the task's data so
     far, planning with the done penalty adapt.done_penalty (the run's config; the paper's
-    values are the default: 10, 100, 5x and -100). Writes adapt/<split>/metrics.jsonl and
+    values are the default: 10, 100, 5x and -100; the cartpole cpu preset adapts every
+    5 steps at 50x). Writes adapt/<split>/metrics.jsonl and
     summary.json in the run directory; with --switch or --on-change,
     adapt/<split>_<schedule>/, with posterior_trace.png (the switch marked).
     """

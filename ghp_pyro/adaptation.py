@@ -2,10 +2,11 @@
 
 Perez, Such, Karaletsos, AAAI 2020, Section 3.3: on an unseen task, a fresh test latent starts
 at the prior and, with the nets frozen, every ``adapt.every`` steps ``adapt.iterations`` SVI
-steps on the task's data so far at ``adapt.lr_multiplier`` (5x) the training learning rate
-fit its guide, while the agent plans with the done penalty of the test phase (-100). The
-posterior and the data carry over between a task's episodes. The Specialist meets the task
-with a model learned from scratch instead (:mod:`ghp_pyro.learners`).
+steps on the task's data so far at ``adapt.lr_multiplier`` the training learning rate (the
+paper's 5x; the cartpole family's ``cpu`` preset 50x every 5 steps) fit its guide, while the
+agent plans with the done penalty of the test phase (-100). The posterior and the data carry
+over between a task's episodes. The Specialist meets the task with a model learned from
+scratch instead (:mod:`ghp_pyro.learners`).
 """
 
 from __future__ import annotations

@@ -118,8 +118,10 @@ class AdaptConfig:
     :param cusum_threshold: ``cusum``: an alarm when a factor's cumulative log Bayes factor
         (less the drift) passes this many nats. The defaults of the threshold, the drift and
         the first episode were chosen on the training tasks of two ``cpu`` fits of the
-        cartpole family (its log-scale reward), for at most 5% of episodes without a change
-        to alarm (``docs/results/detector/``); another family or budget calibrates its own.
+        cartpole family (its log-scale reward) adapting at 5x every 10 steps, for at most 5%
+        of episodes without a change to alarm (``docs/results/detector/``); that family's
+        ``cpu`` preset, at 50x every 5, has its own (drift 20, 200 nats); another family or
+        budget calibrates its own.
     :param cusum_drift: ``cusum``: nats per transition taken off each look's log Bayes factor
         before it is summed (Page's reference value): the evidence for a change that a
         window shows without one, as the latents absorb what the nets get wrong.

@@ -403,8 +403,7 @@ def _cartpole_models(tasks: list[Task], env: gym.Env) -> KnownModel:
             lambda o, a, o2, z, chosen: cartpole_reward(o, a, o2, eta[chosen], mode=mode))
 
 
-# The Ant families' presets (shared by both): the cpu preset a reduced budget, a smoke test of
-# the method rather than a reproduction (docs/RESULTS.md).
+# The Ant families' presets: the cpu one a smoke test of the method, not a reproduction.
 _ANT_PRESETS: dict[str, dict[str, Any]] = {
     "cpu": {
         "model": {"dynamics_hidden": (128, 128)},
@@ -436,8 +435,11 @@ CARTPOLE = TaskFamily(
         # The swing-up's reward is a narrow bump: a constant-variance reward net fits it (a
         # heteroscedastic one explains it away), log(r + 1e-12) ranks its far field (~6e-12).
         "smoke": {"model": {"heteroscedastic_reward": False}},
+        # Test time: 50x the training step every 5 steps, and the cusum calibrated under it.
         "cpu": {"model": {"reward_hidden": (64, 64), "heteroscedastic_reward": False,
-                          "reward_log_offset": 1e-12}},  # docs/RESULTS.md
+                          "reward_log_offset": 1e-12},
+                "adapt": {"lr_multiplier": 50.0, "every": 5, "cusum_threshold": 200.0,
+                          "cusum_drift": 20.0}},  # docs/RESULTS.md
         "paper": {"loop": {"rounds": 15, "episode_steps": 200}},
     },
 )
@@ -465,15 +467,13 @@ CRIPPLED_LEG_DIRECTION_ANT = TaskFamily(
     preset_overrides=_ANT_PRESETS,
 )
 
-FAMILIES: dict[str, TaskFamily] = {
-    f.name: f for f in (CARTPOLE, DIRECTION_ANT, CRIPPLED_LEG_DIRECTION_ANT)
-}
+FAMILIES: dict[str, TaskFamily] = {f.name: f for f in (CARTPOLE, DIRECTION_ANT,
+                                                          CRIPPLED_LEG_DIRECTION_ANT)}
 
 
 class FamilyFinder:
-    """Where :func:`get_family` looks beyond the package's families (in :data:`FINDERS`):
-    ``find(name)`` gives a family or ``None`` (a bad one raises :class:`TaskError`), and
-    ``names()`` what it offers, for an error's valid choices."""
+    """Where :func:`get_family` looks beyond the package's families (:data:`FINDERS`): ``find``
+    gives a family or ``None`` (a bad one raises :class:`TaskError`), ``names`` its choices."""
 
     def find(self, name: str) -> TaskFamily | None: ...
 
