@@ -16,14 +16,7 @@ ghp=${GHP_PYRO:-ghp-pyro}
 off=(--detector cusum --change-threshold 1e9 --cusum-from-episode 1 --threads 1 --quiet)
 for seed in "${seeds[@]}"; do
   copy=$out/seed$seed
-  if [ ! -f "$copy/config.yaml" ]; then
-    mkdir -p "$copy.tmp"
-    cp "$fits/seed$seed"/{checkpoint.pt,config.yaml,metrics.jsonl,summary.json,oracle.json} "$copy.tmp/"
-    sed -i -E "/^adapt:/,/^[a-z]/{s/^  lr_multiplier: .*/  lr_multiplier: 50/;s/^  every: .*/  every: 5/}" \
-      "$copy.tmp/config.yaml"
-    grep -q "^  lr_multiplier: 50$" "$copy.tmp/config.yaml" && grep -q "^  every: 5$" "$copy.tmp/config.yaml"
-    mv "$copy.tmp" "$copy"
-  fi
+  "$(dirname "$0")/copy_at.sh" "$fits/seed$seed" "$copy" 50 5
   # (a directory names the detector where it is not the config's default)
   compgen -G "$copy/adapt/train_factor*_threshold-1e+09_from-1/summary.json" > /dev/null ||
     "$ghp" adapt --run-dir "$copy" --task train --episodes 3 --on-change factor "${off[@]}"

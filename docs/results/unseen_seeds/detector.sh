@@ -22,14 +22,7 @@ for seed in 300 301; do
 done
 for seed in "$@"; do
   copy=$out/seed$seed
-  if [ ! -f "$copy/config.yaml" ]; then
-    rm -rf "$copy.tmp" && mkdir -p "$copy.tmp"
-    cp "$fits/s${seed}_r16"/{checkpoint.pt,config.yaml,metrics.jsonl,summary.json,oracle.json} "$copy.tmp/"
-    sed -i -E "/^adapt:/,/^[a-z]/{s/^  lr_multiplier: .*/  lr_multiplier: 50/;s/^  every: .*/  every: 5/}" \
-      "$copy.tmp/config.yaml"
-    grep -q "^  lr_multiplier: 50$" "$copy.tmp/config.yaml" && grep -q "^  every: 5$" "$copy.tmp/config.yaml"
-    mv "$copy.tmp" "$copy"
-  fi
+  "$here/../adapt_settings/copy_at.sh" "$fits/s${seed}_r16" "$copy" 50 5
   compgen -G "$copy/adapt/validation_factor*/summary.json" > /dev/null ||
     "$ghp" adapt --run-dir "$copy" --task validation --episodes 5 --on-change factor \
       "${cusum[@]}" --threads 1 --quiet
