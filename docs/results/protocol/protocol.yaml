@@ -9,3 +9,6 @@ train:
   specialist_steps: 300   # per task model and round: twice the shared model's per transition
 adapt:
   lr_multiplier: 50   # chosen on the validation split (docs/results/protocol/validation.py)
+  every: 10           # the cpu preset's test-time settings when the protocol ran
+  cusum_threshold: 750.0
+  cusum_drift: 0.0
