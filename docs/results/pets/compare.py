@@ -3,10 +3,11 @@
     python docs/results/pets/compare.py PETS_DIR...
 
 Each ``PETS_DIR`` is an output of ``docs/results/pets/pets.py``; its ``summary.json`` names the
-fit it played (``pets_of``, a Specialist's usually), whose planned episodes on the same tasks
-are the other side. Per pair: the oracle fraction per round (mean over the tasks), and the
-mean over the last 3 planned episodes of each task; then, per reward (true, learned), the fit
-minus PETS over the seeds with Student's t interval (whole seeds as the units).
+fit it played (``pets_of``, a Specialist's usually; absolute or relative to ``PETS_DIR``),
+whose planned episodes on the same tasks are the other side. Per pair: the oracle fraction
+per round (mean over the tasks), and the mean over the last 3 planned episodes of each task;
+then, per reward (true, learned), the fit minus PETS over the seeds with Student's t interval
+(whole seeds as the units).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ def main(dirs: list[Path]) -> None:
     rows = []
     for out in dirs:
         summary = json.loads((out / "summary.json").read_text())
-        fit = Path(summary["pets_of"])
+        fit = out / summary["pets_of"]  # absolute, or relative to the PETS run
         mine = fit_rounds(fit, set(summary["tasks"]))[:len(summary["rounds"])]
         structure = next(line.split(":", 1)[1].strip() for line in
                          (fit / "config.yaml").read_text().splitlines()
