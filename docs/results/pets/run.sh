@@ -10,7 +10,8 @@
 # depend on each other's results. GHP_PYRO names the ghp-pyro command (default: the one on
 # the PATH), MBRL_PYTHON the python of the venv with mbrl 0.2.0 (pets.py's docstring;
 # default /work/mbrl-venv/bin/python), TASKS the tasks PETS plays (default 4: a PETS round
-# plans one task at a time). A fit or PETS run finished is skipped.
+# plans one task at a time), REWARDS the rewards to run (default "learned true"; one each in
+# two shells shares two cores evenly). A fit or PETS run finished is skipped.
 set -euo pipefail
 [[ $# -ge 1 ]] || { echo "usage: run.sh RUNS_DIR [SEED...]" >&2; exit 2; }
 root=$1; shift
@@ -18,9 +19,10 @@ seeds=("$@"); [[ ${#seeds[@]} -gt 0 ]] || seeds=(200 201 202)
 ghp=${GHP_PYRO:-ghp-pyro}
 mbrl_python=${MBRL_PYTHON:-/work/mbrl-venv/bin/python}
 tasks=${TASKS:-4}
+read -ra rewards <<< "${REWARDS:-learned true}"
 here=$(dirname "$0")
 for seed in "${seeds[@]}"; do
-  for reward in learned true; do
+  for reward in "${rewards[@]}"; do
     fit=$root/specialist_$reward/s$seed pets=$root/pets_$reward/s$seed
     true_reward=false; [ "$reward" = true ] && true_reward=true
     if [ ! -f "$fit/summary.json" ]; then
