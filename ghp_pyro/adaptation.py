@@ -23,7 +23,7 @@ import torch
 from ghp_pyro.agents import Agent, make_agent
 from ghp_pyro.buffer import Context, ReplayBuffer
 from ghp_pyro.checkpoint import CheckpointError, load_checkpoint
-from ghp_pyro.config import Config
+from ghp_pyro.config import Config, training_tasks
 from ghp_pyro.envs.families import Task, TaskFamily
 from ghp_pyro.episodes import (
     FRESH_WEIGHTS_INDEX,
@@ -78,7 +78,7 @@ class FittedRun(TestableRun):
                                   f"not {cfg.env}")
         pyro.clear_param_store()
         family = run_family(rd, cfg.env)  # the run's own copy of a family file
-        tasks = family.split("train", cfg.split_seed)
+        tasks = training_tasks(cfg, family)
         env = family.make_env(tasks[0])
         built = own_structure(rd, cfg)  # the run's own copy of a structure file
         learner = make_learner(built, family, tasks, *env_dims(env))

@@ -14,7 +14,7 @@ from typing import Any
 import yaml
 
 from ghp_pyro import validation
-from ghp_pyro.envs.families import DEFAULT_ENV, get_family
+from ghp_pyro.envs.families import DEFAULT_ENV, Task, TaskFamily, get_family
 from ghp_pyro.planning import CEMConfig
 from ghp_pyro.structure import ModelConfig
 
@@ -77,15 +77,21 @@ class LoopConfig:
     :param random_episodes: random-policy episodes per training task before any training.
     :param rounds: rounds of (train, one planned episode per training task).
     :param episode_steps: steps per episode (fewer if the env terminates).
+    :param train_tasks: the first this many of the family's training tasks are the fit's
+        (``None``: all of them): a cheaper fit, e.g. a Specialist measured on a few tasks,
+        whose per-task models do not see each other's data.
     """
 
     random_episodes: int = 1
     rounds: int = 8
     episode_steps: int = 100
+    train_tasks: int | None = None
 
     def __post_init__(self) -> None:
         validation.at_least(self, 1, "random_episodes", "episode_steps")  # no training on no data
         validation.at_least(self, 0, "rounds")
+        if self.train_tasks is not None:
+            validation.at_least(self, 1, "train_tasks")
 
 
 #: What adaptation does about a detected change of a test task (:mod:`ghp_pyro.switching`).
@@ -233,6 +239,20 @@ class Config:
     @classmethod
     def load(cls, path: str | Path) -> Config:
         return cls.from_dict(read_yaml(path))
+
+
+def training_tasks(cfg: Config, family: TaskFamily) -> list[Task]:
+    """The tasks a fit of ``cfg`` plays and trains on: ``family``'s training split, cut to its
+    first ``cfg.loop.train_tasks``.
+
+    :raises ConfigError: if ``train_tasks`` asks for more tasks than the split has.
+    """
+    tasks = family.split("train", cfg.split_seed)
+    wanted = cfg.loop.train_tasks
+    if wanted is not None and wanted > len(tasks):
+        raise ConfigError(f"loop.train_tasks is {wanted}, but {family.key} has "
+                          f"{len(tasks)} training tasks; valid: 1 to {len(tasks)}")
+    return tasks if wanted is None else tasks[:wanted]
 
 
 def read_yaml(path: str | Path) -> dict[str, Any]:

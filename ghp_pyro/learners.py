@@ -24,7 +24,7 @@ import torch
 from ghp_pyro.agents import Agent, check_true_reward, make_agent
 from ghp_pyro.buffer import Context, ReplayBuffer, task_context
 from ghp_pyro.checkpoint import CheckpointError, missing_keys
-from ghp_pyro.config import Config, ConfigError
+from ghp_pyro.config import Config, ConfigError, training_tasks
 from ghp_pyro.envs.families import Task, TaskFamily
 from ghp_pyro.episodes import TaskPolicy, env_dims, reseed, seed_for
 from ghp_pyro.inference import Adapter, Trainer
@@ -361,7 +361,7 @@ def check_builds(cfg: Config, family: TaskFamily) -> None:
     :raises StructureError: saying what is wrong.
     """
     _check_settings(cfg, family)
-    tasks = family.split("train", cfg.split_seed)
+    tasks = training_tasks(cfg, family)
     env = family.make_env(tasks[0])
     try:
         make_learner(cfg, family, tasks, *env_dims(env))

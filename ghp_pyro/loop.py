@@ -24,7 +24,7 @@ import torch
 
 from ghp_pyro.buffer import EpisodeStore, ReplayBuffer
 from ghp_pyro.checkpoint import load_checkpoint, save_checkpoint
-from ghp_pyro.config import Config
+from ghp_pyro.config import Config, training_tasks
 from ghp_pyro.diagnostics import model_optimism, round_diagnostics, rounded_floats
 from ghp_pyro.envs.families import Task, TaskFamily
 from ghp_pyro.episodes import Episode, Progress, env_dims, reseed, run_tasks, seed_for
@@ -214,7 +214,7 @@ def open_fit(cfg: Config, family: TaskFamily, rd: RunDir, resume: bool) -> FitSt
     with ``metrics.jsonl`` cut back to it; else its directory started (``config.yaml``, the
     structure file it keeps, empty metrics)."""
     pyro.clear_param_store()
-    tasks = family.split("train", cfg.split_seed)
+    tasks = training_tasks(cfg, family)
     envs = {task: family.make_env(task) for task in tasks}
     reseed(seed_for(cfg, "init", 0))
     built = own_structure(rd, cfg) if resume else cfg  # the run's own copy

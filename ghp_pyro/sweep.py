@@ -28,7 +28,7 @@ from typing import Any
 
 from ghp_pyro import loop
 from ghp_pyro.adaptation import FittedRun
-from ghp_pyro.config import Config, ConfigError, check_structure_name, resolve
+from ghp_pyro.config import Config, ConfigError, check_structure_name, resolve, training_tasks
 from ghp_pyro.envs.families import TaskFamily, get_family
 from ghp_pyro.evaluation import EVALUATION_SPLITS
 from ghp_pyro.learners import check_builds
@@ -198,8 +198,8 @@ def plan_sweep(env: str | None, structures: list[str], seeds: list[int],
 
 
 def fit_episodes(cfg: Config, family: TaskFamily) -> int:
-    """The episodes of a run's fit: its schedule over the family's training tasks."""
-    return len(loop.schedule(cfg, family.split("train", cfg.split_seed)))
+    """The episodes of a run's fit: its schedule over its training tasks."""
+    return len(loop.schedule(cfg, training_tasks(cfg, family)))
 
 
 def episodes_planned(cfg: Config, family: TaskFamily) -> int:

@@ -677,3 +677,23 @@ def test_a_training_rounds_minibatches_and_its_elbo_noise_are_separate_streams(m
     learner.train(ReplayBuffer(family, tasks), 3)
     bootstrap, noise = seed_for(cfg, "bootstrap", 3), seed_for(cfg, "train", 3)
     assert bootstrap != noise and seen[0] == (bootstrap, noise)
+
+
+def test_train_tasks_fits_the_first_training_tasks_alone(tmp_path):
+    from ghp_pyro.adaptation import FittedRun
+
+    run = tmp_path / "run"
+    r = invoke("fit", "--preset", "smoke", "--structure", "specialist", "--set",
+               "loop.train_tasks=2", "--run-dir", run, "--threads", 1, "--quiet")
+    assert r.exit_code == 0, r.output
+    first_two = [str(t) for t in get_family("cartpole-swingup").split("train")[:2]]
+    metrics = read_jsonl(run / "metrics.jsonl")
+    assert [m["task"] for m in metrics] == first_two * 2  # a random episode, one round
+    assert len(FittedRun.load(run).learner.trainers) == 2  # its checkpoint: two task models
+    too_many = invoke("fit", "--preset", "smoke", "--set", "loop.train_tasks=11",
+                      "--run-dir", tmp_path / "none", "--quiet")
+    assert too_many.exit_code == 2, too_many.output
+    assert too_many.output.strip().splitlines()[-1] == (
+        "Error: loop.train_tasks is 11, but cartpole-swingup has 10 training tasks; "
+        "valid: 1 to 10")
+    assert not (tmp_path / "none").exists()

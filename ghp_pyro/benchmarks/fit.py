@@ -20,7 +20,7 @@ import pyro
 import torch
 
 from ghp_pyro.buffer import ReplayBuffer
-from ghp_pyro.config import resolve
+from ghp_pyro.config import resolve, training_tasks
 from ghp_pyro.envs.families import get_family
 from ghp_pyro.episodes import env_dims, reseed, run_tasks, seed_for
 from ghp_pyro.learners import make_learner
@@ -60,7 +60,7 @@ def bench_fit(env: str = "cartpole-swingup", structure: str = "structured",
     cfg = resolve(env, preset_name, None, sets, structure=structure, seed=seed)
     pyro.clear_param_store()
     family = get_family(cfg.env)
-    tasks = family.split("train", cfg.split_seed)
+    tasks = training_tasks(cfg, family)
     envs = [family.make_env(t) for t in tasks]
     reseed(seed_for(cfg, "init", 0))
     learner = make_learner(cfg, family, tasks, *env_dims(envs[0]))

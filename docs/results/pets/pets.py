@@ -57,7 +57,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ghp_pyro.config import Config
+from ghp_pyro.config import Config, training_tasks
 from ghp_pyro.envs.cartpole import cartpole_termination
 from ghp_pyro.envs.families import get_family
 from ghp_pyro.episodes import env_dims, reseed, run_tasks, seed_for
@@ -168,7 +168,7 @@ def main() -> None:
 
     cfg = Config.load(args.run_dir / "config.yaml")
     family = get_family(cfg.env)
-    tasks = family.split("train", cfg.split_seed)[:args.tasks]
+    tasks = training_tasks(cfg, family)[:args.tasks]
     rounds = cfg.loop.rounds if args.rounds is None else args.rounds
     envs = [family.make_env(t) for t in tasks]
     mcfg = mbrl_config(cfg, learned_reward=not cfg.true_reward)
@@ -183,7 +183,7 @@ def main() -> None:
     args.out_dir.mkdir(parents=True, exist_ok=True)
     metrics = args.out_dir / "metrics.jsonl"
     metrics.write_text("")
-    n, total_steps, start = len(family.split("train", cfg.split_seed)), 0, time.time()
+    n, total_steps, start = len(training_tasks(cfg, family)), 0, time.time()
     phases = ["random"] * cfg.loop.random_episodes + ["train"] * rounds
     per_round: list[float] = []
 
