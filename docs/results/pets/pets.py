@@ -168,7 +168,8 @@ def main() -> None:
 
     cfg = Config.load(args.run_dir / "config.yaml")
     family = get_family(cfg.env)
-    tasks = training_tasks(cfg, family)[:args.tasks]
+    fit_tasks = training_tasks(cfg, family)
+    tasks = fit_tasks[:args.tasks]
     rounds = cfg.loop.rounds if args.rounds is None else args.rounds
     envs = [family.make_env(t) for t in tasks]
     mcfg = mbrl_config(cfg, learned_reward=not cfg.true_reward)
@@ -183,7 +184,7 @@ def main() -> None:
     args.out_dir.mkdir(parents=True, exist_ok=True)
     metrics = args.out_dir / "metrics.jsonl"
     metrics.write_text("")
-    n, total_steps, start = len(training_tasks(cfg, family)), 0, time.time()
+    n, total_steps, start = len(fit_tasks), 0, time.time()
     phases = ["random"] * cfg.loop.random_episodes + ["train"] * rounds
     per_round: list[float] = []
 
