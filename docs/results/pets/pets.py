@@ -50,6 +50,7 @@ import argparse
 import json
 import math
 import statistics
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -171,6 +172,10 @@ def main() -> None:
     fit_tasks = training_tasks(cfg, family)
     tasks = fit_tasks[:args.tasks]
     rounds = cfg.loop.rounds if args.rounds is None else args.rounds
+    if rounds < 1 or not 1 <= (1 if args.tasks is None else args.tasks) <= len(fit_tasks):
+        print(f"pets.py: --rounds {rounds} --tasks {args.tasks}: valid: rounds at least 1, "
+              f"tasks 1 to {len(fit_tasks)} (the fit's training tasks)", file=sys.stderr)
+        raise SystemExit(2)
     envs = [family.make_env(t) for t in tasks]
     mcfg = mbrl_config(cfg, learned_reward=not cfg.true_reward)
     mcfg.overrides.num_steps = (cfg.loop.random_episodes + rounds) * cfg.loop.episode_steps
