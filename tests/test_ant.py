@@ -414,3 +414,28 @@ def test_walking_report_has_a_weak_column_where_the_family_has_a_weak_split() ->
                         / sum(m["steps"] for m in first.values()))
     assert len(per_seed) == 5
     assert float(row[5].split()[0]) == pytest.approx(np.mean(per_seed), abs=1e-3)
+
+
+def test_true_dynamics_study_steps_rows_as_the_env_does() -> None:
+    """The simulator model of docs/results/ant_walk/true_dynamics.py: rows of two tasks with
+    different crippled legs step to the env's next observation exactly, and its reward is
+    the env's up to the torso's displacement against its position (a physics step's lag)."""
+    import importlib.util
+
+    path = Path(__file__).parents[1] / "docs/results/ant_walk/true_dynamics.py"
+    spec = importlib.util.spec_from_file_location("true_dynamics", path)
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    tasks = [{"leg": 0, "direction": "E"}, {"leg": 2, "direction": "SW"}]
+    envs = [CrippledLegDirectionAntEnv(**t) for t in tasks]
+    sim = study.SimulatorModel(envs[0], tasks, threads=1)
+    obs = np.stack([env.reset(seed=3 + i)[0] for i, env in enumerate(envs)])
+    for act in _actions(20, seed=4).reshape(10, 2, 8):
+        o = torch.as_tensor(obs, dtype=torch.float64)[:, None]
+        a = torch.as_tensor(act * 1.3, dtype=torch.float64)[:, None]  # some beyond the range
+        predicted = sim.dynamics(o, a, None, torch.tensor([0, 1]))
+        rewards = sim.reward(o, a, predicted, None, torch.tensor([0, 1]))
+        steps = [env.step(x) for env, x in zip(envs, act * 1.3)]
+        obs = np.stack([s[0] for s in steps])
+        np.testing.assert_allclose(predicted[:, 0].numpy(), obs, atol=1e-9)
+        np.testing.assert_allclose(rewards[:, 0].numpy(), [s[1] for s in steps], atol=0.05)

@@ -1,0 +1,189 @@
+"""Is it the learned dynamics or the learned reward that holds the crippled-leg ant back?
+
+    python docs/results/ant_walk/decompose.py RUN_DIR [--episodes 1] [--train-more ROUNDS]
+        [--rewards learned,velocity] [--check] [--out FILE.json]
+    python docs/results/ant_walk/decompose.py --table FILE.json...
+
+``RUN_DIR`` is a crippled-leg (or DirectionAnt) fit, finished or not, at its last checkpoint.
+Its planner plays one episode on each training task, all in lockstep, twice from the same
+starts:
+
+- **learned**: the fit's dynamics and reward nets, as its next round would plan;
+- **velocity reward**: the fit's dynamics nets with the env's reward written on the
+  observations: the torso's x-y velocity along the task's direction, the mean of its value
+  at the step's start and its predicted value at the step's end (``obs[13:15]``,
+  ``next_obs[13:15]``), the healthy bonus where the predicted torso height is in range, less
+  the control cost of the clipped command. The env pays the torso's displacement over the
+  step, which that mean approximates; ``--check`` gives the gap between the two on the run's
+  own transitions (mean squared error per step, beside the reward net's held-out error in
+  ``metrics.jsonl``).
+
+If the velocity reward walks and the learned one does not, the reward net holds the ant back;
+if neither walks, the dynamics do. ``--train-more N`` first trains the run's nets, guide and
+optimizer N rounds' worth of SVI steps more (``train.steps`` each, warm, as a next round
+would) on the data they have, without new episodes: whether more steps on the same data
+would walk faster. Speeds are the mean over an episode's steps of the env's
+``reward_forward`` (m/s along the direction), as ``scripts/reward_parts.py`` counts them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ghp_pyro.adaptation import FittedRun
+from ghp_pyro.buffer import EpisodeStore
+from ghp_pyro.checkpoint import load_checkpoint
+from ghp_pyro.envs.ant import HEALTHY_Z_RANGE, _canonical_direction
+from ghp_pyro.episodes import reseed, run_tasks
+
+
+def velocity_reward(run: FittedRun):
+    """The env's reward on predicted observations, as a planner's known reward:
+    ``(obs, act, next_obs [T, R, ...], z, tasks [T]) -> [T, R]``."""
+    angles = [_canonical_direction(t["direction"])[1] for t in run.learner.tasks]
+    goal = torch.tensor([[np.cos(a), np.sin(a)] for a in angles], dtype=torch.float32)
+    ant = run.env.unwrapped
+    ctrl_weight, healthy_bonus = float(ant._ctrl_cost_weight), float(ant._healthy_reward)
+
+    def reward(obs, act, next_obs, z, tasks):
+        velocity = 0.5 * (obs[..., 13:15] + next_obs[..., 13:15])  # over the step, as the env's
+        forward = (velocity * goal[tasks][:, None, :]).sum(-1)
+        height = next_obs[..., 0]
+        healthy = (height >= HEALTHY_Z_RANGE[0]) & (height <= HEALTHY_Z_RANGE[1])
+        ctrl = ctrl_weight * act.clamp(-1.0, 1.0).square().sum(-1)
+        return forward + healthy_bonus * healthy.to(next_obs.dtype) - ctrl
+
+    return reward
+
+
+def check(run: FittedRun) -> dict:
+    """The velocity reward against the env's on every transition the run has stored."""
+    reward = velocity_reward(run)
+    store = EpisodeStore(run.rd.transitions)
+    state = load_checkpoint(run.rd.checkpoint)
+    tasks = [run.family.parse_task(s) for s in state["buffer"]["tasks"]]
+    errors = []
+    for entry in state["buffer"]["episode_files"]:
+        cols = load_checkpoint(store.path(entry["episode"]))
+        slots = torch.tensor([run.learner.tasks.index(tasks[int(i)]) for i in cols["task_index"]])
+        for slot in slots.unique():
+            rows = slots == slot
+            r = reward(cols["obs"][rows][None], cols["act"][rows][None],
+                       cols["next_obs"][rows][None], None, slot[None])[0]
+            errors.append((r - cols["reward"][rows].reshape(-1)).square())
+    squared = torch.cat(errors)
+    return {"transitions": len(squared), "mse": round(float(squared.mean()), 5)}
+
+
+def play(run: FittedRun, episodes: int, known_reward) -> list[dict]:
+    agent = run.learner.agent(run.env, "train")
+    agent.planner.model.true_reward = known_reward
+    tasks = run.learner.tasks
+    envs = [run.family.make_env(t) for t in tasks]
+    out = []
+    for episode in range(episodes):
+        reseed(10_000 + episode)
+        agent.reset()
+        seeds = [10_000 + 100 * episode + i for i in range(len(tasks))]
+        played = run_tasks(envs, run.family, tasks, run.learner.policy(agent, tasks),
+                           run.cfg.loop.episode_steps, seeds)
+        for task, e in zip(tasks, played, strict=True):
+            out.append({"episode": episode, "task": str(task), "steps": len(e),
+                        "return": round(e.ret, 3),
+                        "speed": round(e.reward_parts()["forward"] / len(e), 4)})
+    return out
+
+
+def train_more(run: FittedRun, rounds: int) -> list[float]:
+    """``rounds`` more rounds' training on the checkpoint's buffer; each round's loss."""
+    state = load_checkpoint(run.rd.checkpoint)
+    buffer, entries = EpisodeStore(run.rd.transitions).load(run.family, state["buffer"])
+    done = len(entries) // len(run.learner.tasks)
+    return [run.learner.train(buffer, done + k)["train_loss"] for k in range(rounds)]
+
+
+def table(paths: list[Path]) -> str:
+    """Per training task, each file's speeds (one column per planner and file), and their
+    means with a paired difference against the first column."""
+    columns = []
+    for path in paths:
+        result = json.loads(path.read_text())
+        more = result.get("train_more", {}).get("rounds", 0)
+        for name in ("learned", "velocity"):
+            if name in result:
+                label = f"{path.stem}: {name}" + (f", +{more} rounds' steps" if more else "")
+                columns.append((label, {e["task"]: e["speed"] for e in result[name]}))
+    tasks = list(columns[0][1])
+    lines = ["| task | " + " | ".join(label for label, _ in columns) + " |",
+             "|---|" + "---:|" * len(columns)]
+    lines += [f"| {t} | " + " | ".join(f"{c[t]:+.3f}" for _, c in columns) + " |" for t in tasks]
+    first = np.array([columns[0][1][t] for t in tasks])
+    means = []
+    for _, c in columns:
+        x = np.array([c[t] for t in tasks])
+        d = x - first
+        se = d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else float("nan")
+        paired = f" ({d.mean():+.3f} +- {se:.3f})" if d.any() else ""
+        means.append(f"{x.mean():+.3f}{paired}")
+    lines.append("| mean (paired difference +- its standard error over tasks) | "
+                 + " | ".join(means) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dir", type=Path, nargs="?")
+    parser.add_argument("--table", type=Path, nargs="+", help="print the table of these files")
+    parser.add_argument("--episodes", type=int, default=1)
+    parser.add_argument("--check", action="store_true",
+                        help="also the velocity reward's error on the run's transitions")
+    parser.add_argument("--train-more", type=int, default=0, metavar="ROUNDS")
+    parser.add_argument("--rewards", default="learned,velocity",
+                        help="which planners play, of learned and velocity")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", type=Path)
+    args = parser.parse_args(argv)
+    if args.table:
+        print(table(args.table))
+        return 0
+    if args.run_dir is None:
+        parser.error("give a RUN_DIR, or --table FILE...")
+    torch.set_num_threads(args.threads)
+    run = FittedRun.load(args.run_dir, rewrites_summary=False)
+    result = {"run": str(args.run_dir),
+              "rounds_trained": len(load_checkpoint(run.rd.checkpoint)["buffer"]["episode_files"])
+              // len(run.learner.tasks)}
+    if args.check:
+        result["velocity_reward_check"] = check(run)
+        print("velocity reward against the env's:", result["velocity_reward_check"], flush=True)
+    if args.train_more:
+        start = time.perf_counter()
+        result["train_more"] = {"rounds": args.train_more, "losses": train_more(
+            run, args.train_more)}
+        print(f"trained {args.train_more} rounds more in {time.perf_counter() - start:.0f} s, "
+              f"losses {result['train_more']['losses']}", flush=True)
+    planners = {"learned": None, "velocity": velocity_reward(run)}
+    with torch.no_grad():
+        for name in args.rewards.split(","):
+            known = planners[name]
+            start = time.perf_counter()
+            result[name] = play(run, args.episodes, known)
+            speeds = [e["speed"] for e in result[name]]
+            print(f"{name}: speed {np.mean(speeds):+.3f} m/s [{min(speeds):+.3f}, "
+                  f"{max(speeds):+.3f}] over {len(speeds)} episodes, "
+                  f"{time.perf_counter() - start:.0f} s", flush=True)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(result, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
