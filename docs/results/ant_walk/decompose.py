@@ -1,12 +1,13 @@
 """Is it the learned dynamics or the learned reward that holds the crippled-leg ant back?
 
     python docs/results/ant_walk/decompose.py RUN_DIR [--episodes 1] [--train-more ROUNDS]
-        [--rewards learned,velocity] [--check] [--out FILE.json]
+        [--rewards learned,velocity] [--check] [--fresh STEPS [--set KEY=VALUE...]]
+        [--out FILE.json]
     python docs/results/ant_walk/decompose.py --table FILE.json...
 
 ``RUN_DIR`` is a crippled-leg (or DirectionAnt) fit, finished or not, at its last checkpoint.
-Its planner plays one episode on each training task, all in lockstep, twice from the same
-starts:
+Its planner plays ``--episodes`` episodes on each training task, all in lockstep, with each
+reward of ``--rewards``, from the same starts:
 
 - **learned**: the fit's dynamics and reward nets, as its next round would plan;
 - **velocity reward**: the fit's dynamics nets with the env's reward written on the
@@ -22,8 +23,11 @@ If the velocity reward walks and the learned one does not, the reward net holds 
 if neither walks, the dynamics do. ``--train-more N`` first trains the run's nets, guide and
 optimizer N rounds' worth of SVI steps more (``train.steps`` each, warm, as a next round
 would) on the data they have, without new episodes: whether more steps on the same data
-would walk faster. Speeds are the mean over an episode's steps of the env's
-``reward_forward`` (m/s along the direction), as ``scripts/reward_parts.py`` counts them.
+would walk faster. ``--fresh STEPS`` instead plans with new nets and guide, from the run's
+initial weights' seed, trained ``STEPS`` SVI steps on the checkpoint's data, with the run's
+settings and ``--set`` ones (e.g. ``model.dynamics_hidden=[256,256,256]``): what another
+model would plan like from the same data. Speeds are the mean over an episode's steps of the
+env's ``reward_forward`` (m/s along the direction), as ``scripts/reward_parts.py`` counts them.
 """
 
 from __future__ import annotations
@@ -35,13 +39,16 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pyro
 import torch
 
 from ghp_pyro.adaptation import FittedRun
 from ghp_pyro.buffer import EpisodeStore
 from ghp_pyro.checkpoint import load_checkpoint
+from ghp_pyro.config import Config, merge, parse_sets
 from ghp_pyro.envs.ant import HEALTHY_Z_RANGE, _canonical_direction
-from ghp_pyro.episodes import reseed, run_tasks
+from ghp_pyro.episodes import env_dims, reseed, run_tasks, seed_for
+from ghp_pyro.learners import make_learner
 
 
 def velocity_reward(run: FittedRun):
@@ -110,16 +117,24 @@ def train_more(run: FittedRun, rounds: int) -> list[float]:
 
 
 def table(paths: list[Path]) -> str:
-    """Per training task, each file's speeds (one column per planner and file), and their
-    means with a paired difference against the first column."""
+    """Per training task, each file's speed (one column per planner and file; the mean over
+    its episodes), and their means with a paired difference against the first column."""
     columns = []
     for path in paths:
         result = json.loads(path.read_text())
         more = result.get("train_more", {}).get("rounds", 0)
+        fresh = result.get("fresh")
         for name in ("learned", "velocity"):
             if name in result:
                 label = f"{path.stem}: {name}" + (f", +{more} rounds' steps" if more else "")
-                columns.append((label, {e["task"]: e["speed"] for e in result[name]}))
+                if fresh:
+                    label += f", new nets {' '.join(fresh['sets'])} {fresh['steps']} steps"
+                speeds: dict[str, list[float]] = {}
+                for e in result[name]:
+                    speeds.setdefault(e["task"], []).append(e["speed"])
+                episodes = len(next(iter(speeds.values())))
+                label += f" ({episodes} episodes)" if episodes > 1 else ""
+                columns.append((label, {t: float(np.mean(v)) for t, v in speeds.items()}))
     tasks = list(columns[0][1])
     lines = ["| task | " + " | ".join(label for label, _ in columns) + " |",
              "|---|" + "---:|" * len(columns)]
@@ -137,6 +152,19 @@ def table(paths: list[Path]) -> str:
     return "\n".join(lines)
 
 
+def fresh_learner(run: FittedRun, steps: int, sets: dict) -> float:
+    """Replace the run's learner by a new one of the run's settings and ``sets``, trained
+    ``steps`` SVI steps on the checkpoint's data; its last loss."""
+    cfg = Config.from_dict(merge(run.cfg.to_dict(), merge(sets, {"train": {"steps": steps}})))
+    state = load_checkpoint(run.rd.checkpoint)
+    buffer, entries = EpisodeStore(run.rd.transitions).load(run.family, state["buffer"])
+    pyro.clear_param_store()
+    reseed(seed_for(cfg, "init", 0))
+    run.learner = make_learner(cfg, run.family, run.learner.tasks, *env_dims(run.env))
+    run.cfg = cfg
+    return run.learner.train(buffer, len(entries) // len(run.learner.tasks))["train_loss"]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run_dir", type=Path, nargs="?")
@@ -145,6 +173,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--check", action="store_true",
                         help="also the velocity reward's error on the run's transitions")
     parser.add_argument("--train-more", type=int, default=0, metavar="ROUNDS")
+    parser.add_argument("--fresh", type=int, default=0, metavar="STEPS")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--rewards", default="learned,velocity",
                         help="which planners play, of learned and velocity")
     parser.add_argument("--threads", type=int, default=1)
@@ -169,6 +199,12 @@ def main(argv: list[str] | None = None) -> int:
             run, args.train_more)}
         print(f"trained {args.train_more} rounds more in {time.perf_counter() - start:.0f} s, "
               f"losses {result['train_more']['losses']}", flush=True)
+    if args.fresh:
+        start = time.perf_counter()
+        loss = fresh_learner(run, args.fresh, parse_sets(args.set))
+        result["fresh"] = {"steps": args.fresh, "sets": list(args.set), "loss": loss}
+        print(f"trained new nets {args.fresh} steps in {time.perf_counter() - start:.0f} s, "
+              f"loss {loss:.2f}", flush=True)
     planners = {"learned": None, "velocity": velocity_reward(run)}
     with torch.no_grad():
         for name in args.rewards.split(","):
