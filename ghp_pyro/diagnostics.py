@@ -78,14 +78,20 @@ def model_optimism(predicted: Sequence[float], rewards: Sequence[float], horizon
             "optimism": round(pred - real, 4)}
 
 
-def round_diagnostics(lines: Sequence[dict]) -> list[dict]:
-    """Per round of a fit's planned episodes (``lines``: its ``metrics.jsonl``), the means
-    over the round's tasks of each key of :data:`ROUND_KEYS` that the lines hold, with the
-    round's mean oracle fraction where there is one."""
+def planned_rounds(lines: Sequence[dict]) -> dict[int, list[dict]]:
+    """A fit's planned episodes (``lines``: its ``metrics.jsonl``) by round (from 0)."""
     by_round: dict[int, list[dict]] = defaultdict(list)
     for line in lines:
         if line.get("phase") == "train" and "round" in line:
             by_round[line["round"]].append(line)
+    return by_round
+
+
+def round_diagnostics(lines: Sequence[dict]) -> list[dict]:
+    """Per round of a fit's planned episodes (``lines``: its ``metrics.jsonl``), the means
+    over the round's tasks of each key of :data:`ROUND_KEYS` that the lines hold, with the
+    round's mean oracle fraction where there is one."""
+    by_round = planned_rounds(lines)
     rows = []
     for rnd in sorted(by_round):
         got = by_round[rnd]

@@ -43,11 +43,12 @@ import pyro
 import torch
 
 from ghp_pyro.adaptation import FittedRun
-from ghp_pyro.buffer import EpisodeStore
+from ghp_pyro.buffer import EpisodeStore, ReplayBuffer
 from ghp_pyro.checkpoint import load_checkpoint
 from ghp_pyro.config import Config, merge, parse_sets
 from ghp_pyro.envs.ant import HEALTHY_Z_RANGE, _canonical_direction
 from ghp_pyro.episodes import env_dims, reseed, run_tasks, seed_for
+from ghp_pyro.files import write_text
 from ghp_pyro.learners import make_learner
 
 
@@ -70,21 +71,22 @@ def velocity_reward(run: FittedRun):
     return reward
 
 
-def check(run: FittedRun) -> dict:
-    """The velocity reward against the env's on every transition the run has stored."""
-    reward = velocity_reward(run)
-    store = EpisodeStore(run.rd.transitions)
+def stored_data(run: FittedRun) -> tuple[ReplayBuffer, int]:
+    """The data the run's checkpoint has trained on, and how many rounds it took."""
     state = load_checkpoint(run.rd.checkpoint)
-    tasks = [run.family.parse_task(s) for s in state["buffer"]["tasks"]]
+    buffer, entries = EpisodeStore(run.rd.transitions).load(run.family, state["buffer"])
+    return buffer, len(entries) // len(run.learner.tasks)
+
+
+def check(run: FittedRun, buffer: ReplayBuffer) -> dict:
+    """The velocity reward against the env's on every transition of ``buffer``."""
+    reward = velocity_reward(run)
     errors = []
-    for entry in state["buffer"]["episode_files"]:
-        cols = load_checkpoint(store.path(entry["episode"]))
-        slots = torch.tensor([run.learner.tasks.index(tasks[int(i)]) for i in cols["task_index"]])
-        for slot in slots.unique():
-            rows = slots == slot
-            r = reward(cols["obs"][rows][None], cols["act"][rows][None],
-                       cols["next_obs"][rows][None], None, slot[None])[0]
-            errors.append((r - cols["reward"][rows].reshape(-1)).square())
+    for slot, task in enumerate(run.learner.tasks):
+        rows = buffer.of_task(task)
+        r = reward(rows.obs[None], rows.act[None], rows.next_obs[None], None,
+                   torch.tensor([slot]))[0]
+        errors.append((r - rows.reward.reshape(-1)).square())
     squared = torch.cat(errors)
     return {"transitions": len(squared), "mse": round(float(squared.mean()), 5)}
 
@@ -108,11 +110,8 @@ def play(run: FittedRun, episodes: int, known_reward) -> list[dict]:
     return out
 
 
-def train_more(run: FittedRun, rounds: int) -> list[float]:
-    """``rounds`` more rounds' training on the checkpoint's buffer; each round's loss."""
-    state = load_checkpoint(run.rd.checkpoint)
-    buffer, entries = EpisodeStore(run.rd.transitions).load(run.family, state["buffer"])
-    done = len(entries) // len(run.learner.tasks)
+def train_more(run: FittedRun, buffer: ReplayBuffer, done: int, rounds: int) -> list[float]:
+    """``rounds`` more rounds' training on ``buffer``, after the run's ``done``; their losses."""
     return [run.learner.train(buffer, done + k)["train_loss"] for k in range(rounds)]
 
 
@@ -152,17 +151,16 @@ def table(paths: list[Path]) -> str:
     return "\n".join(lines)
 
 
-def fresh_learner(run: FittedRun, steps: int, sets: dict) -> float:
+def fresh_learner(run: FittedRun, buffer: ReplayBuffer, done: int, steps: int,
+                  sets: dict) -> float:
     """Replace the run's learner by a new one of the run's settings and ``sets``, trained
-    ``steps`` SVI steps on the checkpoint's data; its last loss."""
+    ``steps`` SVI steps on ``buffer`` (as round ``done``); its last loss."""
     cfg = Config.from_dict(merge(run.cfg.to_dict(), merge(sets, {"train": {"steps": steps}})))
-    state = load_checkpoint(run.rd.checkpoint)
-    buffer, entries = EpisodeStore(run.rd.transitions).load(run.family, state["buffer"])
     pyro.clear_param_store()
     reseed(seed_for(cfg, "init", 0))
     run.learner = make_learner(cfg, run.family, run.learner.tasks, *env_dims(run.env))
     run.cfg = cfg
-    return run.learner.train(buffer, len(entries) // len(run.learner.tasks))["train_loss"]
+    return run.learner.train(buffer, done)["train_loss"]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -187,21 +185,20 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("give a RUN_DIR, or --table FILE...")
     torch.set_num_threads(args.threads)
     run = FittedRun.load(args.run_dir, rewrites_summary=False)
-    result = {"run": str(args.run_dir),
-              "rounds_trained": len(load_checkpoint(run.rd.checkpoint)["buffer"]["episode_files"])
-              // len(run.learner.tasks)}
+    buffer, done = stored_data(run)
+    result = {"run": str(args.run_dir), "rounds_trained": done}
     if args.check:
-        result["velocity_reward_check"] = check(run)
+        result["velocity_reward_check"] = check(run, buffer)
         print("velocity reward against the env's:", result["velocity_reward_check"], flush=True)
     if args.train_more:
         start = time.perf_counter()
         result["train_more"] = {"rounds": args.train_more, "losses": train_more(
-            run, args.train_more)}
+            run, buffer, done, args.train_more)}
         print(f"trained {args.train_more} rounds more in {time.perf_counter() - start:.0f} s, "
               f"losses {result['train_more']['losses']}", flush=True)
     if args.fresh:
         start = time.perf_counter()
-        loss = fresh_learner(run, args.fresh, parse_sets(args.set))
+        loss = fresh_learner(run, buffer, done, args.fresh, parse_sets(args.set))
         result["fresh"] = {"steps": args.fresh, "sets": list(args.set), "loss": loss}
         print(f"trained new nets {args.fresh} steps in {time.perf_counter() - start:.0f} s, "
               f"loss {loss:.2f}", flush=True)
@@ -217,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{time.perf_counter() - start:.0f} s", flush=True)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(result, indent=1) + "\n")
+        write_text(args.out, json.dumps(result, indent=1) + "\n")
     return 0
 
 

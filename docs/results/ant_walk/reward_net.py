@@ -16,21 +16,17 @@ from __future__ import annotations
 
 import argparse
 import json
-from collections import defaultdict
 from pathlib import Path
 
 from ghp_pyro import palette
-from ghp_pyro.diagnostics import round_diagnostics
+from ghp_pyro.diagnostics import planned_rounds, round_diagnostics
 
 
 def read_rounds(run: Path) -> list[dict]:
     """Per planned round of ``run``: round (from 1), speed, return and the diagnostics."""
     lines = [json.loads(text) for text in (run / "metrics.jsonl").read_text().splitlines()
              if text.strip()]
-    episodes: dict[int, list[dict]] = defaultdict(list)
-    for line in lines:
-        if line.get("phase") == "train" and "round" in line:
-            episodes[line["round"]].append(line)
+    episodes = planned_rounds(lines)
     rows = []
     for diagnostics in round_diagnostics(lines):
         got = episodes[diagnostics["round"]]

@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -44,8 +43,9 @@ from ghp_pyro.config import parse_sets, resolve, training_tasks
 from ghp_pyro.envs.ant import HEALTHY_Z_RANGE, LEG_ACTUATORS, _canonical_direction
 from ghp_pyro.envs.families import get_family
 from ghp_pyro.episodes import reseed, run_tasks
-from ghp_pyro.machine import cpu_model
+from ghp_pyro.files import write_text
 from ghp_pyro.planning import CEMPlanner, FunctionModel
+from ghp_pyro.provenance import provenance
 
 
 class SimulatorModel:
@@ -131,14 +131,12 @@ def play(args: argparse.Namespace) -> dict:
                              "speed": round(parts["forward"] / len(e), 4), "parts": parts})
             print(f"episode {episode} {task}: speed {episodes[-1]['speed']:+.3f} m/s, "
                   f"return {e.ret:.1f} over {len(e)} steps", flush=True)
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                            text=True).stdout.strip()
     return {"config": args.config, "sets": list(args.set), "seed": args.seed,
             "planner": dataclasses.asdict(pcfg), "episode_steps": cfg.loop.episode_steps,
             "episodes": episodes, "mean_speed": round(float(np.mean(
                 [e["speed"] for e in episodes])), 4),
-            "wall_s": round(time.perf_counter() - start, 1), "commit": commit,
-            "cpu": cpu_model(), "threads": args.threads}
+            "wall_s": round(time.perf_counter() - start, 1), **provenance(),
+            "threads": args.threads}
 
 
 def table(paths: list[Path]) -> str:
@@ -175,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{run['wall_s']:.0f} s")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(run, indent=1) + "\n")
+        write_text(args.out, json.dumps(run, indent=1) + "\n")
     return 0
 
 
