@@ -1,0 +1,16 @@
+# The crippled-leg ant at the paper's dynamics net: docs/results/ant_walk/crippled_leg.yaml (22
+# rounds of 12 tasks x 200 steps, everything else the cpu preset) with the dynamics ensemble's
+# members at 3 hidden layers of 256 instead of the cpu preset's 2 of 128. Chosen on pilot seed
+# 300 (docs/RESULTS.md, "What holds it back"): nets of this size trained on that fit's data
+# planned at +0.423 m/s, those of the preset's size at +0.175. A round costs about 610 s on
+# the AMD EPYC with 2 threads and the cores otherwise idle (its planner does about 5x the
+# 2x128's matmul work): 22 rounds are about 3.7 hours of both cores a seed.
+env: crippled-leg-direction-ant
+preset: cpu
+model:
+  dynamics_hidden: [256, 256, 256]
+loop:
+  rounds: 22
+  episode_steps: 200
+adapt:
+  eval_episodes: 1    # the first-episode returns on weak and holdout
