@@ -8,9 +8,9 @@ Prints one markdown table: per training round and run, the speed along the direc
 as ``scripts/reward_parts.py`` defines it: the round's ``forward`` parts over its steps), the
 mean return, and two diagnostics of the model that planned the round, on its episodes before
 any training saw them (``ghp_pyro.diagnostics``): the compared net's error (the reward's MSE,
-or the state change's NLL in nats per transition) and the planner's optimism (the return its
-plans promised over the horizon minus what the env gave). ``--plot`` draws the speed and that
-error per round, one line per run (named by its directory). Seconds.
+or the state change's MSE averaged over the state's dimensions) and the planner's optimism
+(the return its plans promised over the horizon minus what the env gave). ``--plot`` draws the
+speed and that error per round, one line per run (named by its directory). Seconds.
 """
 
 from __future__ import annotations
@@ -35,6 +35,9 @@ def read_rounds(run: Path) -> list[dict]:
                      "speed": sum(m["reward_parts"]["forward"] for m in got)
                      / sum(m["steps"] for m in got),
                      "return": sum(m["return"] for m in got) / len(got)})
+        per_dimension = diagnostics.get("heldout_dynamics_mse")
+        if per_dimension:
+            rows[-1]["dynamics_mse"] = sum(per_dimension) / len(per_dimension)
     return rows
 
 
@@ -42,7 +45,7 @@ def read_rounds(run: Path) -> list[dict]:
 #: format of its cells.
 NET_ERRORS = {
     "reward": ("heldout_reward_mse", "reward MSE", "{:.4f}"),
-    "dynamics": ("heldout_dynamics_nll", "dynamics NLL", "{:.1f}"),
+    "dynamics": ("dynamics_mse", "dynamics MSE", "{:.3f}"),
 }
 
 
@@ -74,8 +77,7 @@ def plot(runs: dict[str, list[dict]], out: Path, net: str = "reward") -> None:
         ax_mse.plot(rounds, [row.get(key) for row in rows], "o-", color=color)
     ax_speed.axhline(0.25, color=palette.REFERENCE, ls="--", lw=1, label="walking (0.25 m/s)")
     ax_speed.set(xlabel="training round", ylabel="speed along the direction (m/s)")
-    ax_mse.set(xlabel="training round", ylabel=f"{label} on unseen episodes",
-               yscale="log" if net == "reward" else "symlog")
+    ax_mse.set(xlabel="training round", ylabel=f"{label} on unseen episodes", yscale="log")
     palette.legend(fig)
     fig.suptitle(f"crippled-leg-direction-ant: the {net} net, round by round")
     palette.save(fig, out)

@@ -15,7 +15,8 @@ and never trained on) held out, as mbrl-lib's ``ModelTrainer`` holds out a valid
   scratch on the same data for ``--fresh`` steps.
 
 Every ``--every`` steps: the held-out one-step errors (:func:`ghp_pyro.inference.
-one_step_errors`: dynamics and reward NLL and MSE, the latents at the guide's means) and two
+one_step_errors`: dynamics and reward NLL and MSE, the dynamics MSE averaged over the state's
+dimensions, the latents at the guide's means) and two
 rank correlations of the reward the planner uses (the median) with the true one: on the
 transitions far from the goal (true ``r < 0.01``) and on sums over windows of the planner's
 horizon. Training tasks only.
@@ -68,7 +69,9 @@ def score(structure, held: list[ReplayBuffer], horizon: int) -> dict[str, float]
     joined = ReplayBuffer(held[0].family, held[0].tasks)
     for ep in held:
         joined.extend(ep.columns(len(ep)))
-    out = {k: v for k, v in one_step_errors(structure, joined).items() if not isinstance(v, list)}
+    errors = one_step_errors(structure, joined)
+    out = {k: v for k, v in errors.items() if not isinstance(v, list)}
+    out["dynamics_mse"] = sum(errors["dynamics_mse"]) / len(errors["dynamics_mse"])
     preds, trues, win_p, win_t = [], [], [], []
     for ep in held:
         fn = transition_trace(structure, ep, None, "posterior").nodes["reward"]["fn"]
