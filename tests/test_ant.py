@@ -439,3 +439,32 @@ def test_true_dynamics_study_steps_rows_as_the_env_does() -> None:
         obs = np.stack([s[0] for s in steps])
         np.testing.assert_allclose(predicted[:, 0].numpy(), obs, atol=1e-9)
         np.testing.assert_allclose(rewards[:, 0].numpy(), [s[1] for s in steps], atol=0.05)
+
+
+def test_net_comparison_reads_the_committed_fits(tmp_path, capsys) -> None:
+    """docs/results/ant_walk/reward_net.py with ``--net dynamics``: each round's speed is the
+    round's ``forward`` parts over its steps and its dynamics MSE the mean over the state's
+    dimensions of the round's held-out MSE, recomputed here from the committed lines."""
+    import importlib.util
+
+    root = Path(__file__).parents[1]
+    path = root / "docs/results/ant_walk/reward_net.py"
+    spec = importlib.util.spec_from_file_location("net_comparison", path)
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    run = root / "docs/results/ant_walk/dynamics_net/dynamics_3x256_s300"
+    lines = [json.loads(t) for t in (run / "metrics.jsonl").read_text().splitlines() if t]
+    last = [m for m in lines if m.get("round") == 7]
+    assert len(last) == 12
+    speed = sum(m["reward_parts"]["forward"] for m in last) / sum(m["steps"] for m in last)
+    per_dim = np.mean([m["heldout_dynamics_mse"] for m in last], axis=0)
+    study.main([str(run), "--net", "dynamics", "--plot", str(tmp_path / "nets.png")])
+    row = capsys.readouterr().out.splitlines()[-1]
+    assert row.startswith("| 8 | ")
+    cells = row.split("|")[2].split(",")
+    assert float(cells[0]) == pytest.approx(speed, abs=5e-4)
+    assert float(cells[2]) == pytest.approx(per_dim.mean(), abs=5e-3)
+    assert (tmp_path / "nets.png").stat().st_size > 10_000
+    with pytest.raises(SystemExit) as stop:
+        study.main([str(tmp_path), "--net", "dynamics"])
+    assert stop.value.code == 2
