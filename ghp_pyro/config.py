@@ -26,6 +26,10 @@ class ConfigError(ValueError):
     """A bad configuration value or file; one line naming the problem."""
 
 
+#: The held-out scores a round's early stop can look at (:attr:`TrainConfig.stop_on`).
+STOP_ON = ("nll", "mse")
+
+
 @dataclass
 class TrainConfig:
     """SVI training of nets and guide, once per round on all data so far.
@@ -40,10 +44,16 @@ class TrainConfig:
         ``None`` gives each ``steps`` (ten tasks then cost ten times one model's training).
     :param holdout_fraction: the part of the data a round holds out to stop its training
         early (mbrl-lib's ``validation_ratio``; 0: every round takes all ``steps`` on all the
-        data): every ``eval_every`` steps the held-out transitions' NLL, the round stopped
-        after ``patience`` looks without a 1% improvement and the best look's weights kept.
-    :param eval_every: SVI steps between looks at the held-out NLL.
+        data): every ``eval_every`` steps the held-out transitions' score (``stop_on``), the
+        round stopped after ``patience`` looks without a 1% improvement and the best look's
+        weights kept.
+    :param eval_every: SVI steps between looks at the held-out score.
     :param patience: looks without improvement before a round stops.
+    :param stop_on: the held-out score: ``nll`` (the transitions' negative log-likelihood) or
+        ``mse`` (the squared error of the predicted means, averaged over the state change's
+        dimensions and the reward: mbrl-lib's ``ModelTrainer``, whose ``eval_score`` it is).
+        A net whose variances overfit before its means stop improving is stopped early by the
+        first and not by the second.
     :param fresh_start: each round trains nets and guide from their initial weights with a
         fresh optimizer (default: warm, from the last round's, as mbrl-lib's PETS does).
     """
@@ -57,6 +67,7 @@ class TrainConfig:
     holdout_fraction: float = 0.0
     eval_every: int = 100
     patience: int = 5
+    stop_on: str = "nll"
     fresh_start: bool = False
 
     def __post_init__(self) -> None:
@@ -64,6 +75,7 @@ class TrainConfig:
         validation.at_least(self, 1, "steps", "batch_size", "num_particles", "eval_every",
                             "patience")
         validation.within(self, "holdout_fraction", 0.0, 0.5, "[0, 0.5]")
+        validation.one_of(self, "stop_on", STOP_ON)
         if self.specialist_steps is not None:
             validation.at_least(self, 1, "specialist_steps")
         validation.positive(self, "lr")

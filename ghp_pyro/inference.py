@@ -73,7 +73,8 @@ class Trainer:
     :param weight_decay: L2 decay on the nets' parameters (not on the guide's), against the
         per-transition loss; see :meth:`svi_for` for its weight against each member's data.
     :param num_particles: latent samples per step (the paper's M = 2).
-    :param early_stopping: ``(holdout_fraction, eval_every, patience)`` (see
+    :param early_stopping: ``(holdout_fraction, eval_every, patience)``, with ``stop_on``
+        (``"nll"``, the default, or ``"mse"``) as a fourth (see
         :class:`~ghp_pyro.config.TrainConfig`), or ``None``: every step on all the data.
     """
 
@@ -88,7 +89,8 @@ class Trainer:
         self.structure = structure
         self.early_stopping = early_stopping if early_stopping and early_stopping[0] else None
         #: The last :meth:`fit`'s early stop: ``stopped_at`` (steps taken) and ``heldout_nll``
-        #: (the best look's, whose weights were kept); empty without early stopping.
+        #: or ``heldout_mse`` (the best look's, whose weights were kept); empty without early
+        #: stopping.
         self.last_stop: dict[str, float] = {}
         # The decay is the nets' alone: not the guide's, nor a structure's own prior parameters.
         nets = (structure.dynamics._pyro_name + ".", structure.reward._pyro_name + ".")
@@ -134,9 +136,9 @@ class Trainer:
         """Run ``steps`` SVI steps on minibatches of fresh per-member bootstraps of ``buffer``.
 
         With early stopping, a random part of ``buffer`` (``generator``'s draw) is held out
-        and never trained on; the held-out NLL is looked at every ``eval_every`` steps and the
-        fit ends with the best look's weights (nets and guide) after ``patience`` looks
-        without an improvement of 1% of its size.
+        and never trained on; its score (NLL or the means' squared error) is looked at every
+        ``eval_every`` steps and the fit ends with the best look's weights (nets and guide)
+        after ``patience`` looks without an improvement of 1% of its size.
 
         :returns: the loss (negative ELBO, per transition) of every step taken.
         :raises NonFiniteLossError: naming the step, when the loss is NaN or infinite.
@@ -173,17 +175,22 @@ class _Patience:
     the best look's state kept, restored at the end."""
 
     def __init__(self, structure: Structure, held_out: ReplayBuffer, every: int,
-                 patience: int) -> None:
+                 patience: int, stop_on: str = "nll") -> None:
         self.structure, self.held_out = structure, held_out
-        self.every, self.patience = every, patience
+        self.every, self.patience, self.stop_on = every, patience, stop_on
         self.best, self.best_state, self.bad = math.inf, None, 0
+
+    def score(self) -> float:
+        if self.stop_on == "mse":
+            return heldout_mse(self.structure, self.held_out)
+        return float(member_nll(self.structure, self.held_out).mean())
 
     def stop_after(self, steps: int) -> bool:
         if steps % self.every:
             return False
-        nll = float(member_nll(self.structure, self.held_out).mean())
-        if self.best_state is None or self.best - nll > 0.01 * abs(self.best):
-            self.best, self.bad = nll, 0
+        score = self.score()
+        if self.best_state is None or self.best - score > 0.01 * abs(self.best):
+            self.best, self.bad = score, 0
             self.best_state = {k: v.detach().clone()
                                for k, v in self.structure.state_dict().items()}
         else:
@@ -193,7 +200,7 @@ class _Patience:
     def finish(self, steps: int) -> dict[str, float]:
         if self.best_state is not None:
             self.structure.load_state_dict(self.best_state)
-        return {"stopped_at": steps, "heldout_nll": round(self.best, 4)}
+        return {"stopped_at": steps, f"heldout_{self.stop_on}": round(self.best, 4)}
 
 
 def _minibatches(
@@ -420,6 +427,15 @@ def one_step_errors(structure: Structure, buffer: ReplayBuffer) -> dict[str, flo
         mse = squared.mean(dim=(0, 1))
         out[f"{name}_mse"] = mse.tolist() if mse.ndim else float(mse)
     return out
+
+
+def heldout_mse(structure: Structure, buffer: ReplayBuffer) -> float:
+    """The squared error of the nets' predicted means on ``buffer``, averaged over the
+    members, transitions and outputs (the state change's dimensions and the reward), the
+    latents at the guide's means: what mbrl-lib's ``ModelTrainer`` stops on."""
+    errors = one_step_errors(structure, buffer)
+    dynamics = errors["dynamics_mse"]
+    return (sum(dynamics) + errors["reward_mse"]) / (len(dynamics) + 1)
 
 
 @torch.no_grad()

@@ -139,7 +139,7 @@ class Learner:
             s.to(cfg.device)
         t = cfg.train
         self.trainers = [Trainer(s, t.lr, t.weight_decay, t.num_particles,
-                                 (t.holdout_fraction, t.eval_every, t.patience))
+                                 (t.holdout_fraction, t.eval_every, t.patience, t.stop_on))
                          for s in self.structures]
         self._loaded_optim: list[dict[str, Any]] = [{} for _ in self.trainers]
         # the weights each round starts from with train.fresh_start (those of the run's seed)
@@ -308,9 +308,10 @@ class SpecialistLearner(Learner):
         losses = [self._fit(trainer, buffer.of_task(task), steps, gen)
                   for task, trainer in zip(self.tasks, self.trainers)]
         stops = [t.last_stop for t in self.trainers if t.last_stop]
+        score = f"heldout_{self.cfg.train.stop_on}"
         return {"train_loss": float(np.mean(losses)), **({
             "stopped_at": float(np.mean([s["stopped_at"] for s in stops])),
-            "heldout_nll": round(float(np.mean([s["heldout_nll"] for s in stops])), 4),
+            score: round(float(np.mean([s[score] for s in stops])), 4),
         } if stops else {})}
 
     def agent(self, env: gym.Env, phase: str) -> Agent:

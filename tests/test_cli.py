@@ -33,7 +33,8 @@ def test_set_overrides_one_setting_and_a_bad_key_is_one_line(tmp_path):
     assert len(lines) == 2 * 10  # one random pass and one round of the 10 training tasks
     for sets, words in ((["loop.bogus=1"], "unknown key(s) bogus in config.loop"),
                         (["rounds"], "expected KEY=VALUE"),
-                        (["env=direction-ant"], "its own option, --env")):
+                        (["env=direction-ant"], "its own option, --env"),
+                        (["train.stop_on=auc"], "stop_on must be one of nll, mse, got 'auc'")):
         bad = tmp_path / "bad"
         r = CliRunner().invoke(main, ["fit", "--preset", "smoke", "--run-dir", str(bad),
                                       *[x for s in sets for x in ("--set", s)]])

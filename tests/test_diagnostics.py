@@ -170,6 +170,52 @@ def test_early_stopping_holds_out_data_stops_on_its_nll_and_keeps_the_best_weigh
     assert looks[-1][1] > best
 
 
+def test_early_stopping_on_mse_looks_at_the_means_squared_error_alone(monkeypatch):
+    """``stop_on="mse"`` (mbrl-lib's ``ModelTrainer``): the looks score the held-out means'
+    squared error over the state change's dimensions and the reward, the held-out NLL is
+    never looked at, and the best look's weights are kept."""
+    import pyro
+    from test_models import CONFIG, SYNTHETIC, buffer_of
+
+    from ghp_pyro import inference
+    from ghp_pyro.inference import Trainer, heldout_mse, one_step_errors
+    from ghp_pyro.models import STRUCTURES
+
+    train = SYNTHETIC.splits()["train"]
+    data = buffer_of(train, 12, seed=0)
+    pyro.clear_param_store()
+    structure = STRUCTURES["structured"](SYNTHETIC, train, 2, 1, CONFIG)
+    looks = []
+    mse = inference.heldout_mse
+
+    def recorded(s, buffer):
+        looks.append(mse(s, buffer))
+        return looks[-1]
+
+    def no_nll(*args, **kwargs):
+        raise AssertionError("the held-out NLL was looked at")
+
+    monkeypatch.setattr(inference, "heldout_mse", recorded)
+    monkeypatch.setattr(inference, "member_nll", no_nll)
+    trainer = Trainer(structure, lr=1e-2, early_stopping=(0.25, 10, 2, "mse"))
+    losses = trainer.fit(data, steps=3000, batch_size=64,
+                         generator=torch.Generator().manual_seed(0))
+    monkeypatch.undo()
+    stop = trainer.last_stop
+    assert set(stop) == {"stopped_at", "heldout_mse"}
+    assert stop["stopped_at"] == len(losses) < 3000 and len(losses) == 10 * len(looks)
+    best = looks[0]  # the rule: a look is the new best where it improves by 1% or more
+    for score in looks[1:]:
+        best = score if best - score > 0.01 * abs(best) else best
+    assert stop["heldout_mse"] == pytest.approx(best, abs=1e-4)
+    order = torch.randperm(len(data), generator=torch.Generator().manual_seed(0))
+    held = data.rows(order[: round(0.25 * len(data))])
+    assert heldout_mse(structure, held) == pytest.approx(best, abs=1e-4)
+    errors = one_step_errors(structure, held)
+    outputs = [*errors["dynamics_mse"], errors["reward_mse"]]
+    assert heldout_mse(structure, held) == pytest.approx(sum(outputs) / len(outputs))
+
+
 @pytest.mark.parametrize("structure", ["structured", "specialist"])
 def test_a_fresh_start_trains_each_round_from_the_initial_weights(structure):
     """With ``train.fresh_start`` a round's weights are those of a new learner (the same
