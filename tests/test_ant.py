@@ -454,13 +454,15 @@ def test_net_comparison_reads_the_committed_fits(tmp_path, capsys) -> None:
     spec.loader.exec_module(study)
     run = root / "docs/results/ant_walk/dynamics_net/dynamics_3x256_s300"
     lines = [json.loads(t) for t in (run / "metrics.jsonl").read_text().splitlines() if t]
-    last = [m for m in lines if m.get("round") == 7]
+    rounds = max(m["round"] for m in lines if m.get("round") is not None) + 1
+    assert rounds >= 8
+    last = [m for m in lines if m.get("round") == rounds - 1]
     assert len(last) == 12
     speed = sum(m["reward_parts"]["forward"] for m in last) / sum(m["steps"] for m in last)
     per_dim = np.mean([m["heldout_dynamics_mse"] for m in last], axis=0)
     study.main([str(run), "--net", "dynamics", "--plot", str(tmp_path / "nets.png")])
     row = capsys.readouterr().out.splitlines()[-1]
-    assert row.startswith("| 8 | ")
+    assert row.startswith(f"| {rounds} | ")
     cells = row.split("|")[2].split(",")
     assert float(cells[0]) == pytest.approx(speed, abs=5e-4)
     assert float(cells[2]) == pytest.approx(per_dim.mean(), abs=5e-3)
