@@ -17,14 +17,22 @@ os.environ["GHP_PYRO_CACHE"] = tempfile.mkdtemp(prefix="ghp-pyro-test-cache-")
 TEST_THREADS = 1 if os.environ.get("PYTEST_XDIST_WORKER") else 2
 
 
+@pytest.fixture(autouse=True, scope="session")
+def test_threads_by_default():
+    """A command run in the tests' process without ``--threads`` (in a test or a shared
+    fixture) takes ``TEST_THREADS`` instead of measuring the idle cores for 0.3 s, a count that
+    would depend on what the other worker is doing (``tests/test_machine.py`` tests the
+    measurement itself)."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr("ghp_pyro.machine.free_cores", lambda window_s=0.3: TEST_THREADS)
+        yield
+
+
 @pytest.fixture(autouse=True)
 def fresh_pyro(tmp_path_factory, monkeypatch):
     """Every test starts with an empty global param store, fixed seeds and an empty oracle
-    cache. A command run in the test's process without ``--threads`` takes ``TEST_THREADS``
-    instead of measuring the idle cores for 0.3 s (``tests/test_machine.py`` tests the
-    measurement itself)."""
+    cache."""
     monkeypatch.setenv("GHP_PYRO_CACHE", str(tmp_path_factory.mktemp("cache")))
-    monkeypatch.setattr("ghp_pyro.machine.free_cores", lambda window_s=0.3: TEST_THREADS)
     pyro.clear_param_store()
     pyro.set_rng_seed(0)
     torch.set_num_threads(TEST_THREADS)

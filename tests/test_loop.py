@@ -574,7 +574,8 @@ def test_a_fit_plays_each_round_in_lockstep_batches_from_where_it_resumes():
     assert batches(plan, 20) == []
 
 
-def test_one_and_two_threads_give_identical_metrics_and_the_count_is_recorded(tmp_path):
+def test_one_and_two_threads_give_identical_metrics_and_the_count_is_recorded(tmp_path,
+                                                                             monkeypatch):
     import yaml
 
     runs = {n: tmp_path / f"threads{n}" for n in (1, 2)}
@@ -585,7 +586,8 @@ def test_one_and_two_threads_give_identical_metrics_and_the_count_is_recorded(tm
         assert json.loads((run / "summary.json").read_text())["threads"] == n
     one, two = (strip_timing(read_jsonl(run / "metrics.jsonl")) for run in runs.values())
     assert one == two and len(one) == 20
-    # --resume reuses the recorded count (here: 2, whatever the machine's default)
+    # --resume reuses the recorded count (here: 2), not the machine's default (here: 1)
+    monkeypatch.setattr("ghp_pyro.machine.free_cores", lambda window_s=0.3: 1)
     torch.set_num_threads(1)
     (runs[2] / "summary.json").unlink()
     r = invoke("fit", "--resume", "--run-dir", runs[2], "--quiet")
