@@ -18,7 +18,7 @@ TEST_THREADS = 1 if os.environ.get("PYTEST_XDIST_WORKER") else 2
 
 
 @pytest.fixture(autouse=True, scope="session")
-def test_threads_by_default():
+def commands_take_test_threads():
     """A command run in the tests' process without ``--threads`` (in a test or a shared
     fixture) takes ``TEST_THREADS`` instead of measuring the idle cores for 0.3 s, a count that
     would depend on what the other worker is doing (``tests/test_machine.py`` tests the

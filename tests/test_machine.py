@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-# free_cores is bound at import, before conftest's fixture stands in for it inside each test.
+# free_cores is bound at import, before conftest's session-wide fixture stands in for it.
 from ghp_pyro import machine
 from ghp_pyro.machine import free_cores, usable_cores
 
