@@ -3,7 +3,7 @@ reports (``reward_parts`` in every metrics line): velocity along the task's dire
 (``forward``), control cost (``ctrl``) and healthy bonus (``survive``), mean over (seed, task)
 pairs, per structure; then whether the ant walks, with seeds as the units.
 
-    python scripts/reward_parts.py [ROOT] [--plot] [--out PNG]
+    python scripts/reward_parts.py [ROOT] [--rounds N] [--plot] [--out PNG]
 
 Prints two markdown tables and, with ``--plot``, writes ``ROOT/reward_parts.png`` (the return
 and the speed along the direction per training round, each seed thin, their mean thick), or
@@ -11,6 +11,10 @@ and the speed along the direction per training round, each seed thin, their mean
 ``*_seed*`` run directories, by default ``docs/results/ant_sweep`` from the working
 directory); seconds. Exits with a one-line message where ROOT has no evaluated run or a run
 has no ``reward_parts``. ``main(argv)`` is the same command, for a caller in Python.
+
+``--rounds N`` judges a budget of N rounds on longer fits, finished or still running: each
+run's first N training rounds (a fit of N rounds plays exactly those), every run with N
+complete rounds, evaluated or not, and no test episodes (they come after a fit's last round).
 
 *Speed* is the episodes' ``forward`` parts divided by their steps: the torso's mean velocity
 along the task's direction in m/s, per step, so that an episode that ends in a fall after a few
@@ -49,30 +53,43 @@ def speed(episodes: list[dict]) -> float:
             / sum(m["steps"] for m in episodes))
 
 
-def read_runs(root: Path) -> list[tuple[str, int, RunDir]]:
-    """(structure, seed, run) of each evaluated run under ``root``; one not evaluated yet is
-    named on stderr and skipped."""
+def read_runs(root: Path, budget: int | None = None) -> list[tuple[str, int, RunDir]]:
+    """(structure, seed, run) of each evaluated run under ``root`` or, with a ``budget``, of
+    each run with that many complete training rounds; any other is named on stderr and
+    skipped."""
     runs = []
     for run in sorted(p for p in root.glob("*_seed*") if p.is_dir()):
-        if not (run / "evaluation.json").exists():
+        rd = RunDir(run)
+        if budget is None and not (run / "evaluation.json").exists():
             print(f"skipped {run.name}: not evaluated yet", file=sys.stderr)
             continue
-        rd = RunDir(run)
+        played = len(training_rounds(rd)) if budget is not None else 0
+        if budget is not None and played < budget:
+            print(f"skipped {run.name}: {played} of the {budget} rounds played",
+                  file=sys.stderr)
+            continue
         for m in rd.read_metrics():
             if "reward_parts" not in m:
                 raise SystemExit(f"{run}: no reward_parts in its metrics (a run from before "
                                  "they were recorded)")
         runs.append((structure_of(rd), seed_of(rd), rd))
     if not runs:
-        raise SystemExit(f"{root}: no evaluated runs (*_seed*/evaluation.json)")
+        raise SystemExit(f"{root}: no evaluated runs (*_seed*/evaluation.json)" if budget is None
+                         else f"{root}: no run with {budget} complete training rounds")
     return runs
 
 
-def training_rounds(rd: RunDir) -> list[list[dict]]:
-    """The planned training episodes, grouped into rounds (one episode per task each)."""
-    train = [m for m in rd.read_metrics() if m["phase"] == "train"]
-    tasks = len({m["task"] for m in train})
-    return [train[i:i + tasks] for i in range(0, len(train), tasks)]
+def training_rounds(rd: RunDir, budget: int | None = None) -> list[list[dict]]:
+    """The planned training episodes, grouped into complete rounds (one episode per task
+    each), the first ``budget`` of them if given."""
+    metrics = rd.read_metrics()
+    train = [m for m in metrics if m["phase"] == "train"]
+    # Every training task has played its random episodes before round 1.
+    tasks = len({m["task"] for m in metrics if m["phase"] in ("random", "train")})
+    rounds = [train[i:i + tasks] for i in range(0, len(train), tasks)]
+    if rounds and len(rounds[-1]) < tasks:  # a round still being played
+        rounds.pop()
+    return rounds[:budget]
 
 
 def first_test_episodes(rd: RunDir, split: str) -> list[dict]:
@@ -84,14 +101,15 @@ def first_test_episodes(rd: RunDir, split: str) -> list[dict]:
     return list(first.values())
 
 
-def parts_table(runs) -> list[str]:
-    """The markdown lines of the first table: each return split into its parts, per round."""
+def parts_table(runs, budget: int | None = None) -> list[str]:
+    """The markdown lines of the first table: each return split into its parts, per round
+    (the first ``budget`` rounds and no test episodes, with a budget)."""
     # (structure, row label) -> part -> values over (seed, task) pairs
     values: dict[tuple[str, str], dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     for structure, _, rd in runs:
         rows = [(f"training round {i + 1}", m)
-                for i, episodes in enumerate(training_rounds(rd)) for m in episodes]
-        rows += [(f"{split}, first episode", m) for split in ("weak", "holdout")
+                for i, episodes in enumerate(training_rounds(rd, budget)) for m in episodes]
+        rows += [(f"{split}, first episode", m) for split in test_splits(budget)
                  for m in first_test_episodes(rd, split)]
         for label, m in rows:
             for part in PARTS:
@@ -113,11 +131,16 @@ def parts_table(runs) -> list[str]:
     return lines
 
 
-def seed_speeds(runs) -> dict[str, dict[int, np.ndarray]]:
+def test_splits(budget: int | None) -> tuple[str, ...]:
+    """The test splits a report shows: none at a budget shorter than the fits' own."""
+    return ("weak", "holdout") if budget is None else ()
+
+
+def seed_speeds(runs, budget: int | None = None) -> dict[str, dict[int, np.ndarray]]:
     """structure -> seed -> the speed of each training round (over its tasks' steps)."""
     out: dict[str, dict[int, np.ndarray]] = defaultdict(dict)
     for structure, seed, rd in runs:
-        out[structure][seed] = np.array([speed(r) for r in training_rounds(rd)])
+        out[structure][seed] = np.array([speed(r) for r in training_rounds(rd, budget)])
     return out
 
 
@@ -141,18 +164,18 @@ def random_speed(runs) -> float:
     return speed([m for _, _, rd in runs for m in rd.read_metrics() if m["phase"] == "random"])
 
 
-def walking_table(runs) -> list[str]:
+def walking_table(runs, budget: int | None = None) -> list[str]:
     """The markdown lines of the second table: speeds, trend and verdict per structure."""
     flailing = random_speed(runs)
     # A family with a weak split (crippled-leg-direction-ant) gets a column for it too.
-    splits = [split for split in ("weak", "holdout")
+    splits = [split for split in test_splits(budget)
               if any(first_test_episodes(rd, split) for _, _, rd in runs)]
     lines = [f"| structure | seeds | rounds | speed, last {LAST_ROUNDS} rounds (m/s) | "
              "slope, 2nd half (m/s per round) | "
              + "".join(f"{split} speed, first episode | " for split in splits)
              + f"walks? | rounds to {WALKING_SPEED} m/s at the slope |",
              "|---|---:|---:|---|---|" + "---|" * len(splits) + "---|---|"]
-    for structure, by_seed in sorted(seed_speeds(runs).items()):
+    for structure, by_seed in sorted(seed_speeds(runs, budget).items()):
         levels = [float(np.mean(y[-LAST_ROUNDS:])) for y in by_seed.values()]
         slopes = [_slope(y) for y in by_seed.values()]
         tests = []
@@ -183,14 +206,14 @@ def walking_table(runs) -> list[str]:
     return lines
 
 
-def plot(runs, path: Path) -> Path:
+def plot(runs, path: Path, budget: int | None = None) -> Path:
     """The return and the speed along the direction per training round: each seed thin, their
     mean thick, a structure's colour its own in every figure (:mod:`ghp_pyro.palette`)."""
     returns: dict[str, dict[int, np.ndarray]] = defaultdict(dict)
     for structure, seed, rd in runs:
         returns[structure][seed] = np.array([np.mean([m["return"] for m in r])
-                                             for r in training_rounds(rd)])
-    speeds = seed_speeds(runs)
+                                             for r in training_rounds(rd, budget)])
+    speeds = seed_speeds(runs, budget)
     fig, axes = palette.figure(1, 2, figsize=(12, 4.4))
     for structure in palette.method_order(speeds):
         colour = palette.method_colour(structure)
@@ -223,6 +246,12 @@ def plot(runs, path: Path) -> Path:
     return palette.save(fig, path, dpi=110)
 
 
+def _positive(text: str) -> int:
+    if not text.isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"expected a count of rounds, at least 1, not {text!r}")
+    return int(text)
+
+
 def main(argv: list[str] | None = None) -> None:
     """The command line: ``argv`` as after ``python scripts/reward_parts.py`` (default: the
     process's arguments)."""
@@ -230,15 +259,19 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("root", nargs="?", type=Path, default=Path("docs/results/ant_sweep"),
                         metavar="ROOT", help="a folder of evaluated *_seed* run directories "
                         "(default: docs/results/ant_sweep)")
+    parser.add_argument("--rounds", type=_positive, metavar="N",
+                        help="judge a budget of N rounds: each run's first N training rounds, "
+                        "every run with N complete rounds, finished or not, no test episodes")
     parser.add_argument("--plot", action="store_true", help="also write ROOT/reward_parts.png")
     parser.add_argument("--out", type=Path, metavar="PNG",
                         help="where --plot writes (default: ROOT/reward_parts.png)")
     args = parser.parse_args(argv)
-    runs = read_runs(args.root)
-    print("\n".join(parts_table(runs)) + "\n")
-    print("\n".join(walking_table(runs)))
+    runs = read_runs(args.root, args.rounds)
+    print("\n".join(parts_table(runs, args.rounds)) + "\n")
+    print("\n".join(walking_table(runs, args.rounds)))
     if args.plot:
-        print(f"\nwrote {plot(runs, args.out or args.root / 'reward_parts.png')}")
+        path = plot(runs, args.out or args.root / "reward_parts.png", args.rounds)
+        print(f"\nwrote {path}")
 
 
 if __name__ == "__main__":

@@ -393,6 +393,43 @@ def test_walking_report_on_the_committed_pilot_and_a_walking_copy(tmp_path) -> N
     assert row[7].startswith("at the line on average"), row
 
 
+def test_walking_report_at_a_shorter_budget_reads_the_first_rounds_of_running_fits(
+        tmp_path) -> None:
+    """``--rounds N`` judges a fit's first N rounds: a run still being played (no evaluation,
+    its 6th round half written) counts at 4 rounds, its speed the mean of rounds 2-4 and no
+    test column; at 6 rounds it is skipped, and a folder of none such is a one-line error."""
+    pilot = Path(__file__).parents[1] / "docs" / "results" / "direction_ant_pilot"
+    running = tmp_path / "running" / "direction-ant_structured_seed0"
+    shutil.copytree(pilot / "direction-ant_structured_seed0", running)
+    (running / "evaluation.json").unlink()
+    shutil.rmtree(running / "adapt")
+    metrics = [json.loads(line) for line in (running / "metrics.jsonl").open()]
+    kept = metrics[:7 + 5 * 7 + 3]  # random episodes, 5 rounds of 7 tasks, 3 of the 6th
+    (running / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in kept))
+    rounds = [kept[7 + 7 * i:7 + 7 * (i + 1)] for i in range(5)]
+    speeds = [sum(m["reward_parts"]["forward"] for m in r) / sum(m["steps"] for m in r)
+              for r in rounds]
+
+    unevaluated = _reward_parts_script([str(running.parent)])
+    assert unevaluated.returncode == 1 and "not evaluated yet" in unevaluated.stderr
+
+    done = _reward_parts_script([str(running.parent), "--rounds", "4"])
+    assert done.returncode == 0, done.stderr
+    header, row = [line.split(" | ") for line in done.stdout.splitlines()
+                   if line.startswith(("| structure |", "| structured |"))][-2:]
+    assert "first episode" not in " ".join(header)
+    assert row[2] == "4"
+    assert float(row[3]) == pytest.approx(np.mean(speeds[1:4]), abs=1e-3)
+    assert "training round 4 |" in done.stdout and "training round 5 |" not in done.stdout
+
+    short = _reward_parts_script([str(running.parent), "--rounds", "6"])
+    assert short.returncode == 1
+    assert "5 of the 6 rounds played" in short.stderr
+    assert short.stderr.strip().splitlines()[-1].endswith("no run with 6 complete training rounds")
+    bad = _reward_parts_script([str(running.parent), "--rounds", "0"])
+    assert bad.returncode == 2 and "at least 1" in bad.stderr
+
+
 def test_walking_report_has_a_weak_column_where_the_family_has_a_weak_split() -> None:
     """On the committed crippled-leg smoke test (weak and holdout splits), each structure's
     weak cell is the mean over seeds of its first weak episodes' speed; DirectionAnt's table
