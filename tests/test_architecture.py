@@ -174,6 +174,7 @@ def test_a_family_is_looked_up_by_name_only_where_a_name_is_read():
                     and node.func.id == "get_family"):
                 callers.add(str(path.relative_to(ROOT)))
     assert callers <= NAME_READERS, sorted(callers - NAME_READERS)
+    assert {"cli/main.py", "ghp_pyro/config.py"} <= callers  # the scan sees the calls it checks
 
 
 def _private_uses(path: Path, root: Path = ROOT) -> list[str]:

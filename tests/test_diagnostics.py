@@ -10,7 +10,7 @@ import torch
 from ghp_pyro import loop
 from ghp_pyro.agents import planner_config
 from ghp_pyro.config import resolve
-from ghp_pyro.diagnostics import EPISODE_KEYS, ROUND_KEYS, model_optimism, round_diagnostics
+from ghp_pyro.diagnostics import EPISODE_KEYS, ROUND_KEYS, model_optimism
 from ghp_pyro.envs.families import get_family
 from ghp_pyro.episodes import reseed, run_episode
 from ghp_pyro.learners import SharedLearner
@@ -109,11 +109,12 @@ def test_a_rounds_heldout_error_is_on_data_no_training_has_seen(tmp_path, monkey
             line["predicted_return_h"] - line["realized_return_h"], abs=2e-4)
     # summary.json: each round's means over its tasks
     assert [row["round"] for row in summary["rounds"]] == [0, 1]
-    assert summary["rounds"] == round_diagnostics(lines)
-    first = [m for m in lines if m["round"] == 0]
-    assert summary["rounds"][0]["heldout_dynamics_nll"] == pytest.approx(
-        np.mean([m["heldout_dynamics_nll"] for m in first]), abs=1e-4)
-    assert set(ROUND_KEYS) <= set(summary["rounds"][0])
+    for row in summary["rounds"]:
+        assert set(ROUND_KEYS) <= set(row)
+        episodes = [m for m in lines if m["round"] == row["round"]]
+        for key in ROUND_KEYS:  # per-dimension lists averaged dimension by dimension
+            expected = np.mean([m[key] for m in episodes], axis=0)
+            assert np.asarray(row[key]) == pytest.approx(expected, abs=1e-4), key
 
 
 def cfg_tasks(cfg):

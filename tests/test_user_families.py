@@ -64,6 +64,15 @@ def test_the_example_family_runs_from_the_run_directory_alone(tmp_path, family_f
     r = invoke("adapt", "--run-dir", run, "--task", "weak", "--switch", "1@6:mass=0.8",
                "--quiet")
     assert r.exit_code == 0, r.output
+    (switched,) = [p for p in (run / "adapt").iterdir() if "switch" in p.name]
+    lines = read_jsonl(switched / "metrics.jsonl")
+    for m in lines:  # a task of mass 0.8 already meets no change
+        if m["task"].endswith("mass=0.8"):
+            assert m["switch"] is None and "switched_to" not in m, m
+        else:
+            assert m["switch"] == "1@6:mass=0.8", m
+            assert m["switched_to"] == m["task"].rsplit("mass=", 1)[0] + "mass=0.8", m
+    assert any(m["switch"] for m in lines)
 
 
 def readme_family_commands() -> list[list[str]]:
@@ -199,17 +208,29 @@ def test_a_bad_family_file_is_one_line_exit_2_and_nothing_written(tmp_path, prob
     assert not run.exists()
 
 
-def test_nothing_outside_the_envs_compares_a_familys_name():
-    """The built-in families are declared as a user's is: no code but envs/ asks which one
-    it has."""
+def _family_name_comparisons(paths: list[Path]) -> list[str]:
+    """``file:line`` of each comparison with a built-in family's name or gym id."""
     names = {*FAMILIES, *(f.gym_id for f in FAMILIES.values())}
     found = []
-    for path in [p for top in ("ghp_pyro", "models", "cli") for p in (ROOT / top).rglob("*.py")
-                 if "envs" not in p.parts]:
+    for path in paths:
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.Compare):
                 constants = [c.value for c in (node.left, *node.comparators)
                              if isinstance(c, ast.Constant)]
                 if set(constants) & names:
-                    found.append(f"{path.relative_to(ROOT)}:{node.lineno}")
+                    where = path.relative_to(ROOT) if path.is_relative_to(ROOT) else path.name
+                    found.append(f"{where}:{node.lineno}")
+    return found
+
+
+def test_nothing_outside_the_envs_compares_a_familys_name(tmp_path):
+    """The built-in families are declared as a user's is: no code but envs/ asks which one
+    it has (and the scan finds such a question where one is asked)."""
+    paths = [p for top in ("ghp_pyro", "models", "cli") for p in (ROOT / top).rglob("*.py")
+             if "envs" not in p.parts]
+    assert len(paths) > 40
+    found = _family_name_comparisons(paths)
     assert not found, found
+    asks = tmp_path / "asks.py"
+    asks.write_text("def f(family):\n    x = 1\n    return family.name == 'cartpole-swingup'\n")
+    assert _family_name_comparisons([asks]) == ["asks.py:3"]
