@@ -397,6 +397,8 @@ def test_task_rows_adam_steps_each_row_as_its_own_adam(monkeypatch, fused):
     adam = TaskRowsAdam({"lr": 0.1}, {rows.unconstrained(): 0})
     alone = [torch.nn.Parameter(rows.detach()[i].clone()) for i in range(3)]
     adams = [torch.optim.Adam([p], lr=0.1) for p in alone]
+    shared_alone = torch.nn.Parameter(shared.detach().clone())
+    shared_adam = torch.optim.Adam([shared_alone], lr=0.1)  # steps whatever tasks are active
     grad = torch.tensor([[1.0, -2.0], [0.5, 3.0], [-1.0, 0.25]]).double()
     # task 0 alone, then all, then 0 and 1 (counts 3, 2, 1), then row 1 reset, then all
     for step, active in enumerate([{0}, {0, 1, 2}, {0, 1}, "reset 1", {0, 1, 2}, {0, 1, 2}]):
@@ -411,8 +413,12 @@ def test_task_rows_adam_steps_each_row_as_its_own_adam(monkeypatch, fused):
         for i in active:
             alone[i].grad = grad[i] * (step + 1)
             adams[i].step()
+        shared_alone.grad = torch.ones(2).double()
+        shared_adam.step()
         for i in range(3):
             torch.testing.assert_close(rows.detach()[i], alone[i].detach(), rtol=1e-12,
                                        atol=1e-12)
+        torch.testing.assert_close(shared.detach(), shared_alone.detach(), rtol=1e-12,
+                                   atol=1e-12)
     assert [adam.row_state(rows.unconstrained(), i)["step"] for i in range(3)] == [5, 2, 3]
     assert adam.row_state(shared.unconstrained(), 0)["step"] == 5

@@ -270,6 +270,7 @@ def test_the_cusum_detector_runs_end_to_end_and_names_its_factor(smoke_run):
         assert all(s[f] >= 0 for s in m["change_scores"] for f in factors)
         for d in m["detections"]:  # each alarm names the factor whose latent it reset
             assert d["factor"] in factors and d["reset"] == [f"z_{d['factor']}"]
+    assert any(m["detections"] for m in lines)  # at this threshold it does raise alarms
     assert (out / "posterior_trace.png").exists()
     r = invoke("adapt", "--run-dir", smoke_run, "--detector", "cusum", "--quiet")
     assert r.exit_code == 2 and "--detector sets how a change is detected" in r.output
