@@ -510,6 +510,48 @@ def test_fast_rollout_of_a_log_scale_reward_matches_its_likelihood(
                                        rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("heteroscedastic_reward", [True, False])
+def test_fast_rollout_draws_a_log_scale_reward_from_its_likelihood(
+        heteroscedastic_reward: bool) -> None:
+    """``reward="sample"``: each row's reward is a draw of the net's shifted log-normal, so its
+    probability integral transform, ``Phi((log(r + c) - loc) / scale)`` with the row's own
+    ``loc`` and ``scale``, is uniform over the rows (no cap in the way here)."""
+    dynamics, _ = _random_nets()
+    torch.manual_seed(1)
+    reward = GaussianEnsemble((3, 2, 3), 4, 1, (16,), 5, heteroscedastic=heteroscedastic_reward,
+                              log_offset=0.01)
+    with torch.no_grad():
+        reward.fit_normalizer(torch.randn(64, 8) * 3 + 1, torch.rand(64, 1) ** 4)
+        reward.max_logvar.uniform_(-1, 1)
+        reward.target_max.fill_(math.inf)
+
+    def part(index):  # the row's log-space loc (0) or scale (1), laid out as the rollout's
+        def fn(o, a, o2, z):
+            mean, logvar = reward((o, a, o2), z)
+            return (mean if index == 0 else torch.exp(0.5 * logvar))[..., 0]
+        return fn
+
+    latents = {"dynamics": torch.randn(10, 4), "reward": torch.randn(10, 4)}
+    obs, actions = torch.randn(3), torch.rand(7, 4, 2) * 2 - 1
+    mean_config = CEMConfig(horizon=4, particles=10, reward="mean")
+    loc, scale = (CEMPlanner(FunctionModel(lambda o, a, z: o + dynamics((o, a), z)[0], part(i),
+                                           ensemble_size=5, dynamics_latent_dim=4,
+                                           reward_latent_dim=4),
+                             [-1, -1], [1, 1], mean_config).rollout(obs, actions, latents).rewards
+                  for i in (0, 1))
+    fast = LearnedModel(dynamics, reward, sample_dynamics=False)
+    torch.manual_seed(2)
+    drawn = CEMPlanner(fast, [-1, -1], [1, 1], CEMConfig(horizon=4, particles=10,
+                                                         reward="sample")
+                       ).rollout(obs, actions, latents).rewards
+    u = torch.distributions.Normal(0.0, 1.0).cdf((torch.log(drawn + 0.01) - loc) / scale)
+    u = u.flatten().sort().values.double()
+    assert len(u) == 7 * 10 * 4
+    ks = float((u - torch.arange(1, len(u) + 1, dtype=torch.float64) / len(u)).abs().max())
+    assert ks < 0.1, ks  # Kolmogorov-Smirnov: its 1% level at 280 draws is 0.097
+    assert float(scale.std()) > 0.01 or not heteroscedastic_reward  # rows of unlike widths
+
+
 def test_a_log_scale_reward_is_capped_at_the_largest_reward_seen() -> None:
     # exp of a log-scale mean extrapolated above the data would promise unbounded returns.
     dynamics, _ = _random_nets()
