@@ -215,6 +215,18 @@ def test_early_stopping_on_mse_looks_at_the_means_squared_error_alone(monkeypatc
     errors = one_step_errors(structure, held)
     outputs = [*errors["dynamics_mse"], errors["reward_mse"]]
     assert heldout_mse(structure, held) == pytest.approx(sum(outputs) / len(outputs))
+    # A squared error averaged over the outputs with the reward one of them, whatever computes
+    # it: the rewards moved by +-c (targets only, no net's input) add c^2 / (state dims + 1).
+    from ghp_pyro.buffer import ReplayBuffer
+
+    def rewards_moved(by: float) -> ReplayBuffer:
+        return ReplayBuffer(held.family, held.tasks, held.obs, held.act, held.next_obs,
+                            held.reward + by, held.task_index)
+
+    c, dims = 0.5, held.obs.shape[-1]
+    moved = (heldout_mse(structure, rewards_moved(c)) + heldout_mse(structure, rewards_moved(-c))
+             - 2 * heldout_mse(structure, held))
+    assert moved == pytest.approx(2 * c ** 2 / (dims + 1), rel=1e-3)
 
 
 @pytest.mark.parametrize("structure", ["structured", "specialist"])
