@@ -217,6 +217,35 @@ def test_resume_continues_exactly_and_a_bad_checkpoint_is_named(tmp_path):
 # 5. The command line and the evaluation
 
 
+def test_each_episode_is_scored_against_the_oracle_return_of_its_own_task(tmp_path,
+                                                                          monkeypatch):
+    """At the smoke budget no oracle swings the pole up (the test below sees every line
+    unscored); here the oracle returns a known amount per task, so every training line must
+    carry its return over its own task's oracle return, and every test line too."""
+    from ghp_pyro import oracle
+
+    def known_return(cfg, family, env, task, phase, cache_path, start_seed=None):
+        return 10.0 + 10.0 * family.split("train").index(task) if task in family.split(
+            "train") else 50.0
+
+    monkeypatch.setattr(oracle, "oracle_return", known_return)
+    run = tmp_path / "cartpole-swingup_pearl_seed0"
+    r = CliRunner().invoke(pearl, ["--preset", "smoke", "--run-dir", str(run), "--quiet"],
+                           catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    train = get_family("cartpole-swingup").split("train")
+    metrics = read_jsonl(run / "metrics.jsonl")
+    assert metrics
+    for m in metrics:
+        task = next(t for t in train if str(t) == m["task"])
+        want = m["return"] / (10.0 + 10.0 * train.index(task))
+        assert m["oracle_fraction"] == pytest.approx(want, abs=1e-3), m
+    PearlRun.load(run).evaluate(episodes=1)
+    holdout = read_jsonl(run / "adapt" / "eval_holdout" / "metrics.jsonl")
+    assert holdout and all(m["oracle_fraction"] == pytest.approx(m["return"] / 50.0, abs=1e-3)
+                           for m in holdout), holdout
+
+
 def test_cli_smoke_run_then_evaluate_then_the_protocol_report(tmp_path):
     run = tmp_path / "pearl_runs" / "cartpole-swingup_pearl_seed0"
     r = CliRunner().invoke(pearl, ["--preset", "smoke", "--run-dir", str(run), "--quiet",
