@@ -475,11 +475,9 @@ def test_a_rollout_that_blew_up_is_never_an_elite() -> None:
     assert -0.5 <= action.item() <= 0.5, action
 
 
-@pytest.mark.parametrize("heteroscedastic_reward", [True, False])
-@pytest.mark.parametrize("reward_mode", ["mean", "sample"])
-def test_fast_rollout_of_a_log_scale_reward_matches_its_likelihood(
-    heteroscedastic_reward: bool, reward_mode: str
-) -> None:
+def _log_scale_reward_nets(heteroscedastic_reward: bool
+                           ) -> tuple[GaussianEnsemble, GaussianEnsemble]:
+    """Random dynamics nets and a log-scale reward net (offset 0.01) of non-trivial widths."""
     dynamics, _ = _random_nets()
     torch.manual_seed(1)
     reward = GaussianEnsemble((3, 2, 3), 4, 1, (16,), 5, heteroscedastic=heteroscedastic_reward,
@@ -487,6 +485,16 @@ def test_fast_rollout_of_a_log_scale_reward_matches_its_likelihood(
     with torch.no_grad():
         reward.fit_normalizer(torch.randn(64, 8) * 3 + 1, torch.rand(64, 1) ** 4)
         reward.max_logvar.uniform_(-1, 1)
+    return dynamics, reward
+
+
+@pytest.mark.parametrize("heteroscedastic_reward", [True, False])
+def test_fast_rollout_of_a_log_scale_reward_matches_its_likelihood(
+    heteroscedastic_reward: bool
+) -> None:
+    """``reward="mean"``: each row's reward is the median of the net's shifted log-normal."""
+    dynamics, reward = _log_scale_reward_nets(heteroscedastic_reward)
+
     def median(o, a, o2, z):  # the planner's reward: the median of the net's shifted log-normal
         return reward.distribution(*reward((o, a, o2), z)).icdf(torch.tensor(0.5))[..., 0]
 
@@ -495,19 +503,17 @@ def test_fast_rollout_of_a_log_scale_reward_matches_its_likelihood(
         ensemble_size=5, dynamics_latent_dim=4, reward_latent_dim=4,
     )
     fast = LearnedModel(dynamics, reward, sample_dynamics=False)
-    config = CEMConfig(horizon=4, particles=10, reward=reward_mode)
+    config = CEMConfig(horizon=4, particles=10, reward="mean")
     latents = {"dynamics": torch.randn(10, 4), "reward": torch.randn(10, 4)}
     obs, actions = torch.randn(3), torch.rand(7, 4, 2) * 2 - 1
     got = CEMPlanner(fast, [-1, -1], [1, 1], config).rollout(obs, actions, latents)
-    assert bool((got.rewards > -0.01).all())  # the likelihood's support, drawn or not
-    if reward_mode == "mean":
-        expected = CEMPlanner(reference, [-1, -1], [1, 1], config).rollout(obs, actions, latents)
-        torch.testing.assert_close(got.rewards, expected.rewards, rtol=1e-5, atol=1e-5)
-        o, a, o2, z = torch.randn(5, 6, 3), torch.randn(5, 6, 2), torch.randn(5, 6, 3), \
-            torch.randn(5, 6, 4)
-        with torch.no_grad():
-            torch.testing.assert_close(fast.reward(o, a, o2, z, None), median(o, a, o2, z),
-                                       rtol=1e-5, atol=1e-5)
+    expected = CEMPlanner(reference, [-1, -1], [1, 1], config).rollout(obs, actions, latents)
+    torch.testing.assert_close(got.rewards, expected.rewards, rtol=1e-5, atol=1e-5)
+    o, a, o2, z = torch.randn(5, 6, 3), torch.randn(5, 6, 2), torch.randn(5, 6, 3), \
+        torch.randn(5, 6, 4)
+    with torch.no_grad():
+        torch.testing.assert_close(fast.reward(o, a, o2, z, None), median(o, a, o2, z),
+                                   rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("heteroscedastic_reward", [True, False])
@@ -516,14 +522,8 @@ def test_fast_rollout_draws_a_log_scale_reward_from_its_likelihood(
     """``reward="sample"``: each row's reward is a draw of the net's shifted log-normal, so its
     probability integral transform, ``Phi((log(r + c) - loc) / scale)`` with the row's own
     ``loc`` and ``scale``, is uniform over the rows (no cap in the way here)."""
-    dynamics, _ = _random_nets()
-    torch.manual_seed(1)
-    reward = GaussianEnsemble((3, 2, 3), 4, 1, (16,), 5, heteroscedastic=heteroscedastic_reward,
-                              log_offset=0.01)
-    with torch.no_grad():
-        reward.fit_normalizer(torch.randn(64, 8) * 3 + 1, torch.rand(64, 1) ** 4)
-        reward.max_logvar.uniform_(-1, 1)
-        reward.target_max.fill_(math.inf)
+    dynamics, reward = _log_scale_reward_nets(heteroscedastic_reward)
+    reward.target_max.fill_(math.inf)
 
     def part(index):  # the row's log-space loc (0) or scale (1), laid out as the rollout's
         def fn(o, a, o2, z):
@@ -544,6 +544,7 @@ def test_fast_rollout_draws_a_log_scale_reward_from_its_likelihood(
     drawn = CEMPlanner(fast, [-1, -1], [1, 1], CEMConfig(horizon=4, particles=10,
                                                          reward="sample")
                        ).rollout(obs, actions, latents).rewards
+    assert bool((drawn > -0.01).all())  # the likelihood's support
     u = torch.distributions.Normal(0.0, 1.0).cdf((torch.log(drawn + 0.01) - loc) / scale)
     u = u.flatten().sort().values.double()
     assert len(u) == 7 * 10 * 4
