@@ -9,12 +9,14 @@ Prints two markdown tables and, with ``--plot``, writes ``ROOT/reward_parts.png`
 and the speed along the direction per training round, each seed thin, their mean thick), or
 ``PNG`` with ``--out``. Reads only the committed per-run files (ROOT: a folder of evaluated
 ``*_seed*`` run directories, by default ``docs/results/ant_sweep`` from the working
-directory); seconds. Exits with a one-line message where ROOT has no evaluated run or a run
-has no ``reward_parts``. ``main(argv)`` is the same command, for a caller in Python.
+directory); seconds. Exits with a one-line message where ROOT has no evaluated run (with
+``--rounds``, no run with N complete rounds) or a run has no ``reward_parts``. ``main(argv)``
+is the same command, for a caller in Python.
 
 ``--rounds N`` judges a budget of N rounds on longer fits, finished or still running: each
 run's first N training rounds (a fit of N rounds plays exactly those), every run with N
-complete rounds, evaluated or not, and no test episodes (they come after a fit's last round).
+complete rounds, evaluated or not, and no test episodes (they come after a fit's last round);
+its figure is ``ROOT/reward_parts_rounds<N>.png``, so that it never overwrites the whole fits'.
 
 *Speed* is the episodes' ``forward`` parts divided by their steps: the torso's mean velocity
 along the task's direction in m/s, per step, so that an episode that ends in a fall after a few
@@ -241,6 +243,8 @@ def plot(runs, path: Path, budget: int | None = None) -> Path:
     configs = [load_yaml(rd.config.read_text()) for _, _, rd in runs]
     about = palette.describe(", ".join(sorted({c.get("env", "?") for c in configs})),
                              [c.get("preset") for c in configs], [seed for _, seed, _ in runs])
+    if budget is not None:
+        about += f", their first {budget} rounds"
     fig.suptitle(f"Reward parts per training round: {about}\n(each seed thin, the mean over "
                  "seeds thick)", fontsize=10)
     return palette.save(fig, path, dpi=110)
@@ -264,13 +268,16 @@ def main(argv: list[str] | None = None) -> None:
                         "every run with N complete rounds, finished or not, no test episodes")
     parser.add_argument("--plot", action="store_true", help="also write ROOT/reward_parts.png")
     parser.add_argument("--out", type=Path, metavar="PNG",
-                        help="where --plot writes (default: ROOT/reward_parts.png)")
+                        help="where --plot writes (default: ROOT/reward_parts.png, "
+                        "ROOT/reward_parts_rounds<N>.png with --rounds)")
     args = parser.parse_args(argv)
     runs = read_runs(args.root, args.rounds)
     print("\n".join(parts_table(runs, args.rounds)) + "\n")
     print("\n".join(walking_table(runs, args.rounds)))
     if args.plot:
-        path = plot(runs, args.out or args.root / "reward_parts.png", args.rounds)
+        name = ("reward_parts.png" if args.rounds is None
+                else f"reward_parts_rounds{args.rounds}.png")
+        path = plot(runs, args.out or args.root / name, args.rounds)
         print(f"\nwrote {path}")
 
 

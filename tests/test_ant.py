@@ -413,8 +413,10 @@ def test_walking_report_at_a_shorter_budget_reads_the_first_rounds_of_running_fi
     unevaluated = _reward_parts_script([str(running.parent)])
     assert unevaluated.returncode == 1 and "not evaluated yet" in unevaluated.stderr
 
-    done = _reward_parts_script([str(running.parent), "--rounds", "4"])
+    done = _reward_parts_script([str(running.parent), "--rounds", "4", "--plot"])
     assert done.returncode == 0, done.stderr
+    assert (running.parent / "reward_parts_rounds4.png").stat().st_size > 10_000
+    assert not (running.parent / "reward_parts.png").exists()
     header, row = [line.split(" | ") for line in done.stdout.splitlines()
                    if line.startswith(("| structure |", "| structured |"))][-2:]
     assert "first episode" not in " ".join(header)

@@ -110,8 +110,11 @@ def test_a_rounds_heldout_error_is_on_data_no_training_has_seen(tmp_path, monkey
     # summary.json: each round's means over its tasks
     assert [row["round"] for row in summary["rounds"]] == [0, 1]
     for row in summary["rounds"]:
-        assert set(ROUND_KEYS) <= set(row)
+        assert set(ROUND_KEYS) <= set(row) <= {"round", "oracle_fraction", *ROUND_KEYS}
         episodes = [m for m in lines if m["round"] == row["round"]]
+        fractions = [m["oracle_fraction"] for m in episodes if m["oracle_fraction"] is not None]
+        assert row.get("oracle_fraction") == (
+            pytest.approx(np.mean(fractions), abs=1e-4) if fractions else None)
         for key in ROUND_KEYS:  # per-dimension lists averaged dimension by dimension
             expected = np.mean([m[key] for m in episodes], axis=0)
             assert np.asarray(row[key]) == pytest.approx(expected, abs=1e-4), key

@@ -399,6 +399,7 @@ def test_task_rows_adam_steps_each_row_as_its_own_adam(monkeypatch, fused):
     adams = [torch.optim.Adam([p], lr=0.1) for p in alone]
     shared_alone = torch.nn.Parameter(shared.detach().clone())
     shared_adam = torch.optim.Adam([shared_alone], lr=0.1)  # steps whatever tasks are active
+    shared_grad = torch.tensor([1.0, -2.0]).double()  # scaled by the step: Adam's count shows
     grad = torch.tensor([[1.0, -2.0], [0.5, 3.0], [-1.0, 0.25]]).double()
     # task 0 alone, then all, then 0 and 1 (counts 3, 2, 1), then row 1 reset, then all
     for step, active in enumerate([{0}, {0, 1, 2}, {0, 1}, "reset 1", {0, 1, 2}, {0, 1, 2}]):
@@ -408,12 +409,12 @@ def test_task_rows_adam_steps_each_row_as_its_own_adam(monkeypatch, fused):
             continue
         adam.active = active
         for p in (rows.unconstrained(), shared.unconstrained()):
-            p.grad = grad * (step + 1) if p is rows.unconstrained() else torch.ones(2).double()
+            p.grad = grad * (step + 1) if p is rows.unconstrained() else shared_grad * (step + 1)
         adam([rows.unconstrained(), shared.unconstrained()])
         for i in active:
             alone[i].grad = grad[i] * (step + 1)
             adams[i].step()
-        shared_alone.grad = torch.ones(2).double()
+        shared_alone.grad = shared_grad * (step + 1)
         shared_adam.step()
         for i in range(3):
             torch.testing.assert_close(rows.detach()[i], alone[i].detach(), rtol=1e-12,

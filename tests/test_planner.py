@@ -548,7 +548,8 @@ def test_fast_rollout_draws_a_log_scale_reward_from_its_likelihood(
     u = torch.distributions.Normal(0.0, 1.0).cdf((torch.log(drawn + 0.01) - loc) / scale)
     u = u.flatten().sort().values.double()
     assert len(u) == 7 * 10 * 4
-    ks = float((u - torch.arange(1, len(u) + 1, dtype=torch.float64) / len(u)).abs().max())
+    rank = torch.arange(1, len(u) + 1, dtype=torch.float64)
+    ks = float(torch.maximum(rank / len(u) - u, u - (rank - 1) / len(u)).max())
     assert ks < 0.1, ks  # Kolmogorov-Smirnov: its 1% level at 280 draws is 0.097
     assert float(scale.std()) > 0.01 or not heteroscedastic_reward  # rows of unlike widths
 
