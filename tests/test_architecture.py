@@ -211,12 +211,19 @@ def _private_uses(path: Path, root: Path = ROOT) -> list[str]:
     return sorted(found, key=lambda f: int(f.split(":")[1]))
 
 
+#: The one study that reaches a private name: the SVI step's A/B swaps the optimizer's
+#: choice of Adam kernel, which is what it times.
+TIMES_A_PRIVATE_CHOICE = "docs/results/svi/svi_ab.py"
+
+
 def test_the_scripts_use_only_the_packages_public_names():
-    """``scripts/`` (the scripts the tests run) reaches the package through its public names."""
-    scripts = sorted((ROOT / "scripts").glob("*.py"))
-    assert len(scripts) >= 3
-    found = [f for path in scripts for f in _private_uses(path)]
-    assert not found, "private names of the package used by scripts/:\n" + "\n".join(found)
+    """``scripts/`` (the scripts the tests run) and the studies' scripts in ``docs/results/``
+    reach the package through its public names."""
+    scripts = sorted([*(ROOT / "scripts").glob("*.py"), *(ROOT / "docs" / "results").rglob("*.py")])
+    assert len(scripts) >= 20
+    found = [f for path in scripts for f in _private_uses(path)
+             if not (f.startswith(TIMES_A_PRIVATE_CHOICE) and f.endswith("._has_fused_adam"))]
+    assert not found, "private names of the package used by scripts:\n" + "\n".join(found)
 
 
 def test_the_private_name_scan_sees_each_way_of_reaching_one(tmp_path):

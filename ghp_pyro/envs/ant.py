@@ -73,7 +73,7 @@ OBS_DIM: int = 27
 _TWO_PI = 2.0 * math.pi
 
 
-def _canonical_direction(direction: str | float) -> tuple[str | float, float]:
+def canonical_direction(direction: str | float) -> tuple[str | float, float]:
     """Validate ``direction`` and return ``(canonical value, angle in radians)``.
 
     A float equal (mod 2 pi) to a named direction is canonicalised to the name, so that the same
@@ -154,7 +154,7 @@ class DirectionAntEnv(AntEnv):
 
     def __init__(self, direction: str | float = "E", **kwargs: Any) -> None:
         # Validate before the (comparatively slow) model load.
-        self._direction, self._goal_angle = _canonical_direction(direction)
+        self._direction, self._goal_angle = canonical_direction(direction)
         kwargs.setdefault("healthy_z_range", HEALTHY_Z_RANGE)
         super().__init__(
             include_cfrc_ext_in_observation=False,
@@ -189,7 +189,7 @@ class DirectionAntEnv(AntEnv):
         """
         self._validate_factor_names(factors)
         if "direction" in factors:
-            self._direction, self._goal_angle = _canonical_direction(factors["direction"])
+            self._direction, self._goal_angle = canonical_direction(factors["direction"])
 
     def _validate_factor_names(self, factors: dict[str, Any]) -> None:
         unknown = sorted(set(factors) - set(self.TASK_FACTORS))

@@ -46,7 +46,7 @@ from ghp_pyro.adaptation import FittedRun
 from ghp_pyro.buffer import EpisodeStore, ReplayBuffer
 from ghp_pyro.checkpoint import load_checkpoint
 from ghp_pyro.config import Config, merge, parse_sets
-from ghp_pyro.envs.ant import HEALTHY_Z_RANGE, _canonical_direction
+from ghp_pyro.envs.ant import HEALTHY_Z_RANGE, canonical_direction
 from ghp_pyro.episodes import env_dims, reseed, run_tasks, seed_for
 from ghp_pyro.files import write_text
 from ghp_pyro.learners import make_learner
@@ -55,7 +55,7 @@ from ghp_pyro.learners import make_learner
 def velocity_reward(run: FittedRun):
     """The env's reward on predicted observations, as a planner's known reward:
     ``(obs, act, next_obs [T, R, ...], z, tasks [T]) -> [T, R]``."""
-    angles = [_canonical_direction(t["direction"])[1] for t in run.learner.tasks]
+    angles = [canonical_direction(t["direction"])[1] for t in run.learner.tasks]
     goal = torch.tensor([[np.cos(a), np.sin(a)] for a in angles], dtype=torch.float32)
     ant = run.env.unwrapped
     ctrl_weight, healthy_bonus = float(ant._ctrl_cost_weight), float(ant._healthy_reward)

@@ -40,7 +40,7 @@ from mujoco import rollout
 
 from ghp_pyro.agents import planner_config
 from ghp_pyro.config import parse_sets, resolve, training_tasks
-from ghp_pyro.envs.ant import HEALTHY_Z_RANGE, LEG_ACTUATORS, _canonical_direction
+from ghp_pyro.envs.ant import HEALTHY_Z_RANGE, LEG_ACTUATORS, canonical_direction
 from ghp_pyro.envs.families import get_family
 from ghp_pyro.episodes import reseed, run_tasks
 from ghp_pyro.files import write_text
@@ -65,7 +65,7 @@ class SimulatorModel:
         for i, task in enumerate(tasks):
             if "leg" in task:
                 self.mask[i, list(LEG_ACTUATORS[int(task["leg"])])] = 0.0
-        angles = [_canonical_direction(task["direction"])[1] for task in tasks]
+        angles = [canonical_direction(task["direction"])[1] for task in tasks]
         self.goal = np.stack([np.cos(angles), np.sin(angles)], axis=1)  # [tasks, 2]
         self._goal_velocity: np.ndarray | None = None
 
