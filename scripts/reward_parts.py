@@ -62,13 +62,12 @@ def read_runs(root: Path, budget: int | None = None) -> list[tuple[str, int, Run
     runs = []
     for run in sorted(p for p in root.glob("*_seed*") if p.is_dir()):
         rd = RunDir(run)
-        if budget is None and not (run / "evaluation.json").exists():
-            print(f"skipped {run.name}: not evaluated yet", file=sys.stderr)
-            continue
-        played = len(training_rounds(rd)) if budget is not None else 0
-        if budget is not None and played < budget:
-            print(f"skipped {run.name}: {played} of the {budget} rounds played",
-                  file=sys.stderr)
+        if budget is None:
+            if not (run / "evaluation.json").exists():
+                print(f"skipped {run.name}: not evaluated yet", file=sys.stderr)
+                continue
+        elif (played := len(training_rounds(rd))) < budget:
+            print(f"skipped {run.name}: {played} of the {budget} rounds played", file=sys.stderr)
             continue
         for m in rd.read_metrics():
             if "reward_parts" not in m:
@@ -111,7 +110,7 @@ def parts_table(runs, budget: int | None = None) -> list[str]:
     for structure, _, rd in runs:
         rows = [(f"training round {i + 1}", m)
                 for i, episodes in enumerate(training_rounds(rd, budget)) for m in episodes]
-        rows += [(f"{split}, first episode", m) for split in test_splits(budget)
+        rows += [(f"{split}, first episode", m) for split in splits_shown(budget)
                  for m in first_test_episodes(rd, split)]
         for label, m in rows:
             for part in PARTS:
@@ -133,7 +132,7 @@ def parts_table(runs, budget: int | None = None) -> list[str]:
     return lines
 
 
-def test_splits(budget: int | None) -> tuple[str, ...]:
+def splits_shown(budget: int | None) -> tuple[str, ...]:
     """The test splits a report shows: none at a budget shorter than the fits' own."""
     return ("weak", "holdout") if budget is None else ()
 
@@ -170,7 +169,7 @@ def walking_table(runs, budget: int | None = None) -> list[str]:
     """The markdown lines of the second table: speeds, trend and verdict per structure."""
     flailing = random_speed(runs)
     # A family with a weak split (crippled-leg-direction-ant) gets a column for it too.
-    splits = [split for split in test_splits(budget)
+    splits = [split for split in splits_shown(budget)
               if any(first_test_episodes(rd, split) for _, _, rd in runs)]
     lines = [f"| structure | seeds | rounds | speed, last {LAST_ROUNDS} rounds (m/s) | "
              "slope, 2nd half (m/s per round) | "

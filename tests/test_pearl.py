@@ -224,16 +224,16 @@ def test_each_episode_is_scored_against_the_oracle_return_of_its_own_task(tmp_pa
     carry its return over its own task's oracle return, and every test line too."""
     from ghp_pyro import oracle
 
+    train = get_family("cartpole-swingup").split("train")
+
     def known_return(cfg, family, env, task, phase, cache_path, start_seed=None):
-        return 10.0 + 10.0 * family.split("train").index(task) if task in family.split(
-            "train") else 50.0
+        return 10.0 + 10.0 * train.index(task) if task in train else 50.0
 
     monkeypatch.setattr(oracle, "oracle_return", known_return)
     run = tmp_path / "cartpole-swingup_pearl_seed0"
     r = CliRunner().invoke(pearl, ["--preset", "smoke", "--run-dir", str(run), "--quiet"],
                            catch_exceptions=False)
     assert r.exit_code == 0, r.output
-    train = get_family("cartpole-swingup").split("train")
     metrics = read_jsonl(run / "metrics.jsonl")
     assert metrics
     for m in metrics:

@@ -197,20 +197,21 @@ def test_fast_kernels_match_gaussian_ensemble_forward(heteroscedastic_reward: bo
                 torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
 
 
+def _generic_rollout_of(dynamics: GaussianEnsemble, reward_fn) -> FunctionModel:
+    """The reference for a fast rollout: the generic one, calling ``dynamics``'
+    :meth:`~ghp_pyro.nets.GaussianEnsemble.forward` (its mean) on expanded rows, and
+    ``reward_fn(o, a, o2, z)``."""
+    return FunctionModel(lambda o, a, z: o + dynamics((o, a), z)[0], reward_fn,
+                         ensemble_size=5, dynamics_latent_dim=4, reward_latent_dim=4)
+
+
 # (6, ...): several blocks and a ragged last one; row groups 3 fit some blocks, not others.
 @pytest.mark.parametrize(("block_rows", "row_groups"), [(None, None), (6, 1), (6, 2), (6, 3)])
 def test_fast_rollout_matches_forward_row_by_row(
     block_rows: int | None, row_groups: int | None
 ) -> None:
     dynamics, reward = _random_nets()
-    # The reference: the generic rollout, calling GaussianEnsemble.forward on expanded rows.
-    reference = FunctionModel(
-        lambda o, a, z: o + dynamics((o, a), z)[0],
-        lambda o, a, o2, z: reward((o, a, o2), z)[0][..., 0],
-        ensemble_size=5,
-        dynamics_latent_dim=4,
-        reward_latent_dim=4,
-    )
+    reference = _generic_rollout_of(dynamics, lambda o, a, o2, z: reward((o, a, o2), z)[0][..., 0])
     fast = LearnedModel(
         dynamics, reward, sample_dynamics=False, block_rows=block_rows, row_groups=row_groups
     )
@@ -498,10 +499,7 @@ def test_fast_rollout_of_a_log_scale_reward_matches_its_likelihood(
     def median(o, a, o2, z):  # the planner's reward: the median of the net's shifted log-normal
         return reward.distribution(*reward((o, a, o2), z)).icdf(torch.tensor(0.5))[..., 0]
 
-    reference = FunctionModel(
-        lambda o, a, z: o + dynamics((o, a), z)[0], median,
-        ensemble_size=5, dynamics_latent_dim=4, reward_latent_dim=4,
-    )
+    reference = _generic_rollout_of(dynamics, median)
     fast = LearnedModel(dynamics, reward, sample_dynamics=False)
     config = CEMConfig(horizon=4, particles=10, reward="mean")
     latents = {"dynamics": torch.randn(10, 4), "reward": torch.randn(10, 4)}
@@ -525,20 +523,19 @@ def test_fast_rollout_draws_a_log_scale_reward_from_its_likelihood(
     dynamics, reward = _log_scale_reward_nets(heteroscedastic_reward)
     reward.target_max.fill_(math.inf)
 
-    def part(index):  # the row's log-space loc (0) or scale (1), laid out as the rollout's
-        def fn(o, a, o2, z):
-            mean, logvar = reward((o, a, o2), z)
-            return (mean if index == 0 else torch.exp(0.5 * logvar))[..., 0]
-        return fn
+    def log_space_loc(o, a, o2, z):
+        return reward((o, a, o2), z)[0][..., 0]
+
+    def log_space_scale(o, a, o2, z):
+        return torch.exp(0.5 * reward((o, a, o2), z)[1])[..., 0]
 
     latents = {"dynamics": torch.randn(10, 4), "reward": torch.randn(10, 4)}
     obs, actions = torch.randn(3), torch.rand(7, 4, 2) * 2 - 1
     mean_config = CEMConfig(horizon=4, particles=10, reward="mean")
-    loc, scale = (CEMPlanner(FunctionModel(lambda o, a, z: o + dynamics((o, a), z)[0], part(i),
-                                           ensemble_size=5, dynamics_latent_dim=4,
-                                           reward_latent_dim=4),
-                             [-1, -1], [1, 1], mean_config).rollout(obs, actions, latents).rewards
-                  for i in (0, 1))
+    # each row's loc and scale, laid out as the fast rollout lays out its draws
+    loc, scale = (CEMPlanner(_generic_rollout_of(dynamics, fn), [-1, -1], [1, 1], mean_config)
+                  .rollout(obs, actions, latents).rewards
+                  for fn in (log_space_loc, log_space_scale))
     fast = LearnedModel(dynamics, reward, sample_dynamics=False)
     torch.manual_seed(2)
     drawn = CEMPlanner(fast, [-1, -1], [1, 1], CEMConfig(horizon=4, particles=10,
